@@ -1,0 +1,1 @@
+"""The mvsrecon command-line interface (typer). Parses options, calls mvsrecon, prints."""

@@ -1,0 +1,82 @@
+"""The typer app object, the shared console and the error handling of every command.
+
+Command modules (``cli/cmd_*.py``) import ``app`` from here and register their commands;
+``cli/main.py`` imports them all.
+"""
+from __future__ import annotations
+
+import sys
+import traceback
+
+import typer
+from rich.console import Console
+
+from mvsrecon import __version__
+from mvsrecon.errors import MvsreconError
+
+app = typer.Typer(
+    name="mvsrecon",
+    help="Turn a folder of photos into a dense coloured 3D point cloud (SfM + MVSFormer + fusion).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        console.print(f"mvsrecon {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks of unexpected errors."),
+) -> None:
+    """mvsrecon: photos → poses → depth maps → fused point cloud."""
+    _state["debug"] = debug
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point: run the app, map errors to exit codes.
+
+    mvsrecon errors (caused by the user) print in red with their fix and exit 2; anything
+    unexpected exits 1 with a short message (the traceback with ``--debug``).
+    """
+    args = sys.argv[1:] if argv is None else argv
+    _state["debug"] = "--debug" in args
+    try:
+        app(args=args, standalone_mode=False)
+    except MvsreconError as e:
+        err_console.print(f"[bold red]error:[/] [red]{e.message}[/]", highlight=False)
+        if e.path is not None:
+            err_console.print(f"  [red]path:[/] {e.path}", highlight=False)
+        if e.fix:
+            err_console.print(f"  [yellow]fix:[/] {e.fix}", highlight=False)
+        sys.exit(2)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        err_console.print("[red]aborted[/]")
+        sys.exit(130)
+    except KeyboardInterrupt:
+        err_console.print("[red]interrupted[/] (rerun the same command to resume)")
+        sys.exit(130)
+    except Exception as e:  # noqa: BLE001 - the top-level safety net
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(e.exit_code)
+        if _state["debug"]:
+            traceback.print_exc()
+        err_console.print(f"[bold red]unexpected error:[/] {type(e).__name__}: {e}", highlight=False)
+        if not _state["debug"]:
+            err_console.print("rerun with --debug for the traceback, and please report it")
+        sys.exit(1)

@@ -1,0 +1,10 @@
+"""Entry point: imports every command module so that it registers on ``app``."""
+from __future__ import annotations
+
+from .app import app, main  # noqa: F401
+
+# command modules (each registers its commands on import)
+from . import cmd_synthetic  # noqa: F401,E402
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""Config helpers: dataclass configs, strict construction from dicts, stable hashing."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+from .errors import InputError
+
+T = TypeVar("T")
+
+
+def _jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item") and callable(value.item):  # numpy scalars
+        return value.item()
+    return value
+
+
+def to_dict(conf: Any) -> dict:
+    """A JSON-ready dict of a dataclass config (nested dataclasses, paths and tuples converted)."""
+    out = _jsonable(conf)
+    if not isinstance(out, dict):
+        raise TypeError(f"config must be a dataclass or a mapping, got {type(conf).__name__}")
+    return out
+
+
+def config_hash(conf: Any) -> str:
+    """Stable sha256 (first 16 hex digits) of a config's canonical JSON."""
+    text = json.dumps(to_dict(conf), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
+    """Build dataclass ``cls`` from ``data``; unknown keys are an error (strict configs)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise InputError(
+            f"unknown option(s) for {cls.__name__}: {', '.join(unknown)}",
+            fix=f"valid options are: {', '.join(sorted(names))}",
+        )
+    return cls(**dict(data))
+
+
+def changed_keys(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted names of the keys whose values differ between two nested config dicts."""
+    keys = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
+        name = f"{prefix}{k}"
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            keys += changed_keys(a, b, name + ".")
+        elif a != b:
+            keys.append(name)
+    return keys

@@ -1,0 +1,4 @@
+"""Depth estimators behind one interface (the MVSFormer network, classical plane sweep)."""
+from .base import DepthEstimator, DepthResult, ViewData
+
+__all__ = ["DepthEstimator", "DepthResult", "ViewData"]

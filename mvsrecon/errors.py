@@ -1,0 +1,62 @@
+"""One error family for everything a user can cause.
+
+Each error says what went wrong, on which path, and how to fix it. The CLI prints
+``str(err)`` in red and exits with status 2.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class MvsreconError(Exception):
+    """Base class: ``message`` (what went wrong), ``path`` (where) and ``fix`` (what to do)."""
+
+    def __init__(self, message: str, path: str | Path | None = None, fix: str | None = None):
+        self.message = message
+        self.path = None if path is None else Path(path)
+        self.fix = fix
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        text = self.message
+        if self.path is not None:
+            text += f"\n  path: {self.path}"
+        if self.fix:
+            text += f"\n  fix: {self.fix}"
+        return text
+
+
+class InputError(MvsreconError):
+    """A missing path, an empty folder, a bad option value."""
+
+
+class ImageReadError(MvsreconError):
+    """An image that cannot be decoded (corrupt, truncated, not an image)."""
+
+
+class FormatError(MvsreconError):
+    """A file whose content does not follow its format (cams.txt, depth .bin, PFM, PLY, ...)."""
+
+
+class WorkspaceError(MvsreconError):
+    """A workspace folder that is none of the layouts we accept, or is incomplete."""
+
+
+class SfMError(MvsreconError):
+    """Structure from motion failed (too few registered images, no model)."""
+
+
+class WeightsError(MvsreconError):
+    """Missing, corrupt or mismatched network weights."""
+
+
+class StageConfigError(MvsreconError):
+    """A stage folder was made with a different config; pass --overwrite to redo it."""
+
+
+class DependencyError(MvsreconError):
+    """An optional system library or package is missing."""
+
+
+class EstimationError(MvsreconError):
+    """Depth estimation cannot run on the given views (bad range, no overlap, size mismatch)."""

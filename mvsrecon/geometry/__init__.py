@@ -1,0 +1,1 @@
+"""Pure geometry functions (numpy and torch), shapes documented in each docstring."""

@@ -1,0 +1,1 @@
+"""Stages, caching and resume."""

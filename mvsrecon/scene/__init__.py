@@ -1,0 +1,4 @@
+"""The in-memory scene: views, cameras, depth ranges and source-view lists."""
+from .model import Scene, View
+
+__all__ = ["Scene", "View"]
