@@ -4,7 +4,7 @@ from __future__ import annotations
 from .app import app, main  # noqa: F401
 
 # command modules (each registers its commands on import)
-from . import cmd_synthetic  # noqa: F401,E402
+# from . import cmd_<name>  (one line per command module)
 
 if __name__ == "__main__":
     main()
