@@ -1,0 +1,295 @@
+"""MVSFormer checkpoints: the variant table, verification, import, download and loading.
+
+Official checkpoints (``best.pth`` in the release zips) hold ``{'state_dict': ..., ...}`` saved
+from a DistributedDataParallel wrapper, so keys carry a ``module.`` prefix. We accept a plain
+state dict or one nested under ``state_dict``/``model``, strip the prefix, and verify the keys,
+shapes and dtypes against the variant's manifest, which is derived from our own network through
+the official key table (``mvsrecon.model.keymap``), so it is exactly what ``load_state_dict``
+with ``strict=True`` needs.
+
+Installed weights live in ``$MVSRECON_HOME/weights`` (default ``~/.cache/mvsrecon/weights``) as
+``<variant>.pth`` (official key names, float32, no prefix) and ``<variant>.json`` (sha256 of the
+original file, its source, the import time). Checkpoints are untrusted input and are always read
+with ``torch.load(..., weights_only=True)``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import torch
+
+from ..errors import InputError, WeightsError
+from ..io.atomic import atomic_path, write_json_atomic
+
+
+@dataclass(frozen=True)
+class WeightsInfo:
+    """One row of the variant table (torchvision-``Weights`` style: everything in one place)."""
+
+    variant: str
+    """Our name of the variant (``mvsformer`` or ``mvsformer-p``)."""
+    official_name: str
+    """The official code's name (``twins`` / ``dino``) and class."""
+    official_class: str
+    description: str
+    release: str
+    """Where the official release is published and what file to take from it."""
+    url: str | None = None
+    """A direct download URL when one is known; ``mvsrecon weights download --url`` overrides it."""
+    sha256: str | None = None
+    """Expected sha256 of the downloaded file when known (None: verified by manifest only)."""
+    test_settings: Mapping[str, Any] = field(default_factory=dict)
+    """Test-time settings of the paper and the official scripts."""
+
+
+_RELEASE = ("official release of ewrfcas/MVSFormer (README 'Test' section, OneDrive folder): "
+            "{zip} holds best.pth + config.json; pass that .zip or best.pth")
+
+WEIGHTS: dict[str, WeightsInfo] = {
+    "mvsformer": WeightsInfo(
+        variant="mvsformer", official_name="twins", official_class="models.mvsformer_model.TwinMVSNet",
+        description="MVSFormer: FPN + trainable Twins-SVT-small (alt_gvt_small)",
+        release=_RELEASE.format(zip="MVSFormer.zip (DTU) or MVSFormer-Blended.zip (BlendedMVS fine-tune)"),
+        test_settings={"ndepths": [32, 16, 8, 4], "depth_interval_ratios": [4.0, 2.67, 1.5, 1.0],
+                       "temperatures_paper": [5.0, 2.5, 1.5, 1.0], "temperatures_official": [5.0, 5.0, 5.0, 1.0]},
+    ),
+    "mvsformer-p": WeightsInfo(
+        variant="mvsformer-p", official_name="dino", official_class="models.mvsformer_model.DINOMVSNet",
+        description="MVSFormer-P: FPN + frozen DINO ViT-S/16 with [CLS]-attention GLU",
+        release=_RELEASE.format(zip="MVSFormer-P.zip"),
+        test_settings={"ndepths": [32, 16, 8, 4], "depth_interval_ratios": [4.0, 2.67, 1.5, 1.0],
+                       "temperatures_paper": [5.0, 2.5, 1.5, 1.0], "temperatures_official": [5.0, 5.0, 5.0, 1.0]},
+    ),
+}
+_ALIASES = {"twins": "mvsformer", "dino": "mvsformer-p", "mvsformer_p": "mvsformer-p"}
+
+
+def canonical_variant(variant: str) -> str:
+    """``mvsformer`` / ``mvsformer-p`` for any accepted spelling (also ``twins`` / ``dino``)."""
+    v = _ALIASES.get(variant.lower(), variant.lower())
+    if v not in WEIGHTS:
+        raise InputError(f"unknown MVSFormer variant '{variant}'",
+                         fix=f"use one of: {', '.join(WEIGHTS)}")
+    return v
+
+
+def mvsrecon_home() -> Path:
+    """``$MVSRECON_HOME``, default ``~/.cache/mvsrecon``."""
+    return Path(os.environ.get("MVSRECON_HOME", Path.home() / ".cache" / "mvsrecon")).expanduser()
+
+
+def weights_dir(home: str | Path | None = None) -> Path:
+    return (Path(home) if home else mvsrecon_home()) / "weights"
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _torch_load(path: Path) -> Any:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as e:
+        raise WeightsError("checkpoint file not found", path, "check the path") from e
+    except Exception as e:  # noqa: BLE001 - pickle/zip errors of every kind mean "not a checkpoint"
+        raise WeightsError(f"cannot read checkpoint ({type(e).__name__}: {str(e)[:200]})", path,
+                           "pass an official MVSFormer best.pth (or its release .zip); files that need "
+                           "arbitrary pickled objects are refused for safety (weights_only=True)") from e
+
+
+def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
+    """The state dict inside ``path`` (a .pth, or a release .zip holding one), prefix stripped."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError("checkpoint file not found", path, "check the path")
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+            is_torch_zip = any(n.endswith("data.pkl") for n in names)
+            if not is_torch_zip:
+                members = sorted((n for n in names if n.endswith(".pth")), key=lambda n: ("best" not in n, n))
+                if not members:
+                    raise WeightsError("zip archive holds no .pth checkpoint", path,
+                                       "pass the official release zip or the best.pth inside it")
+                with tempfile.TemporaryDirectory() as tmp:
+                    target = Path(zf.extract(members[0], tmp))
+                    return extract_state_dict(_torch_load(target), path)
+    return extract_state_dict(_torch_load(path), path)
+
+
+def extract_state_dict(obj: Any, path: str | Path | None = None) -> dict[str, torch.Tensor]:
+    """Unwrap ``{'state_dict': ...}`` / ``{'model': ...}`` nesting and strip ``module.`` prefixes."""
+    for _ in range(3):
+        if isinstance(obj, Mapping) and not _is_tensor_dict(obj):
+            for key in ("state_dict", "model", "model_state_dict", "module"):
+                if key in obj and isinstance(obj[key], Mapping):
+                    obj = obj[key]
+                    break
+            else:
+                break
+    if not isinstance(obj, Mapping) or not _is_tensor_dict(obj):
+        raise WeightsError("checkpoint holds no state dict of tensors", path,
+                           "pass an MVSFormer checkpoint (a dict of tensors, possibly under 'state_dict')")
+    return {k.replace("module.", "", 1) if k.startswith("module.") else k: v for k, v in obj.items()}
+
+
+def _is_tensor_dict(obj: Mapping) -> bool:
+    return len(obj) > 0 and all(isinstance(v, torch.Tensor) for v in obj.values())
+
+
+# ----------------------------------------------------------------------------- verification
+
+
+def official_manifest(variant: str) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """{official key: (shape, dtype)} that the variant's checkpoints must hold, in official order."""
+    from . import build_mvsformer
+    from .keymap import ours_to_official
+
+    model = build_mvsformer(canonical_variant(variant))
+    sd = ours_to_official(model.state_dict(), canonical_variant(variant))
+    return {k: (tuple(v.shape), v.dtype) for k, v in sd.items()}
+
+
+def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | Path | None = None) -> None:
+    """Raise WeightsError listing every missing, unexpected or reshaped key for ``variant``."""
+    manifest = official_manifest(variant)
+    missing = [k for k in manifest if k not in sd]
+    unexpected = [k for k in sd if k not in manifest]
+    reshaped = [f"{k} {tuple(sd[k].shape)} (expected {manifest[k][0]})" for k in manifest
+                if k in sd and tuple(sd[k].shape) != manifest[k][0]]
+    wrong_dtype = [f"{k} {sd[k].dtype} (expected {manifest[k][1]})" for k in manifest
+                   if k in sd and sd[k].dtype.is_floating_point != manifest[k][1].is_floating_point]
+    if missing or unexpected or reshaped or wrong_dtype:
+        parts = []
+        for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", reshaped),
+                             ("wrong dtype", wrong_dtype)):
+            if items:
+                shown = ", ".join(items[:8]) + (f", … (+{len(items) - 8})" if len(items) > 8 else "")
+                parts.append(f"{len(items)} {label}: {shown}")
+        other = [v for v in WEIGHTS if v != canonical_variant(variant)]
+        raise WeightsError(
+            f"checkpoint does not match the {canonical_variant(variant)} network — " + "; ".join(parts),
+            path, f"check --variant (the other variant is {', '.join(other)}) and that the file is an official "
+                  "MVSFormer checkpoint or one exported by `mvsrecon train`",
+        )
+
+
+# ----------------------------------------------------------------------------- install
+
+
+def import_weights(file: str | Path, variant: str, *, home: str | Path | None = None,
+                   source: str | None = None) -> Path:
+    """Verify ``file`` against ``variant``'s manifest and install it; returns the installed path."""
+    variant = canonical_variant(variant)
+    file = Path(file)
+    sd = read_checkpoint(file)
+    verify_state_dict(sd, variant, file)
+    digest = sha256_file(file)
+    info = WEIGHTS[variant]
+    if info.sha256 and source and source == info.url and digest != info.sha256:
+        raise WeightsError(f"downloaded file has sha256 {digest}, expected {info.sha256}", file,
+                           "the download is corrupt or the release changed; retry, or import a file you trust")
+    sd = {k: (v.float() if v.is_floating_point() else v).contiguous() for k, v in sd.items()}
+    target = weights_dir(home) / f"{variant}.pth"
+    with atomic_path(target) as tmp:
+        torch.save(sd, tmp)
+    write_json_atomic(target.with_suffix(".json"), {
+        "variant": variant, "official_class": info.official_class, "sha256": digest,
+        "installed_sha256": sha256_file(target), "source": source or str(file.resolve()),
+        "tensors": len(sd), "elements": int(sum(v.numel() for v in sd.values())),
+        "imported_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    })
+    return target
+
+
+def installed_weights(variant: str, home: str | Path | None = None) -> Path | None:
+    """Path of the installed weights of ``variant``, or None."""
+    path = weights_dir(home) / f"{canonical_variant(variant)}.pth"
+    return path if path.is_file() and path.with_suffix(".json").is_file() else None
+
+
+def list_weights(home: str | Path | None = None) -> list[dict[str, Any]]:
+    """One dict per variant: installed or not, with the recorded metadata."""
+    rows = []
+    for variant, info in WEIGHTS.items():
+        path = installed_weights(variant, home)
+        meta: dict[str, Any] = {}
+        if path:
+            try:
+                meta = json.loads(path.with_suffix(".json").read_text())
+            except (OSError, ValueError):
+                meta = {}
+        rows.append({"variant": variant, "description": info.description, "installed": path is not None,
+                     "path": str(path) if path else None, **meta})
+    return rows
+
+
+def download_weights(variant: str, url: str | None = None, *, home: str | Path | None = None,
+                     progress: Callable[[int, int | None], None] | None = None, timeout: float = 60.0) -> Path:
+    """Download ``url`` (default: the table's URL), verify it and install it; returns the path.
+
+    ``progress(bytes_done, bytes_total_or_None)`` is called as data arrives. ``file://`` URLs work
+    too (used by the tests; handy for a checkpoint on a shared disk).
+    """
+    variant = canonical_variant(variant)
+    url = url or WEIGHTS[variant].url
+    if not url:
+        raise WeightsError(
+            f"no direct download URL is known for {variant}", None,
+            f"download it by hand from the {WEIGHTS[variant].release}, then run "
+            f"`mvsrecon weights import FILE --variant {variant}` (or pass --url)")
+    with tempfile.TemporaryDirectory() as tmp:
+        name = Path(urllib.request.url2pathname(urllib.parse.urlparse(url).path)).name or "weights.pth"
+        target = Path(tmp) / name
+        try:
+            with urllib.request.urlopen(url, timeout=timeout) as resp, open(target, "wb") as f:
+                total = resp.length
+                done = 0
+                for chunk in iter(lambda: resp.read(1 << 20), b""):
+                    f.write(chunk)
+                    done += len(chunk)
+                    if progress:
+                        progress(done, total)
+        except (urllib.error.URLError, OSError, ValueError) as e:
+            raise WeightsError(f"download failed: {e}", None,
+                               f"check the network and the URL ({url}), or import a local file with "
+                               "`mvsrecon weights import`") from e
+        return import_weights(target, variant, home=home, source=url)
+
+
+def load_mvsformer(variant: str, *, path: str | Path | None = None, home: str | Path | None = None,
+                   device: str | torch.device = "cpu") -> torch.nn.Module:
+    """Build ``variant`` and load its weights (installed ones unless ``path``), strict, eval mode."""
+    from . import build_mvsformer, load_official_state_dict
+
+    variant = canonical_variant(variant)
+    if path is None:
+        path = installed_weights(variant, home)
+        if path is None:
+            raise WeightsError(f"no {variant} weights are installed", weights_dir(home),
+                               f"run `mvsrecon weights import FILE --variant {variant}` "
+                               f"(file from the {WEIGHTS[variant].release}), or use --estimator planesweep")
+    sd = read_checkpoint(path)
+    model = build_mvsformer(variant)
+    verify_state_dict(sd, variant, path)
+    load_official_state_dict(model, sd)
+    return model.to(device).eval()
+
