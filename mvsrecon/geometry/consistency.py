@@ -58,18 +58,20 @@ def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
     """Bilinear samples of S maps at S sets of points.
 
     maps (S,C,H,W), xy (S,2,N) pixel positions, valid (S,H,W) bool or None ->
-    (values (S,C,N), ok (S,N) bool). ``ok`` is false where a corner with a non-zero weight is
+    (values (S,C,N), ok (S,N) bool); integer maps (images) give values of xy's float dtype.
+    ``ok`` is false where a corner with a non-zero weight is
     outside the image or not ``valid``; values there are meaningless (set to 0).
     """
     S, C, H, W = maps.shape
     N = xy.shape[-1]
     idx, w, inside = _corners(xy, H, W)  # 4,S,N
     flat = maps.reshape(S, C, H * W)  # S,C,HW
-    out = torch.zeros(S, C, N, dtype=maps.dtype, device=maps.device)
+    dtype = maps.dtype if maps.is_floating_point() else xy.dtype
+    out = torch.zeros(S, C, N, dtype=dtype, device=maps.device)
     ok = inside.all(dim=0)  # S,N
     for c in range(4):
-        out += w[c].unsqueeze(1).to(maps.dtype) * torch.gather(
-            flat, 2, idx[c].unsqueeze(1).expand(S, C, N))  # S,C,N
+        out += w[c].unsqueeze(1).to(dtype) * torch.gather(
+            flat, 2, idx[c].unsqueeze(1).expand(S, C, N)).to(dtype)  # S,C,N
         if valid is not None:
             corner_valid = torch.gather(valid.reshape(S, H * W), 1, idx[c])  # S,N
             ok &= corner_valid | (w[c] == 0)

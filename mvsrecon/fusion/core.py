@@ -1,0 +1,386 @@
+"""Depth-map fusion: consistency-check every reference pixel against its source views and emit
+one coloured, oriented 3D point per consistent surface sample.
+
+For each reference view (in scene order) and each of its pixels with depth and enough
+confidence, :func:`mvsrecon.geometry.consistency.reproject` makes the round trip through the
+reference's ranked sources (batched over sources, chunked over pixels), and the dynamic or
+static check decides. A kept pixel becomes the mean of the reference's 3D point and the
+agreeing sources' points; its colour, normal (rotated to world) and confidence are the means
+over the same views, and its visibility is the reference plus the agreeing sources.
+
+Duplicates: a kept pixel marks the source pixels it agreed with as *fused*, and fused pixels
+are not emitted again when their view becomes the reference (as COLMAP's fusion does). The
+only state kept across references is that 1-bit-per-pixel mask of the views not yet processed;
+depth maps live in an LRU cache sized to a reference and its sources, so memory does not grow
+with the number of views. ``voxel`` additionally merges the points falling in one voxel.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..geometry.consistency import dynamic_agreement, reproject, sample_bilinear, static_agreement
+from ..scene.model import Scene
+from .workspace import MapCache, normal_path, views_with_depth
+
+METHODS = ("dynamic", "static")
+
+
+@dataclass
+class FusionConfig:
+    """Options of the fusion stage (every field is hashed into stage.json)."""
+
+    method: str = "dynamic"
+    """Consistency check: 'dynamic' (Yan et al. 2020, MVSFormer's Tanks-and-Temples setting) or
+    'static' (fixed thresholds, MVSFormer's DTU setting)."""
+    conf: float = 0.5
+    """Minimum confidence of a reference pixel (static also drops source pixels below it)."""
+    num_sources: int = 10
+    """Number of ranked source views each reference is checked against."""
+    pix_base: float = 4.0
+    """dynamic: a source agrees at level n when its reprojection error is below n / pix_base px."""
+    depth_base: float = 1300.0
+    """dynamic: ... and its relative depth difference is below n / depth_base."""
+    max_reproj: float = 1.0
+    """static: largest reprojection error (pixels) of an agreeing source."""
+    max_depth_diff: float = 0.01
+    """static: largest relative depth difference of an agreeing source."""
+    min_views: int = 2
+    """static: number of agreeing sources needed (the reference itself not counted)."""
+    voxel: float | None = None
+    """Merge the points inside each voxel of this size (world units); None = no merging."""
+    mark_fused: bool = True
+    """Mark the source pixels that a point was fused from, so they are not emitted again."""
+
+    def validate(self) -> None:
+        """Raise InputError for values no run can use."""
+        if self.method not in METHODS:
+            raise InputError(f"unknown fusion method '{self.method}'", fix=f"use one of: {', '.join(METHODS)}")
+        if not 0.0 <= self.conf <= 1.0:
+            raise InputError(f"--conf must be in [0, 1], got {self.conf}", fix="confidences are in [0, 1]; try 0.5")
+        if self.num_sources < 1:
+            raise InputError(f"--num-sources must be at least 1, got {self.num_sources}")
+        if self.pix_base <= 0 or self.depth_base <= 0 or self.max_reproj <= 0 or self.max_depth_diff <= 0:
+            raise InputError("consistency thresholds must be positive")
+        if self.min_views < 1:
+            raise InputError(f"--min-views must be at least 1, got {self.min_views}")
+        if self.voxel is not None and not self.voxel > 0:
+            raise InputError(f"--voxel must be positive, got {self.voxel}")
+
+
+@dataclass
+class FusedPoints:
+    """A fused cloud; P points, V visibility entries."""
+
+    xyz: np.ndarray
+    """(P,3) float32 world coordinates."""
+    rgb: np.ndarray
+    """(P,3) uint8 colours (mean over the views a point was fused from)."""
+    normals: np.ndarray | None
+    """(P,3) float32 unit normals in world coordinates, or None when the workspace has no normal maps."""
+    confidence: np.ndarray
+    """(P,) float32 mean confidence over the views a point was fused from."""
+    vis_counts: np.ndarray
+    """(P,) uint32 number of views a point was fused from (the reference and the agreeing sources)."""
+    vis_indices: np.ndarray
+    """(V,) uint32 those views' indices into ``Scene.views``, point after point (V = vis_counts.sum())."""
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+    @classmethod
+    def empty(cls, with_normals: bool) -> "FusedPoints":
+        return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                   np.zeros((0, 3), np.float32) if with_normals else None, np.zeros(0, np.float32),
+                   np.zeros(0, np.uint32), np.zeros(0, np.uint32))
+
+    @classmethod
+    def concatenate(cls, parts: list["FusedPoints"], with_normals: bool) -> "FusedPoints":
+        if not parts:
+            return cls.empty(with_normals)
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        return cls(cat("xyz"), cat("rgb"), cat("normals") if with_normals else None, cat("confidence"),
+                   cat("vis_counts"), cat("vis_indices"))
+
+
+@dataclass
+class FusionSummary:
+    """What a fusion run did (pixel counts are over all reference views)."""
+
+    views: int = 0
+    """Reference views fused."""
+    views_without_depth: int = 0
+    pixels: int = 0
+    """Reference pixels with a depth."""
+    low_confidence: int = 0
+    """... of which below ``conf``."""
+    already_fused: int = 0
+    """... of which already fused into a point of an earlier reference."""
+    inconsistent: int = 0
+    """... of which failed the consistency check."""
+    kept: int = 0
+    """... of which became points."""
+    points: int = 0
+    """Points written (after voxel merging)."""
+    seconds: float = 0.0
+    device: str = "cpu"
+    peak_cache_bytes: int = 0
+    per_view: list[dict[str, Any]] = field(default_factory=list)
+
+    def fractions(self) -> dict[str, float]:
+        """Fraction of the depth pixels removed by each test, and kept."""
+        n = max(1, self.pixels)
+        return {"low_confidence": self.low_confidence / n, "already_fused": self.already_fused / n,
+                "inconsistent": self.inconsistent / n, "kept": self.kept / n}
+
+
+class FusedPixels:
+    """1 bit per pixel of each view not yet used as reference: set when the pixel was fused."""
+
+    def __init__(self, scene: Scene):
+        self._shape = {i: (v.height, v.width) for i, v in enumerate(scene.views)}
+        self._bits: dict[int, np.ndarray] = {}
+        self._done: set[int] = set()
+
+    def alive(self, index: int) -> bool:
+        return index not in self._done
+
+    def get(self, index: int) -> np.ndarray:
+        """(H,W) bool mask of the fused pixels of view ``index``."""
+        h, w = self._shape[index]
+        if index not in self._bits:
+            return np.zeros((h, w), bool)
+        return np.unpackbits(self._bits[index], count=h * w).astype(bool).reshape(h, w)
+
+    def mark(self, index: int, flat: np.ndarray) -> None:
+        if not self.alive(index) or flat.size == 0:
+            return
+        mask = self.get(index).reshape(-1)
+        mask[flat] = True
+        self._bits[index] = np.packbits(mask)
+
+    def drop(self, index: int) -> None:
+        self._bits.pop(index, None)
+        self._done.add(index)
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    if device in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: FusionConfig, device, dtype,
+                   want_normals: bool):
+    """Source maps padded to a common size: depth (S,H,W), conf (S,1,H,W), image (S,3,H,W) uint8,
+    normal (S,3,H,W) or None, K (S,3,3), T (S,4,4)."""
+    S = len(sources)
+    maps = [cache.get(s) for s in sources]
+    Hm = max(m.depth.shape[0] for m in maps)
+    Wm = max(m.depth.shape[1] for m in maps)
+    depth = torch.zeros(S, Hm, Wm, dtype=dtype, device=device)
+    cmap = torch.zeros(S, 1, Hm, Wm, dtype=dtype, device=device)
+    img = torch.zeros(S, 3, Hm, Wm, dtype=torch.uint8, device=device)
+    nrm = torch.zeros(S, 3, Hm, Wm, dtype=dtype, device=device) if want_normals else None
+    for j, m in enumerate(maps):
+        h, w = m.depth.shape
+        d = m.depth
+        if conf.method == "static":  # the MVSNet/Gipuma filter drops unconfident source depths
+            d = torch.where(m.confidence >= conf.conf, d, torch.zeros_like(d))
+        depth[j, :h, :w] = d
+        cmap[j, 0, :h, :w] = m.confidence
+        img[j, :, :h, :w] = m.image
+        if nrm is not None:
+            nrm[j, :, :h, :w] = m.normal
+    K = torch.tensor(np.stack([scene.views[s].K for s in sources]), dtype=dtype, device=device)
+    T = torch.tensor(np.stack([scene.views[s].T for s in sources]), dtype=dtype, device=device)
+    return depth, cmap, img, nrm, K, T
+
+
+def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """ref (C,K), src (S,C,K), agree (S,K), count (K,) -> (C,K) mean over the reference and agreeing sources."""
+    src = torch.where(agree.unsqueeze(1), src, torch.zeros_like(src))  # S,C,K
+    return (ref + src.sum(dim=0)) / count  # C,K
+
+
+def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: str | torch.device | None = "auto",
+               chunk: int = 1 << 20, cache_size: int | None = None, dtype: torch.dtype = torch.float32,
+               progress: Callable[..., Any] | None = None) -> tuple[FusedPoints, FusionSummary]:
+    """Fuse the depth maps of ``scene`` stored under ``root`` into one cloud.
+
+    ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
+    number of views held in memory (default: a reference and its sources). ``progress`` is an
+    optional callback ``progress(event, **info)`` with events "start" (total), "view" (name,
+    kept, seconds) and "end" (summary). Returns the points and a :class:`FusionSummary`.
+    """
+    conf.validate()
+    root = Path(root)
+    t0 = time.perf_counter()
+    dev = resolve_device(device)
+    have = views_with_depth(scene, root)
+    have_set = set(have)
+    want_normals = all(normal_path(root, scene.views[i].name).is_file() for i in have)
+    capacity = cache_size if cache_size else conf.num_sources + 2
+    cache = MapCache(scene, root, capacity=capacity, want_normals=want_normals, device=dev, dtype=dtype)
+    marks = FusedPixels(scene)
+    summary = FusionSummary(views_without_depth=len(scene.views) - len(have), device=str(dev))
+    parts: list[FusedPoints] = []
+    if progress:
+        progress("start", total=len(have))
+    for r in have:
+        tv = time.perf_counter()
+        view = scene.views[r]
+        sources = [int(s) for s, _ in view.sources if int(s) in have_set and int(s) != r][:conf.num_sources]
+        ref = cache.get(r)
+        valid = ref.depth > 0
+        confident = valid & (ref.confidence >= conf.conf)
+        fused = torch.from_numpy(marks.get(r)).to(dev) if conf.mark_fused else torch.zeros_like(valid)
+        candidates = confident & ~fused
+        n_valid, n_conf, n_cand = int(valid.sum()), int(confident.sum()), int(candidates.sum())
+        kept_here = 0
+        if sources and n_cand:
+            part, kept_here = _fuse_reference(conf, scene, r, ref, sources, candidates, cache, marks, dev, dtype,
+                                              want_normals, chunk)
+            parts.append(part)
+        marks.drop(r)
+        summary.views += 1
+        summary.pixels += n_valid
+        summary.low_confidence += n_valid - n_conf
+        summary.already_fused += n_conf - n_cand
+        summary.inconsistent += n_cand - kept_here
+        summary.kept += kept_here
+        seconds = time.perf_counter() - tv
+        summary.per_view.append({"name": view.name, "sources": len(sources), "pixels": n_valid,
+                                 "kept": kept_here, "seconds": round(seconds, 4)})
+        if progress:
+            progress("view", name=view.name, kept=kept_here, seconds=seconds)
+    points = FusedPoints.concatenate(parts, want_normals)
+    if conf.voxel:
+        points = voxel_merge(points, conf.voxel)
+    summary.points = len(points)
+    summary.peak_cache_bytes = cache.peak_bytes
+    summary.seconds = time.perf_counter() - t0
+    if progress:
+        progress("end", summary=summary)
+    return points, summary
+
+
+def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list[int], candidates: torch.Tensor,
+                    cache: MapCache, marks: FusedPixels, dev, dtype, want_normals: bool,
+                    chunk: int) -> tuple[FusedPoints, int]:
+    """The points of reference view ``r`` (its candidate pixels checked against ``sources``)."""
+    view = scene.views[r]
+    H, W = ref.depth.shape
+    src_depth, src_conf, src_img, src_nrm, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype,
+                                                                         want_normals)
+    S = len(sources)
+    K_ref = torch.tensor(view.K, dtype=dtype, device=dev)
+    T_ref = torch.tensor(view.T, dtype=dtype, device=dev)
+    K_inv = torch.linalg.inv(K_ref)
+    R_ref_t, t_ref = T_ref[:3, :3].T, T_ref[:3, 3]
+    R_src_t = T_src[:, :3, :3].transpose(1, 2)  # S,3,3
+    vis_ids = torch.tensor([r] + sources, dtype=torch.int64, device=dev)  # 1+S
+    alive = [marks.alive(s) for s in sources]
+    sizes = [(scene.views[s].height, scene.views[s].width) for s in sources]
+    flat_depth = ref.depth.reshape(-1)
+    flat_conf = ref.confidence.reshape(-1)
+    flat_img = ref.image.reshape(3, -1)
+    flat_nrm = ref.normal.reshape(3, -1) if want_normals else None
+    idx_all = torch.nonzero(candidates.reshape(-1)).squeeze(1)
+    step = max(1024, chunk // S)
+    out: list[FusedPoints] = []
+    kept_total = 0
+    for idx in idx_all.split(step):
+        pix = torch.stack([(idx % W), (idx // W)]).to(dtype)  # 2,N
+        d = flat_depth[idx]  # N
+        rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src)
+        if conf.method == "dynamic":
+            keep, agree = dynamic_agreement(rep, pix_base=conf.pix_base, depth_base=conf.depth_base)
+        else:
+            keep, agree = static_agreement(rep, max_reproj=conf.max_reproj, max_depth_diff=conf.max_depth_diff,
+                                           min_views=conf.min_views)
+        k = torch.nonzero(keep).squeeze(1)  # K
+        if k.numel() == 0:
+            continue
+        A = agree[:, k]  # S,K
+        count = 1.0 + A.sum(dim=0).to(dtype)  # K
+        xy = rep.src_xy[:, :, k]  # S,2,K
+        pk = torch.cat([pix[:, k], torch.ones_like(d[k]).unsqueeze(0)])  # 3,K
+        X_ref = (K_inv @ pk) * d[k]  # 3,K   reference camera frame
+        X = _masked_mean(X_ref, rep.src_points[:, :, k], A, count)  # 3,K
+        xyz = (R_ref_t @ (X - t_ref.unsqueeze(1))).T  # K,3   world
+        col_src, _ = sample_bilinear(src_img, xy)  # S,3,K
+        rgb = _masked_mean(flat_img[:, idx[k]].to(dtype), col_src, A, count)  # 3,K
+        conf_src, _ = sample_bilinear(src_conf, xy)  # S,1,K
+        cpt = _masked_mean(flat_conf[idx[k]].unsqueeze(0), conf_src, A, count)[0]  # K
+        normals = None
+        if want_normals:
+            n_ref = R_ref_t @ flat_nrm[:, idx[k]]  # 3,K   world
+            n_src, _ = sample_bilinear(src_nrm, xy)  # S,3,K   source camera frames
+            n_src = R_src_t @ n_src  # S,3,K   world
+            n = _masked_mean(n_ref, n_src, A, count)  # 3,K
+            norm = n.norm(dim=0, keepdim=True)  # 1,K
+            n_ref_norm = n_ref.norm(dim=0, keepdim=True).clamp(min=1e-12)
+            n = torch.where(norm > 1e-6, n / norm.clamp(min=1e-12), n_ref / n_ref_norm)  # 3,K
+            normals = n.T.contiguous().cpu().numpy().astype(np.float32)
+        vis_mask = torch.cat([torch.ones_like(A[:1]), A])  # 1+S,K
+        vis_flat = vis_ids.unsqueeze(1).expand(-1, k.numel()).T[vis_mask.T]  # V   point after point
+        if conf.mark_fused:
+            for j, s in enumerate(sources):
+                if not alive[j]:
+                    continue
+                sel = A[j]
+                if not bool(sel.any()):
+                    continue
+                uv = torch.round(xy[j][:, sel]).long()  # 2,M
+                h, w = sizes[j]
+                inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)
+                marks.mark(s, (uv[1, inside] * w + uv[0, inside]).cpu().numpy())
+        out.append(FusedPoints(
+            xyz=xyz.cpu().numpy().astype(np.float32),
+            rgb=rgb.T.round().clamp(0, 255).to(torch.uint8).cpu().numpy(),
+            normals=normals,
+            confidence=cpt.cpu().numpy().astype(np.float32),
+            vis_counts=(vis_mask.sum(dim=0)).cpu().numpy().astype(np.uint32),
+            vis_indices=vis_flat.cpu().numpy().astype(np.uint32),
+        ))
+        kept_total += int(k.numel())
+    return FusedPoints.concatenate(out, want_normals), kept_total
+
+
+def voxel_merge(points: FusedPoints, voxel: float) -> FusedPoints:
+    """Merge the points of each ``voxel``-sized cell: mean position, colour and confidence,
+    normalised summed normal, union of the visibility lists."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points.xyz.astype(np.float64) / voxel).astype(np.int64)  # P,3
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0).astype(np.float64) + 1
+    if float(np.prod(span)) < 2.0 ** 62:
+        code = (keys[:, 0] * int(span[1]) + keys[:, 1]) * int(span[2]) + keys[:, 2]
+        _, group, counts = np.unique(code, return_inverse=True, return_counts=True)
+    else:
+        _, group, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    group = group.reshape(-1)
+    G = counts.size
+    mean = lambda a: np.stack([np.bincount(group, weights=a[:, c], minlength=G) for c in range(a.shape[1])], 1)  # noqa: E731
+    xyz = (mean(points.xyz.astype(np.float64)) / counts[:, None]).astype(np.float32)
+    rgb = np.clip(np.round(mean(points.rgb.astype(np.float64)) / counts[:, None]), 0, 255).astype(np.uint8)
+    confidence = (np.bincount(group, weights=points.confidence, minlength=G) / counts).astype(np.float32)
+    normals = None
+    if points.normals is not None:
+        n = mean(points.normals.astype(np.float64))
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        normals = (n / np.maximum(norm, 1e-12)).astype(np.float32)
+    owner = np.repeat(np.arange(len(points)), points.vis_counts.astype(np.int64))
+    n_views = int(points.vis_indices.max()) + 1 if points.vis_indices.size else 1
+    pair = np.unique(group[owner].astype(np.int64) * n_views + points.vis_indices.astype(np.int64))
+    vis_counts = np.bincount(pair // n_views, minlength=G).astype(np.uint32)
+    vis_indices = (pair % n_views).astype(np.uint32)
+    return FusedPoints(xyz, rgb, normals, confidence, vis_counts, vis_indices)

@@ -1,0 +1,152 @@
+"""Reading a depth workspace for fusion: which views have maps, and a bounded cache of them.
+
+A depth workspace (what the depth stage writes) holds ``scene.json`` and, per view NAME (the
+image's file name), ``depth/NAME.pfm`` (z-depth, 0 = invalid), ``confidence/NAME.pfm`` (in
+[0, 1]) and ``normal/NAME.pfm`` (unit normals in the camera frame, optional). Images are read
+from each view's ``image_path`` (resized to the view's size when they differ).
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import FormatError, WorkspaceError
+from ..scene.model import Scene, View
+
+
+def depth_path(root: Path, name: str) -> Path:
+    return Path(root) / "depth" / f"{name}.pfm"
+
+
+def confidence_path(root: Path, name: str) -> Path:
+    return Path(root) / "confidence" / f"{name}.pfm"
+
+
+def normal_path(root: Path, name: str) -> Path:
+    return Path(root) / "normal" / f"{name}.pfm"
+
+
+def load_scene(root: str | Path) -> Scene:
+    """The scene of a depth workspace (``scene.json``), or a WorkspaceError saying what to run."""
+    root = Path(root)
+    path = root / "scene.json"
+    if not root.is_dir():
+        raise WorkspaceError("the depth workspace folder does not exist", root,
+                             "pass the folder that the depth stage wrote (`mvsrecon depth ... --out DIR`)")
+    if not path.is_file():
+        raise WorkspaceError("this folder is not a depth workspace (no scene.json)", root,
+                             "pass the folder that the depth stage wrote (`mvsrecon depth ... --out DIR`)")
+    from ..scene.io import load_scene_json
+
+    scene = load_scene_json(path)
+    if scene.root is None:
+        scene.root = root
+    return scene
+
+
+def views_with_depth(scene: Scene, root: Path) -> list[int]:
+    """Indices of the views that have a depth map; a WorkspaceError when none has."""
+    have = [i for i, v in enumerate(scene.views) if depth_path(root, v.name).is_file()]
+    if not have:
+        raise WorkspaceError(
+            f"no depth maps in this workspace (none of the {len(scene.views)} views has depth/NAME.pfm)",
+            Path(root) / "depth", "run the depth stage first (`mvsrecon depth`), or pass the folder it wrote")
+    return have
+
+
+@dataclass
+class ViewMaps:
+    """The maps of one view as torch tensors on the fusion device."""
+
+    depth: torch.Tensor
+    """(H,W) z-depth, 0 = invalid."""
+    confidence: torch.Tensor
+    """(H,W) in [0,1] (all ones when the workspace has no confidence map for the view)."""
+    normal: torch.Tensor | None
+    """(3,H,W) unit normals in the camera frame, or None."""
+    image: torch.Tensor
+    """(3,H,W) uint8 RGB."""
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.depth, self.confidence, self.normal, self.image)
+                   if t is not None)
+
+
+def _resolve_image(view: View, root: Path) -> Path:
+    p = Path(view.image_path)
+    if p.is_absolute() or p.exists():
+        return p
+    return Path(root) / p
+
+
+def _read_view(view: View, root: Path, *, want_normals: bool, device, dtype) -> ViewMaps:
+    from ..io.images import read_image
+    from ..io.pfm import read_pfm
+
+    shape = (view.height, view.width)
+    path = depth_path(root, view.name)
+    depth = read_pfm(path)
+    fix = ("rerun the depth stage with --overwrite so that the maps match scene.json "
+           "(every map must have the size of its view)")
+    if depth.ndim != 2 or depth.shape != shape:
+        raise FormatError(f"depth map is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]} "
+                          f"but scene.json says {view.width}x{view.height} for view {view.name}", path, fix)
+    depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+    depth[depth < 0] = 0
+    cpath = confidence_path(root, view.name)
+    if cpath.is_file():
+        conf = read_pfm(cpath)
+        if conf.shape != shape:
+            raise FormatError(f"confidence map is {conf.shape[-1]}x{conf.shape[0]} but scene.json says "
+                              f"{view.width}x{view.height} for view {view.name}", cpath, fix)
+        conf = np.nan_to_num(conf, nan=0.0)
+    else:
+        conf = np.ones(shape, np.float32)
+    normal = None
+    if want_normals:
+        npath = normal_path(root, view.name)
+        normal = read_pfm(npath)
+        if normal.shape != (*shape, 3):
+            raise FormatError(f"normal map has shape {normal.shape}, expected ({view.height}, {view.width}, 3) "
+                              f"for view {view.name}", npath, fix)
+        normal = np.nan_to_num(normal, nan=0.0).transpose(2, 0, 1)
+    img = read_image(_resolve_image(view, root))
+    if img.shape[:2] != shape:
+        import cv2
+
+        img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)  # noqa: E731
+    return ViewMaps(depth=t(depth), confidence=t(conf), normal=None if normal is None else t(normal),
+                    image=torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).to(device))
+
+
+class MapCache:
+    """LRU cache of loaded views (at most ``capacity`` in memory at once)."""
+
+    def __init__(self, scene: Scene, root: Path, *, capacity: int, want_normals: bool, device,
+                 dtype=torch.float32):
+        self.scene, self.root = scene, Path(root)
+        self.capacity = max(1, int(capacity))
+        self.want_normals = want_normals
+        self.device, self.dtype = device, dtype
+        self._cache: OrderedDict[int, ViewMaps] = OrderedDict()
+        self.loads = 0
+        self.peak_bytes = 0
+
+    def get(self, index: int) -> ViewMaps:
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        maps = _read_view(self.scene.views[index], self.root, want_normals=self.want_normals,
+                          device=self.device, dtype=self.dtype)
+        self.loads += 1
+        self._cache[index] = maps
+        while len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        self.peak_bytes = max(self.peak_bytes, sum(m.nbytes for m in self._cache.values()))
+        return maps
