@@ -1,0 +1,346 @@
+"""MVSFormer (Cao, Ren, Fu, TMLR 2022): cascade multi-view stereo with ViT-enhanced FPN features.
+
+Two variants from one config (``VARIANTS``):
+
+* ``mvsformer`` (official "twins", ``TwinMVSNet``): FPN + trainable Twins-SVT-small;
+* ``mvsformer-p`` (official "dino", ``DINOMVSNet``): FPN + frozen DINO ViT-S/16 whose
+  patch features are gated by its [CLS] attention.
+
+Four cascade stages with 32, 16, 8, 4 hypotheses sampled in inverse depth on grids of
+1/8, 1/4, 1/2 and 1 of the image. Stage 1 covers the whole range; every later stage
+re-centres on the previous estimate (``hypotheses.py``). Per stage: group-wise correlation
+of the reference with each warped source, visibility weights from the entropy of each
+source's correlation, the weighted mean over sources, a 3D U-Net, and depth by a
+temperature soft-argmax.
+
+Two entry points run the same cascade:
+
+* ``model(imgs, proj_matrices, depth_values, tmp)``: the official call signature and output
+  dict (``out["stage1"]["depth"]``, ``out["refined_depth"]``, ``out["photometric_confidence"]``);
+* ``model.infer(ref_image, ref_proj, sources, depth_min, depth_max)``: streams the sources
+  (a sequence indexed lazily), so memory does not grow with their number.
+
+Any H x W works: images are padded right/bottom (replicating the edge, which leaves K
+unchanged) to a multiple of ``PAD_MULTIPLE`` = 64 and the outputs are cropped back.
+Why 64: the FPN needs H/8 integral, the stage-1 U-Net halves the 1/8 grid three more times
+(H/64), the Twins pyramid reaches 1/32 of the half-resolution ViT input (H/64), and the
+DINO patch grid is 1/16 of it (H/32). The official code needs the same divisibility, so
+inputs that it accepts are not padded and agree with it.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..errors import EstimationError, InputError
+from .backbone import FeatureNet
+from .cost_volume import CostAccumulator, VisibilityNet
+from .depth_head import photometric_confidence, regress_depth, similarity_depth, upsample_nearest
+from .hypotheses import initial_inverse_hypotheses, refined_inverse_hypotheses
+from .regularization import CostUNet3D
+from .sources import POLICIES, SourceFeatureStore
+
+PAD_MULTIPLE = 64
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class MVSFormerConfig:
+    """Architecture of one MVSFormer variant (both official configs share everything but the ViT)."""
+
+    name: str
+    """Our variant name: ``mvsformer`` or ``mvsformer-p``."""
+    vit: str
+    """``twins`` (Twins-SVT-small, trained with the rest) or ``dino`` (DINO ViT-S/16)."""
+    freeze_vit: bool
+    """The ViT runs without gradients (official ``fix``)."""
+    official_name: str
+    """The official code's name for the variant (``twins`` / ``dino``), as in the parity files."""
+    official_class: str
+    """The official ``nn.Module`` the checkpoints were saved from."""
+    num_hypotheses: tuple[int, ...] = (32, 16, 8, 4)
+    """Depth hypotheses per stage (official ``ndepths``)."""
+    range_ratios: tuple[float, ...] = (4.0, 2.67, 1.5, 1.0)
+    """Half-width of stage s >= 2's range in units of the previous stage's inverse-depth step
+    (official ``depth_interals_ratio``; the first entry is unused: stage 1 covers the full range)."""
+    feature_channels: tuple[int, ...] = (8, 16, 32, 64)
+    """FPN channels at scales 1, 1/2, 1/4, 1/8 (official ``feat_chs``)."""
+    groups: int = 8
+    """Correlation groups, also the U-Nets' base width (official ``base_ch``)."""
+    vit_scale: float = 0.5
+    """The ViT sees the image resized by this factor (official ``vit_args.rescale``)."""
+    default_temperatures: tuple[float, ...] = (5.0, 5.0, 5.0, 1.0)
+    """Per-stage soft-argmax temperatures of the official test recipe (``--tmps 5,5,5,1``)."""
+
+
+VARIANTS = {
+    "mvsformer": MVSFormerConfig("mvsformer", "twins", False, "twins", "models.mvsformer_model.TwinMVSNet"),
+    "mvsformer-p": MVSFormerConfig("mvsformer-p", "dino", True, "dino", "models.mvsformer_model.DINOMVSNet"),
+}
+ALIASES = {"twins": "mvsformer", "dino": "mvsformer-p"}
+
+
+def variant_config(variant: str) -> MVSFormerConfig:
+    """Config of ``mvsformer``/``twins`` or ``mvsformer-p``/``dino`` (case-insensitive)."""
+    key = ALIASES.get(str(variant).lower(), str(variant).lower())
+    if key not in VARIANTS:
+        raise InputError(f"unknown MVSFormer variant {variant!r}",
+                         fix=f"use one of: {', '.join(sorted(VARIANTS) + sorted(ALIASES))}")
+    return VARIANTS[key]
+
+
+class CascadeStage(nn.Module):
+    """One cascade stage's learned parts: the visibility CNN and the cost-volume U-Net."""
+
+    def __init__(self, groups: int, num_hypotheses: int):
+        super().__init__()
+        self.visibility = VisibilityNet()
+        self.regularizer = CostUNet3D(groups, groups, strided_depth=num_hypotheses > 8)
+
+    def forward(self, volume: torch.Tensor, hypotheses: torch.Tensor, temperature: float) -> dict[str, torch.Tensor]:
+        logits = self.regularizer(volume).float()  # B,G,D,H,W -> B,D,H,W
+        probability = F.softmax(logits, dim=1)  # B,D,H,W
+        return {
+            "depth": regress_depth(logits, hypotheses, temperature),  # B,H,W
+            "prob_volume": probability,  # B,D,H,W
+            "photometric_confidence": photometric_confidence(probability),  # B,H,W
+            "depth_values": hypotheses,  # B,D,H,W
+            "prob_volume_pre": logits,  # B,D,H,W
+        }
+
+
+def pad_image(image: torch.Tensor, multiple: int = PAD_MULTIPLE) -> torch.Tensor:
+    """Pad (B,3,H,W) right/bottom by edge replication to multiples of ``multiple``."""
+    H, W = image.shape[-2:]
+    ph, pw = (-H) % multiple, (-W) % multiple
+    if ph == 0 and pw == 0:
+        return image
+    return F.pad(image, (0, pw, 0, ph), mode="replicate")  # B,3,Hp,Wp
+
+
+def normalize_image(image: np.ndarray | torch.Tensor, device=None) -> torch.Tensor:
+    """(H,W,3) uint8 RGB -> (1,3,H,W) float32 ``(x/255 - mean) / std`` with the ImageNet statistics."""
+    t = torch.as_tensor(np.ascontiguousarray(image), device=device).permute(2, 0, 1).float() / 255.0  # 3,H,W
+    mean = torch.tensor(IMAGENET_MEAN, device=t.device).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=t.device).view(3, 1, 1)
+    return ((t - mean) / std).unsqueeze(0)  # 1,3,H,W
+
+
+def make_proj(K: np.ndarray | torch.Tensor, T: np.ndarray | torch.Tensor, device=None) -> torch.Tensor:
+    """K (3,3) at image resolution and world-to-camera T (4,4) -> (1,2,4,4) official projection pair."""
+    proj = torch.zeros(1, 2, 4, 4, dtype=torch.float32, device=device)
+    proj[0, 0] = torch.as_tensor(np.asarray(T, dtype=np.float32), device=device)
+    proj[0, 1, :3, :3] = torch.as_tensor(np.asarray(K, dtype=np.float32), device=device)
+    return proj
+
+
+def stage_proj(proj: torch.Tensor, stage: int, num_stages: int = 4) -> torch.Tensor:
+    """Image-resolution (B,2,4,4) -> the stage's: K rows 0-1 times 2^(stage - num_stages), as the official loader."""
+    scale = 2.0 ** (stage - num_stages)
+    if scale == 1.0:
+        return proj
+    out = proj.clone()
+    out[:, 1, :2, :] = proj[:, 1, :2, :] * scale
+    return out
+
+
+class _Views:
+    """The cascade's view access: ``image(i)`` (B,3,H,W) and ``proj(i, stage)`` (B,2,4,4); i = 0 is the reference."""
+
+    def __init__(self, count: int, image: Callable[[int], torch.Tensor],
+                 proj: Callable[[int, int], torch.Tensor]):
+        self.count, self.image, self.proj = count, image, proj
+
+
+@dataclass
+class DebugRecord:
+    """Intermediate tensors of one forward, by name, in the order they were produced."""
+
+    tensors: dict[str, list[torch.Tensor]] = field(default_factory=dict)
+
+    def __call__(self, name: str, tensor: torch.Tensor) -> None:
+        self.tensors.setdefault(name, []).append(tensor.detach())
+
+
+def _temperatures(tmp: float | Sequence[float], n: int) -> list[float]:
+    if isinstance(tmp, (int, float)):
+        return [float(tmp)] * n
+    tmp = [float(t) for t in tmp]
+    if len(tmp) != n:
+        raise InputError(f"expected {n} per-stage temperatures, got {len(tmp)}")
+    return tmp
+
+
+class MVSFormer(nn.Module):
+    """The MVSFormer network; ``build_mvsformer(variant)`` makes one."""
+
+    def __init__(self, config: MVSFormerConfig):
+        super().__init__()
+        self.config = config
+        self.features = FeatureNet(config.vit, config.feature_channels, config.vit_scale, config.freeze_vit)
+        if config.freeze_vit:
+            getattr(self.features, config.vit).requires_grad_(False)
+        self.stages = nn.ModuleList(CascadeStage(config.groups, d) for d in config.num_hypotheses)
+
+    # ------------------------------------------------------------------ official call
+    def forward(self, imgs: torch.Tensor, proj_matrices: dict[str, torch.Tensor], depth_values: torch.Tensor,
+                tmp: float | Sequence[float] = 2.0, *, debug: DebugRecord | None = None,
+                autocast_dtype: torch.dtype | None = None) -> dict[str, Any]:
+        """Official signature: imgs (B,V,3,H,W) normalised, view 0 the reference; proj_matrices
+        {"stage1".."stage4": (B,V,2,4,4)} with K scaled to each stage's grid; depth_values (B,N)
+        of which only the first (dmin) and last (dmax) are used.
+
+        Returns the official dict: ``out["stage{s}"]`` with depth (B,h,w), prob_volume,
+        prob_volume_pre, depth_values (B,D,h,w), photometric_confidence (B,H,W, nearest-upsampled),
+        sim_depth (B,h,w); the top level holds stage 4's entries plus ``refined_depth`` and
+        ``photometric_confidence`` (the mean of the four stage confidences).
+        """
+        if imgs.dim() != 5 or imgs.shape[1] < 2:
+            raise InputError(f"imgs must be (B,V,3,H,W) with V >= 2, got {tuple(imgs.shape)}")
+        views = _Views(imgs.shape[1], lambda i: imgs[:, i],
+                       lambda i, s: proj_matrices[f"stage{s}"][:, i])
+        return self._cascade(views, depth_values[:, 0], depth_values[:, -1], tmp, policy="cache", debug=debug,
+                             autocast_dtype=autocast_dtype)
+
+    # ------------------------------------------------------------------ streaming call
+    def infer(self, ref_image: torch.Tensor, ref_proj: torch.Tensor,
+              sources: Sequence[tuple[torch.Tensor, torch.Tensor]], depth_min: float | torch.Tensor,
+              depth_max: float | torch.Tensor, tmp: float | Sequence[float] | None = None, *,
+              source_features: str = "hybrid", keep_volumes: bool = False,
+              autocast_dtype: torch.dtype | None = None, debug: DebugRecord | None = None) -> dict[str, Any]:
+        """Depth of the reference from any number of source views, streamed one at a time.
+
+        ref_image (B,3,H,W) normalised (``normalize_image``), ref_proj (B,2,4,4) at image
+        resolution (``make_proj``); ``sources[i]`` -> (image (B,3,H,W), proj (B,2,4,4)), indexed
+        lazily and possibly several times (see ``sources.py`` for ``source_features``);
+        depth_min/max scalars or (B,); ``tmp`` defaults to the variant's test temperatures.
+        Returns the official-style dict (``refined_depth`` and ``photometric_confidence`` are
+        (B,H,W)); with ``keep_volumes=False`` the per-stage D-volumes are left out.
+        """
+        if len(sources) < 1:
+            raise EstimationError("MVSFormer needs at least one source view")
+        B = ref_image.shape[0]
+        dev = ref_image.device
+        dmin = torch.as_tensor(depth_min, dtype=torch.float32, device=dev).reshape(-1).expand(B)
+        dmax = torch.as_tensor(depth_max, dtype=torch.float32, device=dev).reshape(-1).expand(B)
+        if not bool(torch.all((dmin > 0) & (dmax > dmin))):
+            raise EstimationError(f"invalid depth range ({float(dmin[0])}, {float(dmax[0])}): need 0 < min < max")
+        H, W = ref_image.shape[-2:]
+        n = self.config.num_hypotheses.__len__()
+
+        def image(i: int) -> torch.Tensor:
+            img = ref_image if i == 0 else sources[i - 1][0]
+            if img.dim() == 3:
+                img = img.unsqueeze(0)
+            if tuple(img.shape[-2:]) != (H, W):
+                raise EstimationError(f"source view {i - 1} is {tuple(img.shape[-2:])}, the reference {(H, W)}",
+                                      fix="resize the views to one size first")
+            return img.to(dev)
+
+        def proj(i: int, s: int) -> torch.Tensor:
+            p = ref_proj if i == 0 else sources[i - 1][1]
+            return stage_proj(p.reshape(-1, 2, 4, 4).to(dev), s, n)
+
+        tmp = self.config.default_temperatures if tmp is None else tmp
+        views = _Views(1 + len(sources), image, proj)
+        return self._cascade(views, dmin, dmax, tmp, policy=source_features, debug=debug,
+                             autocast_dtype=autocast_dtype, keep_volumes=keep_volumes)
+
+    # ------------------------------------------------------------------ the cascade
+    def _cascade(self, views: _Views, depth_min: torch.Tensor, depth_max: torch.Tensor,
+                 tmp: float | Sequence[float], policy: str, debug: DebugRecord | None,
+                 autocast_dtype: torch.dtype | None, keep_volumes: bool = True) -> dict[str, Any]:
+        if policy not in POLICIES:
+            raise InputError(f"unknown source_features {policy!r}", fix=f"use one of {sorted(POLICIES)}")
+        num_stages = len(self.stages)
+        temps = _temperatures(tmp, num_stages)
+        ref = views.image(0)  # B,3,H,W
+        B, _, H, W = ref.shape
+        dev_type = ref.device.type
+
+        def amp():
+            if autocast_dtype is None or autocast_dtype == torch.float32:
+                return contextlib.nullcontext()
+            return torch.autocast(device_type=dev_type, dtype=autocast_dtype)
+
+        with amp():
+            ref_feats = self.features(pad_image(ref), record=debug)  # 4 x B,C_s,h_s,w_s
+        del ref
+        Hp, Wp = ref_feats[-1].shape[-2:]
+        store = SourceFeatureStore(self.features, lambda i: pad_image(views.image(i + 1)), policy, amp)
+
+        outputs: dict[str, Any] = {}
+        conf_sum = torch.zeros(B, Hp, Wp, dtype=torch.float32, device=ref_feats[0].device)  # B,Hp,Wp
+        stage_out: dict[str, torch.Tensor] = {}
+        for si, stage in enumerate(self.stages):
+            s = si + 1
+            ref_feat = ref_feats[si]  # B,C_s,h_s,w_s
+            h, w = ref_feat.shape[-2:]
+            D = self.config.num_hypotheses[si]
+            if si == 0:
+                hyps = initial_inverse_hypotheses(depth_min.float(), depth_max.float(), D, h, w)  # B,D,h,w
+            else:
+                hyps = refined_inverse_hypotheses(stage_out["depth"].detach(), stage_out["depth_values"], D,
+                                                  self.config.range_ratios[si], h, w)  # B,D,h,w
+            acc = CostAccumulator(ref_feat, hyps, views.proj(0, s), self.config.groups, stage.visibility,
+                                  keep_weights=debug is not None)
+            if debug is not None:
+                debug(f"features_stage{s}", ref_feat)
+            for i in range(views.count - 1):
+                feat = store.feature(i, s)  # B,C_s,h_s,w_s
+                if debug is not None:
+                    debug(f"features_stage{s}", feat)
+                acc.add(feat, views.proj(i + 1, s))
+                del feat
+            volume = acc.fused()  # B,G,D,h,w
+            if debug is not None:
+                debug(f"stage{s}_vis_weight", torch.cat(acc.visibility_weights, dim=1))
+                debug(f"stage{s}_cost_volume", volume)
+            with amp():
+                stage_out = stage(volume, hyps, temps[si])  # dict of B,D,h,w / B,h,w
+            del volume
+            stage_out["sim_depth"] = similarity_depth(acc.similarity, hyps)  # B,h,w
+            del acc
+            stage_out["photometric_confidence"] = upsample_nearest(stage_out["photometric_confidence"], (Hp, Wp))
+            conf_sum += stage_out["photometric_confidence"]  # B,Hp,Wp
+            outputs[f"stage{s}"] = stage_out
+            ref_feats[si] = None  # type: ignore[call-overload]
+        outputs.update(stage_out)
+        outputs["refined_depth"] = stage_out["depth"]
+        outputs["photometric_confidence"] = conf_sum / num_stages
+        return _crop_outputs(outputs, H, W, Hp, keep_volumes)
+
+
+def _crop_outputs(outputs: dict[str, Any], H: int, W: int, Hp: int, keep_volumes: bool) -> dict[str, Any]:
+    """Crop every map from the padded grid back to the image (scale taken from each map's height)."""
+    volumes = ("prob_volume", "prob_volume_pre", "depth_values")
+
+    def crop(t: torch.Tensor) -> torch.Tensor:
+        f = Hp // t.shape[-2]
+        h, w = -(-H // f), -(-W // f)
+        if t.shape[-2:] == (h, w):
+            return t
+        return t[..., :h, :w]
+
+    out: dict[str, Any] = {}
+    for k, v in outputs.items():
+        if isinstance(v, dict):
+            out[k] = {kk: crop(vv) for kk, vv in v.items() if keep_volumes or kk not in volumes}
+        elif keep_volumes or k not in volumes:
+            out[k] = crop(v)
+    return out
+
+
+def build_mvsformer(variant: str = "mvsformer") -> MVSFormer:
+    """A randomly initialised MVSFormer in eval mode: ``mvsformer``/``twins`` or ``mvsformer-p``/``dino``.
+
+    Load weights with ``mvsrecon.model.keymap.load_official_state_dict(model, state_dict)``.
+    """
+    return MVSFormer(variant_config(variant)).eval()
