@@ -29,6 +29,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from ..errors import InputError, WorkspaceError
 from ..io.atomic import write_json_atomic
+from ..io.colmap_model import write_colmap_model
 from ..io.images import write_image
 from ..io.pfm import write_pfm
 from ..io.ply import write_mesh_ply
@@ -38,11 +39,6 @@ from .mesh import scene_mesh
 from .render import render_view
 from .scene import KINDS, build_scene
 from .sparse import sample_points
-
-try:  # the shared COLMAP model writer, once it exists
-    from ..io.colmap_model import write_colmap_model
-except ImportError:  # pragma: no cover - until then, our private one
-    from ._colmap import write_colmap_model
 
 STAGE = "synthetic"
 GENERATOR_VERSION = 1
