@@ -1,0 +1,304 @@
+"""The SfM stage and the scene-preparation stage.
+
+``run_sfm(conf, images, out)`` turns a folder of photos into::
+
+    out/
+      database.db        COLMAP database (features, matches): reused to resume
+      sparse/            the kept model, COLMAP binary (distorted cameras)
+      dense/             COLMAP dense workspace: images/ (undistorted), sparse/ (PINHOLE), stereo/
+      logs/              COLMAP's log files
+      stage.json         the marker: config, its hash, inputs, versions, summary (written last)
+
+``run_prepare(conf, workspace, out)`` reads any workspace the importer accepts (an SfM stage
+folder like the one above included), computes per-view depth ranges and source views, and
+writes the scene in MVSNet format (``cams/``, ``pair.txt``, ``images/``, ``names.json``) plus
+``stage.json`` whose summary lists every view's depth range.
+
+Resume: ``stage.json`` is written with ``complete: false`` before any work, so a rerun with
+the same config resumes (COLMAP skips images and pairs already in the database) and a rerun
+with another config is refused until ``--overwrite``. ``sparse/`` and ``dense/`` appear by
+renaming finished temporary folders, and a rerun of an unfinished stage deletes any left over.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from .. import sfm
+from ..errors import InputError, StageConfigError, WorkspaceError
+from ..scene.prepare import PrepareConfig, prepare_scene
+from .stage import MARKER, check_stage, read_marker, write_marker
+
+SFM_STAGE = "sfm"
+PREPARE_STAGE = "prepare"
+_SFM_OUTPUTS = ("database.db", "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp", ".dense.tmp")
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+class Steps:
+    """A rich progress display with one line per step: spinner, elapsed time, then a tick.
+
+    ``with steps.step("matching"):`` for an opaque step, ``with steps.step("checking images",
+    total=n) as advance:`` for a loop (call ``advance()`` per item). ``times`` collects the
+    seconds each step took.
+    """
+
+    def __init__(self, console: Console | None = None):
+        self.console = console or Console(stderr=True)
+        self.times: dict[str, float] = {}
+        self.progress = Progress(SpinnerColumn(finished_text="[green]✓[/]"), TextColumn("{task.description}"),
+                                 BarColumn(), TextColumn("{task.fields[count]}"), TimeElapsedColumn(),
+                                 console=self.console, transient=False)
+
+    def __enter__(self) -> "Steps":
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.stop()
+
+    @contextlib.contextmanager
+    def step(self, name: str, total: int | None = None) -> Iterator[Any]:
+        task = self.progress.add_task(name, total=total, count=f"0/{total}" if total else "")
+        start = time.perf_counter()
+        done = [0]
+
+        def advance(*_: Any) -> None:
+            done[0] += 1
+            self.progress.update(task, advance=1, count=f"{done[0]}/{total}" if total else "")
+
+        try:
+            yield advance
+        except BaseException:
+            self.progress.update(task, description=f"[red]✗ {name}[/]")
+            self.progress.stop_task(task)
+            raise
+        finally:
+            self.times[name] = round(time.perf_counter() - start, 3)
+        self.progress.update(task, total=total or 1, completed=total or 1)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+# ----------------------------------------------------------------------------- sfm stage
+
+
+def _sfm_stage_config(conf: sfm.SfMConfig, images: Path) -> dict:
+    """What identifies the stage's outputs: the hashed options plus the photos' fingerprint."""
+    return {**sfm.hashed_config(conf), "input_images": sfm.images_fingerprint(images)}
+
+
+def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwrite: bool = False,
+            console: Console | None = None) -> Path:
+    """Structure from motion on the photos in ``images``; returns ``out`` (layout: module docstring).
+
+    Skips when ``out`` holds a finished run with the same config and photos; resumes an
+    unfinished one; raises StageConfigError when the config or photos changed (unless
+    ``overwrite``), InputError for unusable photo folders, SfMError when no model results.
+    """
+    conf.validate()
+    images, out = Path(images), Path(out)
+    stage_conf = _sfm_stage_config(conf, images)  # InputError when images is missing or empty
+    state = check_stage(out, SFM_STAGE, stage_conf, overwrite=overwrite)
+    if state.done and (out / "dense" / "sparse").is_dir() and (out / "sparse").is_dir():
+        return out
+    if state.previous is None:
+        leftovers = [n for n in _SFM_OUTPUTS if (out / n).exists()]
+        if leftovers and not overwrite:
+            raise StageConfigError(f"the folder holds SfM outputs ({', '.join(leftovers)}) without a "
+                                   "stage marker, so their config is unknown", out,
+                                   "pass --overwrite to replace them, or choose another output folder")
+        for n in leftovers:
+            _remove(out / n)
+    # an unfinished run: keep the database (resume), drop every later output
+    for n in ("sparse", "dense", ".mapping", ".sparse.tmp", ".dense.tmp"):
+        _remove(out / n)
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {"images": images.resolve()}
+    write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, complete=False)
+
+    warnings: list[str] = []
+    database = out / "database.db"
+    with sfm.colmap_log(out / "logs"), Steps(console) as steps:
+        n_files = sum(1 for p in images.iterdir() if p.is_file())
+        with steps.step("checking images", total=n_files) as advance:
+            image_set = sfm.collect_images(images, out, on_image=advance)
+        for name, reason in image_set.skipped:
+            warnings.append(f"skipped {name}: {reason}")
+        for name, original in image_set.duplicates:
+            warnings.append(f"skipped {name}: identical to {original}")
+        if image_set.rotated:
+            warnings.append(f"{len(image_set.rotated)} photo(s) with an EXIF rotation were written upright "
+                            f"into {out / 'images_upright'} (COLMAP ignores EXIF orientation)")
+        if conf.matcher == "exhaustive" and len(image_set.names) > sfm.EXHAUSTIVE_WARN_IMAGES:
+            warnings.append(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
+                            "for video frames --matcher sequential is much faster")
+
+        with steps.step("extracting features"):
+            sfm.extract_features(database, image_set, conf)
+        report = sfm.read_database_report(database)
+        featureless = [n for n in image_set.names if report.num_features.get(n, 0) == 0]
+        if featureless:
+            warnings.append(f"no features found in {len(featureless)} photo(s): {sfm._name_list(featureless)}")
+
+        with steps.step("matching"):
+            sfm.match_features(database, conf)
+
+        with steps.step(f"mapping ({conf.mapper})"):
+            mapping = sfm.build_model(database, image_set.folder, out / ".mapping", conf,
+                                      num_images=len(image_set.names))
+        rec = mapping.reconstruction
+        stats = sfm.model_stats(rec, image_set.names)
+        if stats["unregistered_names"]:
+            warnings.append(f"{len(stats['unregistered_names'])} of {stats['images']} photos did not register: "
+                            f"{sfm._name_list(stats['unregistered_names'])}")
+        if mapping.num_models > 1:
+            warnings.append(f"the photos form {mapping.num_models} separate models; kept the largest "
+                            f"({stats['registered']} photos)")
+        sfm.write_model(rec, out / ".sparse.tmp")
+        (out / ".sparse.tmp").rename(out / "sparse")
+        _remove(out / ".mapping")
+
+        with steps.step("undistorting"):
+            sfm.undistort(out / "sparse", image_set.folder, out / ".dense.tmp",
+                          max_image_size=conf.undistort_max_image_size, num_threads=sfm._threads(conf))
+        (out / ".dense.tmp").rename(out / "dense")
+
+    report = sfm.read_database_report(database)
+    summary = {
+        **stats,
+        "files": n_files,
+        "skipped": [{"name": n, "reason": r} for n, r in image_set.skipped],
+        "duplicates": [{"name": n, "identical_to": o} for n, o in image_set.duplicates],
+        "rotated": image_set.rotated,
+        "verified_pairs": len(report.verified_pairs),
+        "cameras_with_exif_focal": report.cameras_with_prior,
+        "mapping_attempts": mapping.attempts,
+        "models": mapping.num_models,
+        "times": [[step, seconds] for step, seconds in steps.times.items()],
+        "warnings": warnings,
+        "dense": str(out / "dense"),
+    }
+    write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
+    return out
+
+
+def sfm_summary_table(summary: dict) -> Table:
+    """A rich table of an SfM stage summary (``stage.json``'s ``summary``)."""
+    table = Table(title="structure from motion", show_header=False)
+    table.add_column("", style="bold")
+    table.add_column("")
+    table.add_row("images", f"{summary.get('images', 0)} used of {summary.get('files', 0)} files")
+    table.add_row("registered", f"{summary.get('registered', 0)} / {summary.get('images', 0)}")
+    table.add_row("3D points", str(summary.get("points", 0)))
+    table.add_row("mean reprojection error", f"{summary.get('mean_reprojection_error', 0.0):.3f} px")
+    table.add_row("mean track length", f"{summary.get('mean_track_length', 0.0):.2f}")
+    table.add_row("verified image pairs", str(summary.get("verified_pairs", 0)))
+    for step, seconds in summary.get("times", []):
+        table.add_row(f"time: {step}", f"{seconds:.1f} s")
+    if summary.get("dense"):
+        table.add_row("dense workspace", summary["dense"])
+    return table
+
+
+# ----------------------------------------------------------------------------- prepare stage
+
+
+def workspace_fingerprint(root: str | Path) -> str:
+    """sha256 of the model files (or cams and pair.txt) of a workspace, to notice a changed input."""
+    root = Path(root)
+    h = hashlib.sha256()
+    files = sorted(p for p in root.rglob("*") if p.is_file() and (
+        p.suffix in (".bin", ".txt") and p.parent.name in ("sparse", "0", "cams") or p.name == "pair.txt"))
+    for p in files:
+        if "stereo" in p.parts:
+            continue
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def run_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path, *, overwrite: bool = False,
+                console: Console | None = None) -> Path:
+    """Depth ranges and source views of ``workspace``'s views, written in MVSNet format to ``out``.
+
+    ``workspace`` is anything :func:`mvsrecon.scene.importer.import_workspace` accepts: an SfM
+    stage folder, a COLMAP dense workspace, a COLMAP sparse model with its images, or an MVSNet
+    folder. Returns ``out``, which :func:`mvsrecon.io.mvsnet.load_mvsnet_scene` reads.
+    """
+    from ..io.mvsnet import save_mvsnet_scene  # noqa: PLC0415
+    from ..scene.importer import import_workspace, resolve_workspace  # noqa: PLC0415
+
+    conf.validate()
+    workspace, out = Path(workspace), Path(out)
+    kind, root = resolve_workspace(workspace)
+    if out.resolve() == root.resolve():
+        raise InputError("the prepared scene cannot be written into the workspace it is read from", out,
+                         "choose another output folder")
+    stage_conf = {**conf.__dict__, "input_workspace": workspace_fingerprint(root)}
+    state = check_stage(out, PREPARE_STAGE, stage_conf, overwrite=overwrite)
+    if state.done and (out / "pair.txt").is_file():
+        return out
+    for n in ("cams", "images", "pair.txt", "names.json"):
+        _remove(out / n)
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {"workspace": root.resolve(), "kind": kind}
+    write_marker(out, PREPARE_STAGE, stage_conf, inputs=inputs, complete=False)
+
+    with Steps(console) as steps:
+        with steps.step(f"reading workspace ({kind})"):
+            scene = import_workspace(workspace)
+        with steps.step("depth ranges and view selection"):
+            report = prepare_scene(scene, conf)
+        with steps.step("writing MVSNet scene", total=len(scene.views)) as advance:
+            def track(seq, description=""):
+                for item in seq:
+                    yield item
+                    advance()
+
+            save_mvsnet_scene(scene, out, depth_num=conf.depth_num, progress=track)
+    summary = {**report.to_dict(), "times": [[step, seconds] for step, seconds in steps.times.items()]}
+    write_marker(out, PREPARE_STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
+    return out
+
+
+def prepare_summary_table(summary: dict) -> Table:
+    """A rich table of a prepare stage summary."""
+    table = Table(title="scene preparation", show_header=False)
+    table.add_column("", style="bold")
+    table.add_column("")
+    views = summary.get("views", [])
+    table.add_row("views", str(len(views)))
+    if views:
+        nears = [v["near"] for v in views]
+        fars = [v["far"] for v in views]
+        table.add_row("depth range", f"near {min(nears):.4g} .. far {max(fars):.4g}")
+        counts = [len(v["sources"]) for v in views]
+        table.add_row("source views", f"{min(counts)} .. {max(counts)} per view")
+    table.add_row("fallback ranges", str(sum(1 for v in views if v.get("range_from") != "own points")))
+    for step, seconds in summary.get("times", []):
+        table.add_row(f"time: {step}", f"{seconds:.1f} s")
+    return table
+
+
+def stage_summary(out: str | Path) -> dict:
+    """The summary stored in ``out/stage.json`` (empty when absent)."""
+    marker = read_marker(out)
+    if marker is None:
+        raise WorkspaceError(f"no {MARKER} in this folder", out)
+    return marker.get("summary", {})
