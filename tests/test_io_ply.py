@@ -161,3 +161,26 @@ def test_bad_files(tmp_path):
         read_ply(tmp_path / "noxyz.ply")
     with pytest.raises(ValueError):
         write_ply(tmp_path / "w.ply", xyz, rgb.astype(np.float32))
+
+
+def test_reads_files_written_by_open3d(tmp_path):
+    from mvsrecon.utils.lazy import import_open3d
+
+    o3d = import_open3d()
+    xyz, rgb, normals = _cloud(12)
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(xyz.astype(np.float64))
+    pcd.colors = o3d.utility.Vector3dVector(rgb / 255.0)
+    pcd.normals = o3d.utility.Vector3dVector(normals.astype(np.float64))
+    for ascii_ in (False, True):
+        o3d.io.write_point_cloud(str(tmp_path / "o.ply"), pcd, write_ascii=ascii_)
+        d = read_ply(tmp_path / "o.ply")
+        atol = 1e-5 if ascii_ else 1e-7  # open3d's ascii keeps 6 significant digits
+        np.testing.assert_allclose(d["xyz"], xyz, atol=atol)
+        np.testing.assert_array_equal(d["rgb"], rgb)
+        np.testing.assert_allclose(d["normals"], normals, atol=atol)
+    box = o3d.geometry.TriangleMesh.create_box()
+    o3d.io.write_triangle_mesh(str(tmp_path / "box.ply"), box)
+    d = read_ply(tmp_path / "box.ply")
+    np.testing.assert_array_equal(d["faces"], np.asarray(box.triangles))
+    np.testing.assert_allclose(d["xyz"], np.asarray(box.vertices))

@@ -314,9 +314,10 @@ def _export_image(view: View, target: Path) -> None:
     """Copy the image when its bytes already suit the target suffix, else re-encode it."""
     same_kind = {view.image_path.suffix.lower(), target.suffix.lower()} <= {".jpg", ".jpeg"} or \
         view.image_path.suffix.lower() == target.suffix.lower()
-    if image_size(view.image_path) != view.size:
-        raise InputError(f"image of view {view.name!r} is {image_size(view.image_path)}, the scene "
-                         f"says {view.size}", view.image_path,
+    actual = image_size(view.image_path)
+    if actual != view.size:
+        raise InputError(f"image of view {view.name!r} is {actual[0]}x{actual[1]}, the scene "
+                         f"says {view.width}x{view.height}", view.image_path,
                          "the scene does not describe these images: rebuild it from them")
     if same_kind and exif_orientation(view.image_path) == 1:
         with atomic_path(target) as tmp:
