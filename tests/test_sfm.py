@@ -1,0 +1,277 @@
+"""The SfM stage on synthetic scenes: poses, depth ranges, caching, resume and bad inputs."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mvsrecon import sfm
+from mvsrecon.errors import InputError, SfMError, StageConfigError
+from mvsrecon.pipeline.sfm_stage import run_prepare, run_sfm, stage_summary
+from mvsrecon.pipeline.stage import read_marker
+from mvsrecon.scene.prepare import PrepareConfig
+
+THREADS = 2
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising |s R src + t - dst|² over points (N,3)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, D, Vt = np.linalg.svd(b.T @ a / len(src))
+    E = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        E[2, 2] = -1
+    R = U @ E @ Vt
+    s = np.trace(np.diag(D) @ E) / (a ** 2).sum(1).mean()
+    return s, R, md - s * R @ ms
+
+
+def pose_errors(est_views, gt_views) -> tuple[float, np.ndarray, np.ndarray]:
+    """(scale, rotation errors in degrees (N,), centre errors (N,) in GT units) after alignment."""
+    gt = {v.name: v for v in gt_views}
+    names = [v.name for v in est_views]
+    src = np.array([v.center for v in est_views])
+    dst = np.array([gt[n].center for n in names])
+    s, R, t = umeyama(src, dst)
+    centre_err = np.linalg.norm(src @ (s * R).T + t - dst, axis=1)
+    rot_err = []
+    for v in est_views:
+        d = v.R @ R.T @ gt[v.name].R.T  # identity when the aligned rotation is exact
+        rot_err.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+    return s, np.array(rot_err), centre_err
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    from mvsrecon.synthetic import render_synthetic
+
+    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=0, views=10, size=(320, 240),
+                            progress=False)
+
+
+@pytest.fixture(scope="module")
+def sfm_out(synthetic, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sfm") / "out"
+    return run_sfm(sfm.SfMConfig(num_threads=THREADS), synthetic / "images", out)
+
+
+def test_sfm_recovers_the_true_poses(synthetic, sfm_out):
+    from mvsrecon.scene.importer import import_workspace
+
+    extent = json.loads((synthetic / "gt" / "scene.json").read_text())["extent"]
+    gt = import_workspace(synthetic)
+    est = import_workspace(sfm_out)
+    assert len(est.views) == 10
+    _, rot, centre = pose_errors(est.views, gt.views)
+    assert rot.max() < 1.0, rot
+    assert centre.max() < 0.01 * extent, centre / extent
+
+
+def test_layout_marker_and_summary(sfm_out):
+    assert (sfm_out / "database.db").is_file()
+    assert all((sfm_out / "sparse" / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
+    for sub in ("images", "sparse", "stereo"):
+        assert (sfm_out / "dense" / sub).is_dir()
+    assert len(list((sfm_out / "dense" / "images").iterdir())) == 10
+    marker = read_marker(sfm_out)
+    assert marker["complete"] and marker["stage"] == "sfm" and marker["version"]
+    assert "num_threads" not in marker["config"] and marker["config"]["camera_model"] == "SIMPLE_RADIAL"
+    summary = marker["summary"]
+    assert summary["registered"] == summary["images"] == 10 and summary["unregistered_names"] == []
+    assert summary["points"] > 500 and 0 < summary["mean_reprojection_error"] < 1.0
+    assert [s for s, _ in summary["times"]] == ["checking images", "extracting features", "matching",
+                                                "mapping (incremental)", "undistorting"]
+    assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
+
+
+def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
+    from mvsrecon.io.mvsnet import load_mvsnet_scene
+    from mvsrecon.io.pfm import read_pfm
+    from mvsrecon.scene.importer import import_workspace
+
+    out = run_prepare(PrepareConfig(), sfm_out, tmp_path / "mvsnet")
+    scene = load_mvsnet_scene(out)
+    scale, _, _ = pose_errors(scene.views, import_workspace(synthetic).views)
+    ranges = read_marker(out)["summary"]["views"]
+    assert [r["name"] for r in ranges] == [v.name for v in scene.views]
+    for v in scene.views:
+        depth = read_pfm(synthetic / "gt" / "depth" / f"{v.name}.pfm")
+        depth = depth[depth > 0]
+        near, far = (scale * d for d in v.depth_range)  # depth ratios survive the similarity
+        inside = np.mean((depth >= near) & (depth <= far))
+        assert inside >= 0.99, (v.name, inside)
+        assert far - near <= 2.0 * (depth.max() - depth.min()), v.name
+        assert 0 < len(v.sources) <= 9
+
+
+def test_same_config_skips_changed_config_is_refused(synthetic, sfm_out):
+    stamp = (sfm_out / "stage.json").stat().st_mtime_ns
+    assert run_sfm(sfm.SfMConfig(num_threads=1), synthetic / "images", sfm_out) == sfm_out  # threads: no change
+    assert (sfm_out / "stage.json").stat().st_mtime_ns == stamp
+    with pytest.raises(StageConfigError) as e:
+        run_sfm(sfm.SfMConfig(camera_model="PINHOLE", max_num_features=4000), synthetic / "images", sfm_out)
+    assert "camera_model" in str(e.value) and "max_num_features" in str(e.value) and "--overwrite" in str(e.value)
+
+
+def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
+    import pycolmap
+    from PIL import Image
+
+    images = tmp_path / "images"
+    shutil.copytree(synthetic / "images", images)
+    full = sfm.collect_images(images, tmp_path)
+    part = sfm.ImageSet(source=images, folder=images, names=full.names[:3], sizes=full.sizes)
+    db = tmp_path / "database.db"
+    conf = sfm.SfMConfig(num_threads=THREADS)
+    sfm.extract_features(db, part, conf)
+
+    def keypoints(name):
+        d = pycolmap.Database.open(str(db))
+        try:
+            return d.read_keypoints(d.read_image_with_name(name).image_id)
+        finally:
+            d.close()
+
+    before = keypoints(full.names[0])
+    # change the first photo on disk: were it re-extracted, its keypoints would change
+    Image.open(images / full.names[0]).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(images / full.names[0])
+    sfm.extract_features(db, full, conf)
+    assert np.array_equal(keypoints(full.names[0]), before)
+    assert len(keypoints(full.names[-1])) > 100
+    assert set(sfm.read_database_report(db).num_features) == set(full.names)
+
+
+def test_interrupted_or_failed_run_resumes_and_leaves_nothing_trusted(synthetic, tmp_path, monkeypatch):
+    images = tmp_path / "images"
+    shutil.copytree(synthetic / "images", images)
+    (images / "notes.txt").write_text("not a photo")
+    (images / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 definitely not a jpeg")
+    shutil.copy(images / "0003.png", images / "0003_copy.png")
+    out = tmp_path / "out"
+    conf = sfm.SfMConfig(num_threads=THREADS)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sfm, "match_features", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_sfm(conf, images, out)
+    monkeypatch.undo()
+    marker = read_marker(out)
+    assert marker is not None and marker["complete"] is False
+    assert (out / "database.db").is_file() and not (out / "sparse").exists() and not (out / "dense").exists()
+    (out / "dense").mkdir()  # a stale, half-written output must not survive the rerun
+    (out / "dense" / "junk").write_text("x")
+
+    run_sfm(conf, images, out)
+    assert read_marker(out)["complete"] is True and not (out / "dense" / "junk").exists()
+    log = "".join(p.read_text(errors="replace") for p in (out / "logs").iterdir())
+    assert log.count("IMAGE_EXISTS") >= 10  # the rerun reused every extracted image
+    summary = stage_summary(out)
+    assert {s["name"] for s in summary["skipped"]} == {"notes.txt", "broken.jpg"}
+    assert summary["duplicates"] == [{"name": "0003_copy.png", "identical_to": "0003.png"}]
+    assert any("broken.jpg" in w for w in summary["warnings"])
+    assert summary["registered"] == 10
+
+
+def test_collect_images_notes_every_bad_file(synthetic, tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name in ("0000.png", "0001.png"):
+        shutil.copy(synthetic / "images" / name, folder / name)
+    shutil.copy(folder / "0000.png", folder / "again.png")
+    (folder / "readme.md").write_text("# photos")
+    from PIL import Image
+
+    Image.open(folder / "0001.png").convert("RGB").save(folder / "cut.jpg", quality=90)
+    data = (folder / "cut.jpg").read_bytes()
+    (folder / "cut.jpg").write_bytes(data[: len(data) // 2])  # a truncated JPEG
+    found = sfm.collect_images(folder, tmp_path)
+    assert found.names == ["0000.png", "0001.png"]
+    reasons = dict(found.skipped)
+    assert reasons["readme.md"] == "not an image file"
+    assert "truncated" in reasons["cut.jpg"]
+    assert found.duplicates == [("again.png", "0000.png")]
+
+
+def test_exif_rotated_photos_are_written_upright(synthetic, tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name in ("0000.png", "0001.png"):
+        Image.open(synthetic / "images" / name).convert("RGB").save(folder / name.replace(".png", ".jpg"))
+    with Image.open(folder / "0001.jpg") as img:
+        exif = img.getexif()
+        exif[0x0112] = 6  # rotate 90 degrees when displayed
+        img.save(folder / "0001.jpg", exif=exif.tobytes(), quality=95)
+    found = sfm.collect_images(folder, tmp_path / "work")
+    assert found.rotated == ["0001.jpg"] and found.folder == tmp_path / "work" / "images_upright"
+    with Image.open(found.folder / "0001.jpg") as img:
+        assert img.size == (240, 320) and img.getexif().get(0x0112, 1) == 1
+    assert found.sizes["0001.jpg"] == (240, 320)
+
+
+def test_bad_inputs_are_clear_errors(tmp_path, synthetic):
+    conf = sfm.SfMConfig(num_threads=THREADS)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match="no images"):
+        run_sfm(conf, empty, tmp_path / "o1")
+    with pytest.raises(InputError, match="not found"):
+        run_sfm(conf, tmp_path / "missing", tmp_path / "o1")
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(synthetic / "images" / "0000.png", one)
+    with pytest.raises(InputError, match="at least 2"):
+        run_sfm(conf, one, tmp_path / "o2")
+    with pytest.raises(InputError, match="SIMPLE_RADIAL"):
+        run_sfm(sfm.SfMConfig(camera_model="FISHY"), one, tmp_path / "o3")
+    with pytest.raises(InputError, match="f, cx, cy, k"):
+        sfm.SfMConfig(camera_params="1,2").validate()
+    with pytest.raises(InputError, match="sequential"):
+        sfm.SfMConfig(matcher="vocabtree").validate()
+
+
+def test_single_camera_needs_one_image_size(synthetic, tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    shutil.copy(synthetic / "images" / "0000.png", folder)
+    Image.open(synthetic / "images" / "0001.png").resize((160, 120)).save(folder / "small.png")
+    with pytest.raises(InputError, match="one size"):
+        run_sfm(sfm.SfMConfig(single_camera=True, num_threads=THREADS), folder, tmp_path / "out")
+
+
+def test_photos_that_do_not_overlap(tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "noise"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):  # unrelated random textures: features everywhere, no true match
+        small = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+        Image.fromarray(small).resize((160, 120), Image.Resampling.BICUBIC).save(folder / f"{i}.png")
+    with pytest.raises(SfMError) as e:
+        run_sfm(sfm.SfMConfig(num_threads=THREADS), folder, tmp_path / "out")
+    text = str(e.value)
+    assert "no 3D model could be built from the 4 photos" in text and "registered images: none" in text
+    assert "overlap" in text  # the fix
+    assert read_marker(tmp_path / "out")["complete"] is False and not (tmp_path / "out" / "sparse").exists()
+
+
+def test_cli_reports_errors_without_traceback(tmp_path):
+    (tmp_path / "empty").mkdir()
+    r = subprocess.run([sys.executable, "-m", "cli.main", "sfm", str(tmp_path / "empty"), str(tmp_path / "out")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "no images in the folder" in r.stderr and "Traceback" not in r.stderr + r.stdout
+    r = subprocess.run([sys.executable, "-m", "cli.main", "prepare", str(tmp_path / "empty")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "not a workspace" in r.stderr and "Traceback" not in r.stderr
