@@ -213,7 +213,10 @@ def write_view_outputs(out: Path, view: View, result: DepthResult, record: dict)
 
     result = sanitize(result)
     if result.normal is None:
-        result.normal = normals_from_depth(result.depth, view.K)
+        import torch
+
+        result.normal = normals_from_depth(torch.from_numpy(result.depth),
+                                           torch.from_numpy(view.K.astype(np.float32))).numpy()
     paths = output_paths(out, view.name)
     write_pfm(paths["depth"], result.depth)
     write_pfm(paths["confidence"], result.confidence)
