@@ -14,6 +14,7 @@ with ``torch.load(..., weights_only=True)``.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -158,14 +159,18 @@ def _is_tensor_dict(obj: Mapping) -> bool:
 # ----------------------------------------------------------------------------- verification
 
 
-def official_manifest(variant: str) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """{official key: (shape, dtype)} that the variant's checkpoints must hold, in official order."""
+@functools.lru_cache(maxsize=4)
+def _manifest(variant: str) -> tuple:
     from . import build_mvsformer
     from .keymap import ours_to_official
 
-    model = build_mvsformer(canonical_variant(variant))
-    sd = ours_to_official(model.state_dict(), canonical_variant(variant))
-    return {k: (tuple(v.shape), v.dtype) for k, v in sd.items()}
+    sd = ours_to_official(build_mvsformer(variant).state_dict(), variant)
+    return tuple((k, tuple(v.shape), v.dtype) for k, v in sd.items())
+
+
+def official_manifest(variant: str) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """{official key: (shape, dtype)} that the variant's checkpoints must hold, in official order."""
+    return {k: (shape, dtype) for k, shape, dtype in _manifest(canonical_variant(variant))}
 
 
 def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | Path | None = None) -> None:
@@ -261,7 +266,8 @@ def download_weights(variant: str, url: str | None = None, *, home: str | Path |
         target = Path(tmp) / name
         try:
             with urllib.request.urlopen(url, timeout=timeout) as resp, open(target, "wb") as f:
-                total = resp.length
+                length = resp.headers.get("Content-Length")
+                total = int(length) if length and length.isdigit() else None
                 done = 0
                 for chunk in iter(lambda: resp.read(1 << 20), b""):
                     f.write(chunk)
