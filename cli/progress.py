@@ -60,3 +60,29 @@ def depth_table(s) -> Table:
     table.add_row("outputs", f"{s.out}/depth, confidence, normal, stereo/, preview/")
     table.add_row("stage complete", "yes" if s.complete else "no (other shards or failed views pending)")
     return table
+
+
+class FusionProgress:
+    """A bar over reference views with the running point count (run_fusion's callback)."""
+
+    def __init__(self, console: Console):
+        self.console = console
+        self.bar: Progress | None = None
+        self.task = None
+        self.points = 0
+        self.skipped_marker = None
+
+    def __call__(self, event: str, **info) -> None:
+        if event == "start":
+            self.bar = Progress(TextColumn("[bold]fuse[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("{task.fields[points]:>12,} points"), TimeElapsedColumn(),
+                                TimeRemainingColumn(), console=self.console)
+            self.bar.start()
+            self.task = self.bar.add_task("views", total=info["total"], points=0)
+        elif event == "view" and self.bar is not None:
+            self.points += info["kept"]
+            self.bar.update(self.task, advance=1, description=info["name"], points=self.points)
+        elif event == "end" and self.bar is not None:
+            self.bar.stop()
+        elif event == "skipped":
+            self.skipped_marker = info.get("marker")

@@ -1,0 +1,113 @@
+"""``mvsrecon run IMAGES OUT``: SfM → scene preparation → depth → fusion, each stage cached.
+
+Layout of OUT (each stage in its own folder with its own ``stage.json``)::
+
+    OUT/stage.json, database.db, sparse/      the SfM stage (mvsrecon.pipeline.sfm_stage)
+    OUT/dense/                                COLMAP dense workspace (undistorted images, PINHOLE model)
+    OUT/dense/stage.json, depth/, stereo/...  the depth stage fills the same workspace
+    OUT/fusion/stage.json, fused.ply(.vis)    the fusion stage
+    OUT/fused.ply, OUT/fused.ply.vis          copies of the final cloud
+
+Every stage skips when its marker matches, resumes when it is unfinished, and refuses a changed
+config unless ``overwrite``; so running the same command again after Ctrl-C or ``kill -9``
+continues where it stopped and ends with the same cloud.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import InputError
+from ..io.atomic import atomic_path
+from .depth_stage import DepthConfig
+from .infer import InferOptions, infer_workspace
+from .stage import read_marker
+
+UNTIL = ("sfm", "infer", "fuse")
+
+
+@dataclass
+class RunConfig:
+    """The options of every stage of a run."""
+
+    sfm: Any = None
+    """mvsrecon.sfm.SfMConfig (default options when None)."""
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    fusion: Any = None
+    """mvsrecon.fusion.FusionConfig (default options, with num_sources = depth.num_src, when None)."""
+
+
+@dataclass
+class RunResult:
+    """What a run produced, for the final summary."""
+
+    out: Path
+    registered: int = 0
+    images: int = 0
+    depth_maps: int = 0
+    points: int = 0
+    estimator: str = ""
+    seconds: dict[str, float] = field(default_factory=dict)
+    cloud: Path | None = None
+    workspace: Path | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until: str = "fuse",
+                 overwrite: bool = False, options: InferOptions | None = None, console=None,
+                 depth_progress: Callable[..., Any] | None = None,
+                 fusion_progress: Callable[..., Any] | None = None) -> RunResult:
+    """Run the stages up to ``until`` (sfm, infer or fuse) on the photos in ``images``."""
+    from ..fusion import FusionConfig, run_fusion, vis_path
+    from ..sfm import SfMConfig
+    from .sfm_stage import run_sfm
+
+    if until not in UNTIL:
+        raise InputError(f"unknown --until '{until}'", fix=f"use one of: {', '.join(UNTIL)}")
+    images, out = Path(images), Path(out)
+    if out.resolve() == images.resolve() or images.resolve() in out.resolve().parents:
+        raise InputError("the output folder must not be the photo folder or inside it", out,
+                         "choose an output folder outside the photos")
+    options = options or InferOptions()
+    sfm_conf = conf.sfm or SfMConfig()
+    if options.threads:
+        sfm_conf.num_threads = options.threads
+    result = RunResult(out=out)
+
+    t0 = time.perf_counter()
+    run_sfm(sfm_conf, images, out, overwrite=overwrite, console=console)
+    result.seconds["sfm"] = time.perf_counter() - t0
+    sfm_summary = (read_marker(out) or {}).get("summary", {})
+    result.registered = int(sfm_summary.get("registered", 0))
+    result.images = int(sfm_summary.get("images", 0))
+    result.warnings += sfm_summary.get("warnings", [])
+    result.workspace = out / "dense"
+    if until == "sfm":
+        return result
+
+    t0 = time.perf_counter()
+    dense = out / "dense"
+    infer_workspace(conf.depth, dense, dense, options=options, overwrite=overwrite, progress=depth_progress)
+    result.seconds["depth"] = time.perf_counter() - t0
+    depth_marker = read_marker(dense) or {}
+    result.estimator = depth_marker.get("config", {}).get("estimator", "")
+    result.depth_maps = int(depth_marker.get("summary", {}).get("depth_maps", 0))
+    if until == "infer":
+        return result
+
+    t0 = time.perf_counter()
+    fusion_conf = conf.fusion or FusionConfig(num_sources=conf.depth.num_src)
+    cloud = run_fusion(fusion_conf, dense, out / "fusion" / "fused.ply", overwrite=overwrite,
+                       device=options.device, progress=fusion_progress)
+    final = out / "fused.ply"
+    for src, dst in ((cloud, final), (vis_path(cloud), vis_path(final))):
+        if src.is_file():
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(src, tmp)
+    result.seconds["fusion"] = time.perf_counter() - t0
+    result.points = int((read_marker(cloud.parent) or {}).get("summary", {}).get("points", 0))
+    result.cloud = final
+    return result
