@@ -9,6 +9,8 @@ from . import cmd_synthetic  # noqa: F401,E402
 from . import cmd_weights  # noqa: F401,E402
 from . import cmd_preview  # noqa: F401,E402
 from . import cmd_sfm  # noqa: F401,E402
+from . import cmd_infer  # noqa: F401,E402
+from . import cmd_run  # noqa: F401,E402
 
 if __name__ == "__main__":
     main()
