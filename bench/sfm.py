@@ -1,0 +1,189 @@
+"""SfM on the real photo sets in ../shared/data: registration, time per step, pose agreement.
+
+    python bench/sfm.py                          # all three scenes, defaults
+    python bench/sfm.py --scenes temple_sparse_ring --threads 2
+    python bench/sfm.py --axe-max-image-size 1600 --out /tmp/bench_sfm
+
+For each scene it prints registered / total images, points, mean reprojection error, the
+seconds of every step, and the agreement of the camera poses with the scene's own calibration
+after a similarity alignment (Umeyama on camera centres): rotation error in degrees and
+centre error as a percentage of the calibration's camera spread (the largest distance of a
+camera centre from their centroid). Only temple_sparse_ring has independent ground truth; fox
+(COLMAP) and socketed_axe (PhotoScan) are another program's solution.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import re
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SCENES = ("temple_sparse_ring", "fox", "socketed_axe")
+
+
+# ----------------------------------------------------------------------------- reference poses
+
+
+def temple_poses(folder: Path) -> dict[str, np.ndarray]:
+    """templeSR_par.txt: ``name k11..k33 r11..r33 t1 t2 t3``, world-to-camera -> {name: (4,4)}."""
+    lines = (folder / "templeSR_par.txt").read_text().split("\n")[1:]
+    poses = {}
+    for line in lines:
+        w = line.split()
+        if len(w) != 22:
+            continue
+        T = np.eye(4)
+        T[:3, :3] = np.array(w[10:19], float).reshape(3, 3)
+        T[:3, 3] = np.array(w[19:22], float)
+        poses[w[0]] = T
+    return poses
+
+
+def fox_poses(folder: Path) -> dict[str, np.ndarray]:
+    """transforms.json: camera-to-world with OpenGL axes -> world-to-camera with OpenCV axes."""
+    data = json.loads((folder / "transforms.json").read_text())
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    return {Path(f["file_path"]).name: np.linalg.inv(np.array(f["transform_matrix"]) @ flip)
+            for f in data["frames"]}
+
+
+def axe_poses(folder: Path) -> dict[str, np.ndarray]:
+    """Socketed_axe_cameras.xml: camera-to-world (OpenCV axes) per <camera label=...>."""
+    text = (folder / "Socketed_axe_cameras.xml").read_text()
+    poses = {}
+    for label, body in re.findall(r'<camera [^>]*label="([^"]+)"[^>]*>(.*?)</camera>', text, re.S):
+        m = re.search(r"<transform>([^<]+)</transform>", body)
+        if m:
+            poses[label] = np.linalg.inv(np.array(m.group(1).split(), float).reshape(4, 4))
+    return poses
+
+
+REFERENCE = {"temple_sparse_ring": temple_poses, "fox": fox_poses, "socketed_axe": axe_poses}
+
+
+def _center(T: np.ndarray) -> np.ndarray:
+    return -T[:3, :3].T @ T[:3, 3]
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising |s R src + t - dst|² over points (N,3)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, D, Vt = np.linalg.svd(b.T @ a / len(src))
+    E = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        E[2, 2] = -1
+    R = U @ E @ Vt
+    s = float(np.trace(np.diag(D) @ E) / (a ** 2).sum(1).mean())
+    return s, R, md - s * R @ ms
+
+
+def pose_agreement(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> dict:
+    """Rotation errors (deg) and centre errors (% of the reference camera spread) after alignment."""
+    names = sorted(set(estimated) & set(reference))
+    if len(names) < 3:
+        return {}
+    src = np.array([_center(estimated[n]) for n in names])
+    dst = np.array([_center(reference[n]) for n in names])
+    s, R, t = umeyama(src, dst)
+    spread = np.linalg.norm(dst - dst.mean(0), axis=1).max()
+    centre = np.linalg.norm(src @ (s * R).T + t - dst, axis=1) / spread * 100
+    rot = []
+    for n in names:
+        d = estimated[n][:3, :3] @ R.T @ reference[n][:3, :3].T
+        rot.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+    rot = np.array(rot)
+    return {"compared": len(names), "rot_median_deg": float(np.median(rot)), "rot_max_deg": float(rot.max()),
+            "centre_median_pct": float(np.median(centre)), "centre_max_pct": float(centre.max())}
+
+
+def model_poses(sparse: Path) -> dict[str, np.ndarray]:
+    """{image name: world-to-camera (4,4)} of the registered images of a COLMAP model."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sparse))
+    poses = {}
+    for i in rec.reg_image_ids():
+        im = rec.image(i)
+        T = np.eye(4)
+        T[:3, :4] = im.cam_from_world().matrix()
+        poses[im.name] = T
+    return poses
+
+
+# ----------------------------------------------------------------------------- the bench
+
+
+def run_scene(name: str, out: Path, conf) -> dict:
+    from mvsrecon.pipeline.sfm_stage import run_sfm, stage_summary
+
+    shutil.rmtree(out, ignore_errors=True)  # time a full run, not a cache hit
+    start = time.perf_counter()
+    run_sfm(conf, SHARED / name / "images", out)
+    total = time.perf_counter() - start
+    summary = stage_summary(out)
+    agreement = pose_agreement(model_poses(out / "sparse"), REFERENCE[name](SHARED / name))
+    return {"scene": name, "total_s": total, **summary, "agreement": agreement}
+
+
+def main() -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from mvsrecon.sfm import SfMConfig
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")
+    parser.add_argument("--threads", type=int, default=-1)
+    parser.add_argument("--max-image-size", type=int, default=3200, help="SIFT image size (fox, temple)")
+    parser.add_argument("--axe-max-image-size", type=int, default=1600,
+                        help="SIFT image size for socketed_axe (5184 x 3456 photos)")
+    parser.add_argument("--mapper", default="incremental")
+    parser.add_argument("--single-camera", action="store_true", help="one shared camera per scene")
+    parser.add_argument("--out", type=Path, default=None, help="keep the outputs here (default: a temp folder)")
+    args = parser.parse_args()
+
+    console = Console(width=200)
+    root = args.out or Path(tempfile.mkdtemp(prefix="bench_sfm_"))
+    rows = []
+    for name in args.scenes.split(","):
+        if not (SHARED / name / "images").is_dir():
+            console.print(f"[yellow]skipping {name}: {SHARED / name} not found[/]")
+            continue
+        size = args.axe_max_image_size if name == "socketed_axe" else args.max_image_size
+        conf = SfMConfig(max_image_size=size, mapper=args.mapper, single_camera=args.single_camera,
+                         num_threads=args.threads)
+        console.print(f"[bold]{name}[/] (max_image_size {size}, mapper {args.mapper})")
+        rows.append(run_scene(name, root / name, conf))
+
+    table = Table(title=f"SfM bench: pycolmap on {platform.node()} ({platform.processor() or platform.machine()}), "
+                        f"threads {args.threads}")
+    steps = ["checking images", "extracting features", "matching", f"mapping ({args.mapper})", "undistorting"]
+    for col in ["scene", "registered", "points", "reproj px", *[s.split(" (")[0] + " s" for s in steps],
+                "total s", "rot med/max °", "centre med/max %"]:
+        table.add_column(col, justify="right")
+    for r in rows:
+        times = dict(r["times"])
+        a = r["agreement"]
+        table.add_row(r["scene"], f"{r['registered']}/{r['images']}", str(r["points"]),
+                      f"{r['mean_reprojection_error']:.2f}", *[f"{times.get(s, 0):.1f}" for s in steps],
+                      f"{r['total_s']:.1f}",
+                      f"{a['rot_median_deg']:.2f}/{a['rot_max_deg']:.2f}" if a else "-",
+                      f"{a['centre_median_pct']:.2f}/{a['centre_max_pct']:.2f}" if a else "-")
+    console.print(table)
+    for r in rows:
+        if r["unregistered_names"]:
+            console.print(f"{r['scene']}: not registered: {', '.join(r['unregistered_names'])}")
+    if args.out is None:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
