@@ -26,8 +26,16 @@ def _as_rot(rot) -> np.ndarray:
     return np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
 
 
-def _no_hit(n: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.full(n, np.inf), np.zeros((n, 3))
+def rowmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``a @ m`` for a (N,3) and m (3,k), written out per column: numpy's matmul with an inner
+    size of 3 is many times slower than three fused multiply-adds."""
+    m = np.asarray(m, dtype=a.dtype)
+    if m.ndim == 1:
+        return a[:, 0] * m[0] + a[:, 1] * m[1] + a[:, 2] * m[2]
+    out = np.empty((len(a), m.shape[1]), a.dtype)
+    for c in range(m.shape[1]):
+        out[:, c] = a[:, 0] * m[0, c] + a[:, 1] * m[1, c] + a[:, 2] * m[2, c]
+    return out
 
 
 def _safe_inv(d: np.ndarray) -> np.ndarray:
@@ -79,12 +87,12 @@ class Quad(Primitive):
 
     def intersect(self, origin, dirs):
         n = self.normal
-        denom = dirs @ n  # N
+        denom = rowmul(dirs, n)  # N
         with np.errstate(divide="ignore", invalid="ignore"):
             t = ((self.center - origin) @ n) / denom  # N
         ok = np.isfinite(t) & (t > EPS_T)
         p = origin + np.where(ok, t, 0.0)[:, None] * dirs - self.center  # N,3
-        ok &= (np.abs(p @ self.u) <= self.half[0]) & (np.abs(p @ self.v) <= self.half[1])
+        ok &= (np.abs(rowmul(p, self.u)) <= self.half[0]) & (np.abs(rowmul(p, self.v)) <= self.half[1])
         t = np.where(ok, t, np.inf)
         return t, np.broadcast_to(n, dirs.shape).copy()
 
@@ -120,7 +128,7 @@ class Box(Primitive):
 
     def intersect(self, origin, dirs):
         o = self.rot.T @ (origin - self.center)  # 3
-        d = dirs @ self.rot  # N,3  (= R^T d per row)
+        d = rowmul(dirs, self.rot)  # N,3  (= R^T d per row)
         inv = _safe_inv(d)  # N,3
         t1 = (-self.half - o) * inv  # N,3
         t2 = (self.half - o) * inv  # N,3
@@ -132,7 +140,7 @@ class Box(Primitive):
         ok = (t0 <= t_exit) & (t0 > EPS_T)
         n_local = np.zeros_like(d)  # N,3
         n_local[np.arange(len(d)), axis] = -np.sign(d[np.arange(len(d)), axis])
-        return np.where(ok, t0, np.inf), n_local @ self.rot.T
+        return np.where(ok, t0, np.inf), rowmul(n_local, self.rot.T)
 
     def corners(self) -> np.ndarray:
         """(8,3) world corners; index bits (x, y, z) = (i & 1, i >> 1 & 1, i >> 2 & 1)."""
@@ -145,9 +153,9 @@ class Box(Primitive):
 
     def tessellate(self, tol):
         # faces as corner-index quads, counter-clockwise seen from outside
-        quads = [(0, 2, 6, 4), (1, 5, 7, 3),  # -x, +x
-                 (0, 4, 5, 1), (2, 3, 7, 6),  # -y, +y
-                 (0, 1, 3, 2), (4, 6, 7, 5)]  # -z, +z
+        quads = [(0, 4, 6, 2), (1, 3, 7, 5),  # -x, +x
+                 (0, 1, 5, 4), (2, 6, 7, 3),  # -y, +y
+                 (0, 2, 3, 1), (4, 5, 7, 6)]  # -z, +z
         if self.hide_bottom:
             quads.pop(4)
         faces = [f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))]
@@ -165,7 +173,7 @@ class Sphere(Primitive):
     def intersect(self, origin, dirs):
         oc = origin - self.center  # 3
         a = np.einsum("ij,ij->i", dirs, dirs)  # N
-        b = dirs @ oc  # N
+        b = rowmul(dirs, oc)  # N
         c = oc @ oc - self.radius ** 2
         disc = b * b - a * c  # N
         ok = disc >= 0
@@ -223,7 +231,7 @@ class Cylinder(Primitive):
 
     def intersect(self, origin, dirs):
         o = self.rot.T @ (origin - self.center)  # 3
-        d = dirs @ self.rot  # N,3
+        d = rowmul(dirs, self.rot)  # N,3
         r, h = self.radius, self.half_height
         # side: (ox + t dx)^2 + (oy + t dy)^2 = r^2
         a = d[:, 0] ** 2 + d[:, 1] ** 2  # N
@@ -239,8 +247,8 @@ class Cylinder(Primitive):
         cap_z = np.where(o[2] >= 0, h, -h)
         with np.errstate(divide="ignore", invalid="ignore"):
             tc = (cap_z - o[2]) / d[:, 2]  # N
-        xc = o[0] + tc * d[:, 0]
-        yc = o[1] + tc * d[:, 1]
+            xc = o[0] + tc * d[:, 0]
+            yc = o[1] + tc * d[:, 1]
         cap_ok = np.isfinite(tc) & (tc > EPS_T) & (xc * xc + yc * yc <= r * r) & (np.abs(o[2]) > h)
         tc = np.where(cap_ok, tc, np.inf)
         use_cap = tc < ts
@@ -252,7 +260,7 @@ class Cylinder(Primitive):
         n_local[:, 0] = np.where(use_cap, 0.0, p[:, 0] / r)
         n_local[:, 1] = np.where(use_cap, 0.0, p[:, 1] / r)
         n_local[:, 2] = np.where(use_cap, np.sign(cap_z) * 1.0, 0.0)
-        return t, n_local @ self.rot.T
+        return t, rowmul(n_local, self.rot.T)
 
     def aabb(self):
         # bound of the two cap discs

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..scene.model import View
+from .primitives import rowmul
 from .scene import SyntheticScene
 
 
@@ -54,23 +55,18 @@ def _screen_rect(view: View, lo: np.ndarray, hi: np.ndarray):
     return x.min() - 1, x.max() + 1, y.min() - 1, y.max() + 1
 
 
-def cast_pixels(scene: SyntheticScene, view: View, xs: np.ndarray, ys: np.ndarray) -> Hits:
-    """First hits of the rays of ``view`` through pixel coordinates (xs, ys) (N,) -> Hits with
-    fields of shape (N,), normals facing the camera. A primitive is tested only against the
-    rays inside its projected bounding box."""
-    xs = np.asarray(xs, np.float64).ravel()
-    ys = np.asarray(ys, np.float64).ravel()
-    dirs = ray_dirs(view, xs, ys)  # N,3
+def _cast(scene: SyntheticScene, view: View, dirs: np.ndarray, select) -> Hits:
+    """First hits of rays ``dirs`` (N,3) from ``view``'s centre; ``select(rect)`` gives the
+    indices of the rays inside a pixel rectangle (screen-space culling)."""
     origin = view.center
-    t = np.full(len(xs), np.inf)
-    normal = np.zeros((len(xs), 3))
-    prim = np.full(len(xs), -1, np.int64)
+    t = np.full(len(dirs), np.inf)
+    normal = np.zeros((len(dirs), 3))
+    prim = np.full(len(dirs), -1, np.int64)
     for k, p in enumerate(scene.primitives):
         rect = _screen_rect(view, *p.aabb())
         if rect is None:
             continue
-        x0, x1, y0, y1 = rect
-        idx = np.nonzero((xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1))[0]
+        idx = select(rect)
         if len(idx) == 0:
             continue
         d = dirs[idx]  # n,3
@@ -85,13 +81,38 @@ def cast_pixels(scene: SyntheticScene, view: View, xs: np.ndarray, ys: np.ndarra
     return Hits(t, normal, prim)
 
 
+def cast_pixels(scene: SyntheticScene, view: View, xs: np.ndarray, ys: np.ndarray) -> Hits:
+    """First hits of the rays of ``view`` through pixel coordinates (xs, ys) (N,) -> Hits with
+    fields of shape (N,), normals facing the camera. A primitive is tested only against the
+    rays inside its projected bounding box."""
+    xs = np.asarray(xs, np.float64).ravel()
+    ys = np.asarray(ys, np.float64).ravel()
+
+    def select(rect):
+        x0, x1, y0, y1 = rect
+        return np.nonzero((xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1))[0]
+
+    return _cast(scene, view, ray_dirs(view, xs, ys), select)
+
+
 def cast_grid(scene: SyntheticScene, view: View, scale: int = 1) -> Hits:
     """First hits of ``scale x scale`` rays per pixel of ``view``, on a regular sub-grid: sample
     (i, j) at pixel coordinates ((j + 0.5) / scale - 0.5, (i + 0.5) / scale - 0.5); scale 1
     gives the pixel centres. Fields (H*scale, W*scale[, 3])."""
     h, w = view.height * scale, view.width * scale
     gx, gy = np.meshgrid((np.arange(w) + 0.5) / scale - 0.5, (np.arange(h) + 0.5) / scale - 0.5)
-    hits = cast_pixels(scene, view, gx, gy)
+
+    def select(rect):
+        x0, x1, y0, y1 = rect  # pixel coordinates -> grid indices
+        c0 = max(int(np.floor((x0 + 0.5) * scale - 0.5)), 0) if np.isfinite(x0) else 0
+        c1 = min(int(np.ceil((x1 + 0.5) * scale - 0.5)) + 1, w) if np.isfinite(x1) else w
+        r0 = max(int(np.floor((y0 + 0.5) * scale - 0.5)), 0) if np.isfinite(y0) else 0
+        r1 = min(int(np.ceil((y1 + 0.5) * scale - 0.5)) + 1, h) if np.isfinite(y1) else h
+        if c0 >= c1 or r0 >= r1:
+            return np.zeros(0, np.int64)
+        return (np.arange(r0, r1)[:, None] * w + np.arange(c0, c1)[None, :]).ravel()
+
+    hits = _cast(scene, view, ray_dirs(view, gx.ravel(), gy.ravel()), select)
     return Hits(hits.t.reshape(h, w), hits.normal.reshape(h, w, 3), hits.prim.reshape(h, w))
 
 
@@ -112,7 +133,7 @@ def shade(scene: SyntheticScene, points: np.ndarray, normals: np.ndarray, prim: 
     """Linear RGB (N,3) in [0,1] of surface points (N,3) with normals (N,3) on primitives (N,),
     seen with pixel ``footprint`` (N,) (world units)."""
     albedo = scene.texture.albedo(points, prim, footprint)  # N,3
-    lam = np.clip(normals @ scene.light, 0.0, 1.0)  # N
+    lam = np.clip(rowmul(normals, scene.light), 0.0, 1.0)  # N
     return albedo * (scene.ambient + (1 - scene.ambient) * lam)[:, None].astype(np.float32)
 
 
@@ -143,7 +164,7 @@ def _colour(scene: SyntheticScene, view: View, xs: np.ndarray, ys: np.ndarray, h
         pts = view.center + t[:, None] * d  # n,3
         dn = np.linalg.norm(d, axis=1)
         cos = np.abs(np.einsum("ij,ij->i", n, d)) / dn
-        footprint = t * dn / view.K[0, 0] / np.sqrt(np.maximum(cos, 0.1))
+        footprint = (t * dn / view.K[0, 0] / np.sqrt(np.maximum(cos, 0.1))).astype(np.float32)
         rgb[m] = shade(scene, pts, n, hits.prim[m], footprint)
     return rgb
 

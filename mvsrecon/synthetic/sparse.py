@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .render import cast_pixels
+from .primitives import rowmul
+from .render import cast_pixels, ray_dirs
 from .scene import SyntheticScene
 
 GRAZING_COS = 0.15
@@ -19,9 +20,9 @@ GRAZING_COS = 0.15
 
 def project(view, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """points (N,3) world -> pixels (N,2) (our convention) and z-depth (N,) in ``view``."""
-    cam = points @ view.R.T + view.t  # N,3
+    cam = rowmul(points, view.R.T) + view.t  # N,3
     z = cam[:, 2]
-    pix = cam @ view.K.T  # N,3
+    pix = rowmul(cam, view.K.T)  # N,3
     with np.errstate(divide="ignore", invalid="ignore"):
         xy = pix[:, :2] / pix[:, 2:3]
     return xy, z
@@ -56,7 +57,7 @@ def sample_points(scene: SyntheticScene, images: list[np.ndarray], per_view: int
         ys = rng.uniform(-0.5, view.height - 0.5, per_view)
         hits = cast_pixels(scene, view, xs, ys)
         ok = np.isfinite(hits.t)
-        d = np.stack([xs[ok], ys[ok], np.ones(ok.sum())], 1) @ np.linalg.inv(view.K).T @ view.R  # n,3
+        d = ray_dirs(view, xs[ok], ys[ok])  # n,3
         pts.append(view.center + hits.t[ok, None] * d)
         nrm.append(hits.normal[ok])
         xi = np.clip(np.rint(xs[ok]).astype(int), 0, view.width - 1)

@@ -22,8 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-LATTICE = 128
-"""Side of the periodic random lattice (the noise repeats every LATTICE wavelengths)."""
+LATTICE = 64
+"""Side of the periodic random lattice (1 MB: cache-resident). One octave repeats every LATTICE
+wavelengths; octaves are rotated against each other, so their sum does not repeat in a scene."""
 
 
 @dataclass
@@ -35,10 +36,10 @@ class Material:
     patch: tuple[float, float, float]
     wavelength: float
     """Wavelength (world units) of the coarsest detail octave."""
-    octaves: int = 7
-    gain: float = 2.6
-    """Contrast stretch of the summed octaves around 0.5."""
-    persistence: float = 0.72
+    octaves: int = 8
+    gain: float = 1.5
+    """Contrast of the detail: the octave sum, normalised to the noise of one octave, is scaled by this."""
+    persistence: float = 0.95
     """Amplitude ratio between successive octaves (closer to 1: more fine detail)."""
     patch_wavelength: float = 0.8
     patch_amount: float = 0.7
@@ -49,7 +50,7 @@ class Material:
 def fade(wavelength: float, footprint: np.ndarray) -> np.ndarray:
     """Weight (N,) of a pattern of ``wavelength`` seen with pixel ``footprint`` (N,):
     1 above 3 footprints, 0 below 1.5, smoothstep between."""
-    x = np.clip((wavelength / footprint - 1.5) / 1.5, 0.0, 1.0)
+    x = np.clip((np.float32(wavelength) / footprint - 1.5) / 1.5, 0.0, 1.0)
     return x * x * (3 - 2 * x)
 
 
@@ -67,12 +68,18 @@ class SolidTexture:
         q = rng.normal(size=(8, 4))
         self.octave_rot = np.stack([_quat_to_rot(v / np.linalg.norm(v)) for v in q])  # 8,3,3
 
-    def _noise(self, p: np.ndarray, octave: int) -> np.ndarray:
-        """Value noise at lattice coordinates p (N,3) -> (N,) in [0,1]; octave picks a rotation."""
-        p = p @ self.octave_rot[octave % len(self.octave_rot)].T  # N,3
-        f = np.floor(p)
-        x = p - f
-        q = (f + x * x * (3 - 2 * x)).T.astype(np.float32)  # 3,N
+    def _noise(self, p: np.ndarray, scale: float, prim: np.ndarray, shift: float, octave: int) -> np.ndarray:
+        """Value noise at lattice coordinates ``rot_octave @ (p / scale + shift * offset[prim])``
+        for points p (N,3) float32 on primitives prim (N,) -> (N,) float32 in [0,1]."""
+        rot = self.octave_rot[octave % len(self.octave_rot)]
+        m = (rot / scale).astype(np.float32)  # rows: lattice axes
+        sh = (self.offset * shift) @ rot.T  # P,3 (per primitive, cheap)
+        q = np.empty((3, len(p)), np.float32)
+        for c in range(3):  # q_c = m_c . p + sh_c (explicit: a (N,3)@(3,3) matmul is slow in numpy)
+            q[c] = p[:, 0] * m[c, 0] + p[:, 1] * m[c, 1] + p[:, 2] * m[c, 2] + sh[prim, c].astype(np.float32)
+        f = np.floor(q)
+        q -= f
+        q = f + q * q * (3 - 2 * q)
         return ndimage.map_coordinates(self.lattice, q, order=1, mode="grid-wrap", prefilter=False)
 
     def albedo(self, points: np.ndarray, prim: np.ndarray, footprint: np.ndarray) -> np.ndarray:
@@ -87,29 +94,25 @@ class SolidTexture:
         return out
 
     def _material(self, mat: Material, p: np.ndarray, prim: np.ndarray, fp: np.ndarray) -> np.ndarray:
-        base = p + 0.0
-        off = self.offset[prim]  # N,3
-        total = np.zeros(len(p), np.float64)
-        norm = 0.0
+        p = p.astype(np.float32)
+        total = np.zeros(len(p), np.float32)
+        power = 0.0
         amp = 1.0
         for k in range(mat.octaves):
             lam = mat.wavelength / 2 ** k
             w = fade(lam, fp)  # N
-            norm += amp
-            if w.max() > 0:
-                v = self._noise(base / lam + off * (k + 1), k)  # N
-                total += amp * (w * v + (1 - w) * 0.5)
-            else:
-                total += amp * 0.5
+            power += amp * amp
+            if w.max() > 0:  # a faded octave contributes its mean (0.5), i.e. nothing here
+                total += amp * w * (self._noise(p, lam, prim, k + 1.0, k) - 0.5)
             amp *= mat.persistence
-        detail = np.clip(0.5 + (total / norm - 0.5) * mat.gain, 0.0, 1.0)[:, None]  # N,1
-        dark, light, patch = (np.asarray(c, np.float64) for c in (mat.dark, mat.light, mat.patch))
+        detail = np.clip(0.5 + total * (mat.gain / np.sqrt(power)), 0.0, 1.0)[:, None]  # N,1
+        dark, light, patch = (np.asarray(c, np.float32) for c in (mat.dark, mat.light, mat.patch))
         rgb = dark + (light - dark) * detail  # N,3
-        blob = self._noise(base / mat.patch_wavelength - off, 5)
-        blob = _smoothstep(0.52, 0.62, blob)[:, None] * mat.patch_amount  # N,1
+        blob = self._noise(p, mat.patch_wavelength, prim, -1.0, 5)
+        blob = _smoothstep(0.52, 0.62, blob)[:, None] * np.float32(mat.patch_amount)  # N,1
         rgb = rgb + (patch * (0.55 + 0.45 * detail) - rgb) * blob
-        dots = self._noise(base / mat.dot_wavelength + 0.5 * off, 6)
-        dots = (_smoothstep(0.66, 0.76, dots) * fade(mat.dot_wavelength, fp) * mat.dot_amount)[:, None]
+        dots = self._noise(p, mat.dot_wavelength, prim, 0.5, 6)
+        dots = (_smoothstep(0.66, 0.76, dots) * fade(mat.dot_wavelength, fp) * np.float32(mat.dot_amount))[:, None]
         rgb = rgb + ((1.0 - dark) * 0.9 - rgb) * dots
         return rgb.astype(np.float32)
 

@@ -90,13 +90,18 @@ def _seen_extent(depths: list[np.ndarray], views) -> tuple[np.ndarray, np.ndarra
     """Bounding box (min (3,), max (3,)) of every view's back-projected GT depth pixels."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for d, v in zip(depths, views):
-        y, x = np.nonzero(d > 0)
-        if len(x) == 0:
+        valid = d > 0
+        if not valid.any():
             continue
-        z = d[y, x].astype(np.float64)
-        cam = np.stack([x, y, np.ones_like(x)], 1) @ np.linalg.inv(v.K).T * z[:, None]  # n,3
-        pts = (cam - v.t) @ v.R  # n,3 world
-        lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+        H, W = d.shape
+        Ki = np.linalg.inv(v.K)
+        z = d.astype(np.float64)
+        cx = (Ki[0, 0] * np.arange(W) + Ki[0, 2])[None, :] + Ki[0, 1] * np.arange(H)[:, None]  # H,W
+        cy = np.broadcast_to((Ki[1, 1] * np.arange(H) + Ki[1, 2])[:, None], (H, W))
+        c = v.center
+        for k in range(3):  # world = C + z * R^T [cx, cy, 1]
+            comp = (c[k] + z * (v.R[0, k] * cx + v.R[1, k] * cy + v.R[2, k]))[valid]
+            lo[k], hi[k] = min(lo[k], comp.min()), max(hi[k], comp.max())
     return lo, hi
 
 
