@@ -65,6 +65,8 @@ def sfm_command(
     run_sfm(conf, images, out, overwrite=overwrite, console=err_console)
     summary = stage_summary(out)
     _print_warnings(summary.get("warnings", []))
+    for hint in summary.get("hints", []):
+        err_console.print(f"[cyan]hint:[/] {hint}", highlight=False)
     console.print(sfm_summary_table(summary))
     if prepare:
         _prepare(out, out / "mvsnet", PrepareConfig(num_src=num_src), overwrite)

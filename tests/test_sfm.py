@@ -275,3 +275,43 @@ def test_cli_reports_errors_without_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cli.main", "prepare", str(tmp_path / "empty")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "not a workspace" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_prepare_stage_caches_and_refuses_a_changed_config(sfm_out, tmp_path):
+    out = run_prepare(PrepareConfig(), sfm_out, tmp_path / "mvsnet")
+    stamp = (out / "stage.json").stat().st_mtime_ns
+    run_prepare(PrepareConfig(), sfm_out, out)
+    assert (out / "stage.json").stat().st_mtime_ns == stamp
+    with pytest.raises(StageConfigError, match="num_src"):
+        run_prepare(PrepareConfig(num_src=3), sfm_out, out)
+    run_prepare(PrepareConfig(num_src=3), sfm_out, out, overwrite=True)
+    views = read_marker(out)["summary"]["views"]
+    assert len(views) == 10 and all(1 <= len(v["sources"]) <= 3 for v in views)
+    assert all(v["range_from"] == "own points" and v["near"] < v["far"] for v in views)
+    with pytest.raises(InputError, match="cannot be written into the workspace"):
+        run_prepare(PrepareConfig(), out, out)
+
+
+def test_global_mapper_on_the_same_matches(synthetic, sfm_out, tmp_path):
+    from mvsrecon.scene.importer import import_workspace
+
+    shutil.copy(sfm_out / "database.db", tmp_path / "database.db")
+    result = sfm.build_model(tmp_path / "database.db", synthetic / "images", tmp_path / "map",
+                             sfm.SfMConfig(mapper="global", num_threads=THREADS), num_images=10)
+    rec = result.reconstruction
+    assert rec.num_reg_images() == 10 and result.attempts[0]["mapper"] == "global"
+    sfm.write_model(rec, tmp_path / "sparse")
+    est = import_workspace(sfm.undistort(tmp_path / "sparse", synthetic / "images", tmp_path / "dense"))
+    extent = json.loads((synthetic / "gt" / "scene.json").read_text())["extent"]
+    _, rot, centre = pose_errors(est.views, import_workspace(synthetic).views)
+    assert rot.max() < 1.0 and centre.max() < 0.01 * extent
+
+
+def test_cli_sfm_prints_the_summary(synthetic, sfm_out, capsys):
+    from cli.main import main
+
+    main(["sfm", str(synthetic / "images"), str(sfm_out), "--threads", "1", "--num-src", "4"])
+    text = capsys.readouterr().out
+    assert "structure from motion" in text and "10 / 10" in text and "scene preparation" in text
+    assert (sfm_out / "mvsnet" / "pair.txt").is_file()
+    assert all(len(v["sources"]) <= 4 for v in read_marker(sfm_out / "mvsnet")["summary"]["views"])

@@ -155,6 +155,7 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
         featureless = [n for n in image_set.names if report.num_features.get(n, 0) == 0]
         if featureless:
             warnings.append(f"no features found in {len(featureless)} photo(s): {sfm._name_list(featureless)}")
+        hints = _camera_hints(conf, image_set, report)
 
         with steps.step("matching"):
             sfm.match_features(database, conf)
@@ -192,10 +193,24 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
         "models": mapping.num_models,
         "times": [[step, seconds] for step, seconds in steps.times.items()],
         "warnings": warnings,
+        "hints": hints,
         "dense": str(out / "dense"),
     }
     write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
     return out
+
+
+def _camera_hints(conf: sfm.SfMConfig, image_set: sfm.ImageSet, report: sfm.DatabaseReport) -> list[str]:
+    """Advice on the camera options, from what the photos and their EXIF say."""
+    hints = []
+    one_size = len(set(image_set.sizes.values())) == 1
+    if not conf.single_camera and report.num_cameras > 1 and report.cameras_with_prior == 0 and one_size:
+        hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
+                     "camera with a fixed zoom took them, --single-camera gives more accurate poses")
+        if conf.mapper == "global":
+            hints.append("global mapping with one unknown focal length per photo can fail silently: "
+                         "prefer --single-camera or --mapper incremental")
+    return hints
 
 
 def sfm_summary_table(summary: dict) -> Table:
