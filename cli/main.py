@@ -5,12 +5,15 @@ from .app import app, main  # noqa: F401
 
 # command modules (each registers its commands on import)
 # from . import cmd_<name>  (one line per command module)
+from . import cmd_fuse  # noqa: F401,E402
+from . import cmd_eval  # noqa: F401,E402
+from . import cmd_mesh  # noqa: F401,E402
 from . import cmd_synthetic  # noqa: F401,E402
 from . import cmd_weights  # noqa: F401,E402
 from . import cmd_preview  # noqa: F401,E402
-from . import cmd_sfm  # noqa: F401,E402
 from . import cmd_infer  # noqa: F401,E402
 from . import cmd_run  # noqa: F401,E402
+from . import cmd_sfm  # noqa: F401,E402
 
 if __name__ == "__main__":
     main()

@@ -47,11 +47,20 @@ def test_sample_depth_is_exact_on_a_tilted_plane():
     xy = torch.stack([torch.rand(50, generator=g, dtype=torch.float64) * (W - 1),
                       torch.rand(50, generator=g, dtype=torch.float64) * (H - 1)]).unsqueeze(0)
     exact = c / (n @ (torch.linalg.inv(_K()) @ torch.cat([xy[0], torch.ones(1, 50, dtype=torch.float64)])))
-    got = sample_depth(depth, xy)
+    got, at = sample_depth(depth, xy)
+    assert torch.equal(at, xy)
     assert torch.allclose(got[0], exact, rtol=1e-12)
-    depth[0, 5, 5] = 0  # an invalid pixel invalidates samples that touch it, and only those
-    got = sample_depth(depth, torch.tensor([[[5.5, 7.0], [5.5, 7.0]]], dtype=torch.float64))
-    assert got[0, 0] == 0 and got[0, 1] > 0
+    # next to an invalid pixel or across a depth edge: the nearest pixel's depth, never a mix
+    depth[0, 5, 5] = 0
+    depth[0, 10, 10] *= 1.5
+    pts = torch.tensor([[[5.4, 5.6, 7.0, 9.7, 9.2], [5.4, 5.6, 7.0, 9.7, 9.4]]], dtype=torch.float64)
+    got, at = sample_depth(depth, pts)
+    got, at = got[0], at[0]
+    assert got[0] == 0  # nearest pixel (5, 5) is invalid
+    assert got[1] == depth[0, 6, 6] and at[:, 1].tolist() == [6, 6]  # the nearest pixel, not a mix
+    assert torch.equal(at[:, 2], pts[0, :, 2])  # far from both: bilinear at the point itself
+    assert got[3] == depth[0, 10, 10]  # the outlier is the nearest pixel
+    assert got[4] == depth[0, 9, 9]  # the outlier is a corner but not the nearest pixel
 
 
 def _fronto_plane_case(src_scale: float = 1.0):
@@ -91,7 +100,8 @@ def _rep(err, ddiff):
     err = torch.tensor(err, dtype=torch.float64)
     ddiff = torch.tensor(ddiff, dtype=torch.float64)
     S, N = err.shape
-    return Reprojection(torch.zeros(S, 2, N), torch.zeros(S, 3, N), err, ddiff, torch.isfinite(err))
+    return Reprojection(torch.zeros(S, 2, N), torch.zeros(S, 2, N), torch.zeros(S, 3, N), err, ddiff,
+                        torch.isfinite(err))
 
 
 def test_dynamic_agreement_levels():

@@ -57,6 +57,9 @@ class FusionConfig:
     """Merge the points inside each voxel of this size (world units); None = no merging."""
     mark_fused: bool = True
     """Mark the source pixels that a point was fused from, so they are not emitted again."""
+    average: bool = True
+    """Place a point at the mean of the reference's and the agreeing sources' 3D points (False:
+    at the reference pixel's own point; colour, normal and confidence are averaged either way)."""
 
     def validate(self) -> None:
         """Raise InputError for values no run can use."""
@@ -90,6 +93,9 @@ class FusedPoints:
     """(P,) uint32 number of views a point was fused from (the reference and the agreeing sources)."""
     vis_indices: np.ndarray
     """(V,) uint32 those views' indices into ``Scene.views``, point after point (V = vis_counts.sum())."""
+    origin: np.ndarray | None = None
+    """(P,2) int64 (reference view index, flat pixel index y * W + x) each point was made from;
+    None after voxel merging."""
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -98,15 +104,16 @@ class FusedPoints:
     def empty(cls, with_normals: bool) -> "FusedPoints":
         return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
                    np.zeros((0, 3), np.float32) if with_normals else None, np.zeros(0, np.float32),
-                   np.zeros(0, np.uint32), np.zeros(0, np.uint32))
+                   np.zeros(0, np.uint32), np.zeros(0, np.uint32), np.zeros((0, 2), np.int64))
 
     @classmethod
     def concatenate(cls, parts: list["FusedPoints"], with_normals: bool) -> "FusedPoints":
         if not parts:
             return cls.empty(with_normals)
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        origin = cat("origin") if all(p.origin is not None for p in parts) else None
         return cls(cat("xyz"), cat("rgb"), cat("normals") if with_normals else None, cat("confidence"),
-                   cat("vis_counts"), cat("vis_indices"))
+                   cat("vis_counts"), cat("vis_indices"), origin)
 
 
 @dataclass
@@ -310,10 +317,10 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
             continue
         A = agree[:, k]  # S,K
         count = 1.0 + A.sum(dim=0).to(dtype)  # K
-        xy = rep.src_xy[:, :, k]  # S,2,K
+        xy = rep.src_at[:, :, k]  # S,2,K   where each source's depth was read
         pk = torch.cat([pix[:, k], torch.ones_like(d[k]).unsqueeze(0)])  # 3,K
         X_ref = (K_inv @ pk) * d[k]  # 3,K   reference camera frame
-        X = _masked_mean(X_ref, rep.src_points[:, :, k], A, count)  # 3,K
+        X = _masked_mean(X_ref, rep.src_points[:, :, k], A, count) if conf.average else X_ref  # 3,K
         xyz = (R_ref_t @ (X - t_ref.unsqueeze(1))).T  # K,3   world
         col_src, _ = sample_bilinear(src_img, xy)  # S,3,K
         rgb = _masked_mean(flat_img[:, idx[k]].to(dtype), col_src, A, count)  # 3,K
@@ -349,6 +356,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
             confidence=cpt.cpu().numpy().astype(np.float32),
             vis_counts=(vis_mask.sum(dim=0)).cpu().numpy().astype(np.uint32),
             vis_indices=vis_flat.cpu().numpy().astype(np.uint32),
+            origin=np.stack([np.full(k.numel(), r, np.int64), idx[k].cpu().numpy().astype(np.int64)], 1),
         ))
         kept_total += int(k.numel())
     return FusedPoints.concatenate(out, want_normals), kept_total

@@ -2,7 +2,8 @@
 
 The round trip behind every depth-map fusion: a reference pixel ``p`` with depth ``d`` is lifted
 to 3D, projected into a source view at ``q``; the source's depth is read at ``q`` (bilinear in
-*inverse* depth, which is exact on planes), lifted back to 3D and projected into the reference.
+*inverse* depth, which is exact on planes, where the four neighbours agree; the nearest pixel
+across depth edges), lifted back to 3D and projected into the reference.
 The source *agrees* when that point lands close to ``p`` (reprojection error, pixels) at nearly
 the same depth (relative depth difference).
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 
 
 class Reprojection(NamedTuple):
@@ -22,8 +24,11 @@ class Reprojection(NamedTuple):
 
     src_xy: torch.Tensor
     """(S,2,N) where each reference point lands in each source (pixels)."""
+    src_at: torch.Tensor
+    """(S,2,N) the source position whose depth was read: ``src_xy``, or the nearest pixel centre
+    where the depth could not be interpolated (see :func:`sample_depth`)."""
     src_points: torch.Tensor
-    """(S,3,N) the sources' 3D points (lifted from ``src_xy`` with the sampled source depth),
+    """(S,3,N) the sources' 3D points (lifted from ``src_at`` with the sampled source depth),
     in the *reference camera* frame."""
     reproj_error: torch.Tensor
     """(S,N) distance in pixels between the reference pixel and ``src_points`` projected into it."""
@@ -34,23 +39,16 @@ class Reprojection(NamedTuple):
     source's point is in front of the reference. Errors where ``valid`` is false are +inf."""
 
 
-def _corners(xy: torch.Tensor, height: int, width: int):
-    """The 4 bilinear corners of sample positions xy (S,2,N).
+def _grid(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Pixel positions xy (S,2,N) -> grid_sample grid (S,1,N,2) (align_corners=True: pixel centres at +-1)."""
+    gx = xy[:, 0] * (2.0 / max(width - 1, 1)) - 1.0  # S,N
+    gy = xy[:, 1] * (2.0 / max(height - 1, 1)) - 1.0  # S,N
+    return torch.stack([gx, gy], dim=-1).unsqueeze(1)  # S,1,N,2
 
-    Returns (flat index (4,S,N) into an H*W image, clamped; weights (4,S,N); inside (4,S,N)).
-    A corner outside the image with a zero weight counts as inside (it does not contribute).
-    """
-    x, y = xy[:, 0], xy[:, 1]  # S,N
-    x0, y0 = torch.floor(x), torch.floor(y)
-    fx, fy = x - x0, y - y0
-    xs = torch.stack([x0, x0 + 1, x0, x0 + 1])  # 4,S,N
-    ys = torch.stack([y0, y0, y0 + 1, y0 + 1])  # 4,S,N
-    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])  # 4,S,N
-    inside = (xs >= 0) & (xs <= width - 1) & (ys >= 0) & (ys <= height - 1)
-    inside = inside | (w == 0)
-    xi = xs.clamp(0, width - 1).long()
-    yi = ys.clamp(0, height - 1).long()
-    return yi * width + xi, w, inside
+
+def _support_ok(support: torch.Tensor) -> torch.Tensor:
+    """Bilinear weight of the valid corners (S,N) -> ok: every corner with a non-zero weight is valid."""
+    return support > 1.0 - (1e-4 if support.dtype != torch.float64 else 1e-10)
 
 
 def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
@@ -59,39 +57,67 @@ def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
 
     maps (S,C,H,W), xy (S,2,N) pixel positions, valid (S,H,W) bool or None ->
     (values (S,C,N), ok (S,N) bool); integer maps (images) give values of xy's float dtype.
-    ``ok`` is false where a corner with a non-zero weight is
-    outside the image or not ``valid``; values there are meaningless (set to 0).
+    ``ok`` is false where a corner with a non-zero weight is outside the image or not
+    ``valid``; values there are meaningless (set to 0). Valid corners are renormalised, so a
+    value is the exact bilinear interpolation wherever ``ok``.
     """
     S, C, H, W = maps.shape
-    N = xy.shape[-1]
-    idx, w, inside = _corners(xy, H, W)  # 4,S,N
-    flat = maps.reshape(S, C, H * W)  # S,C,HW
     dtype = maps.dtype if maps.is_floating_point() else xy.dtype
-    out = torch.zeros(S, C, N, dtype=dtype, device=maps.device)
-    ok = inside.all(dim=0)  # S,N
-    for c in range(4):
-        out += w[c].unsqueeze(1).to(dtype) * torch.gather(
-            flat, 2, idx[c].unsqueeze(1).expand(S, C, N)).to(dtype)  # S,C,N
-        if valid is not None:
-            corner_valid = torch.gather(valid.reshape(S, H * W), 1, idx[c])  # S,N
-            ok &= corner_valid | (w[c] == 0)
-    out = torch.where(ok.unsqueeze(1), out, torch.zeros_like(out))
+    grid = _grid(xy.to(dtype), H, W)  # S,1,N,2
+    m = maps.to(dtype)
+    if valid is not None:
+        vf = valid.to(dtype).unsqueeze(1)  # S,1,H,W
+        m = m * vf  # S,C,H,W
+        support = F.grid_sample(vf, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, 0, 0]  # S,N
+    out = F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, :, 0]  # S,C,N
+    if valid is None:  # every pixel is valid: ok = inside the pixel-centre rectangle
+        x, y = xy[:, 0], xy[:, 1]
+        ok = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)  # S,N
+        return torch.where(ok.unsqueeze(1), out, torch.zeros_like(out)), ok
+    ok = _support_ok(support)  # S,N
+    out = torch.where(ok.unsqueeze(1), out / support.clamp(min=1e-12).unsqueeze(1), torch.zeros_like(out))
     return out, ok
 
 
-def sample_depth(depth: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Depth of S depth maps at S sets of points, interpolated bilinearly in inverse depth.
+def _gather(maps: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor) -> torch.Tensor:
+    """maps (S,H,W), integer positions xi, yi (S,N) inside the maps -> (S,N) values."""
+    S, H, W = maps.shape
+    return torch.gather(maps.reshape(S, H * W), 1, yi * W + xi)
 
-    depth (S,H,W) z-depth (0 = invalid), xy (S,2,N) -> (S,N) z-depth, 0 where any contributing
-    corner is invalid or outside the image. Inverse depth is affine in pixel coordinates on a
-    plane, so the samples of an exact depth map of a plane are exact.
+
+def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
+                 max_spread: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth of S depth maps at S sets of points, and the pixel position it belongs to.
+
+    depth (S,H,W) z-depth (0 = invalid), xy (S,2,N) -> (z-depth (S,N), 0 where none can be read;
+    position (S,2,N)). Where the four surrounding pixels are valid and their depths agree within
+    ``max_spread`` (relative), the depth is interpolated bilinearly in *inverse* depth (affine in
+    pixel coordinates on a plane, so samples of an exact depth map of a plane are exact) and the
+    position is ``xy``. Elsewhere (across a depth edge, next to invalid pixels or an outlier) it is
+    the nearest pixel's depth and that pixel's centre, so that no sample mixes two surfaces.
     """
+    S, H, W = depth.shape
     valid = depth > 0
-    inv = torch.where(valid, 1.0 / depth.clamp(min=torch.finfo(depth.dtype).tiny), torch.zeros_like(depth))
-    inv_s, ok = sample_bilinear(inv.unsqueeze(1), xy, valid)  # S,1,N ; S,N
-    inv_s = inv_s[:, 0]  # S,N
-    ok &= inv_s > 0
-    return torch.where(ok, 1.0 / inv_s.clamp(min=torch.finfo(depth.dtype).tiny), torch.zeros_like(inv_s))
+    tiny = torch.finfo(depth.dtype).tiny
+    inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))
+    inv_b, ok_b = sample_bilinear(inv.unsqueeze(1), xy, valid)  # S,1,N ; S,N
+    inv_b = inv_b[:, 0]  # S,N
+    x, y = xy[:, 0], xy[:, 1]
+    if H > 1 and W > 1:
+        # spread of the 2x2 block whose top-left corner is (floor x, floor y)
+        hi = F.max_pool2d(inv.unsqueeze(1), 2, stride=1)[:, 0]  # S,H-1,W-1   (invalid = 0)
+        lo = -F.max_pool2d(-torch.where(valid, inv, torch.full_like(inv, float("inf"))).unsqueeze(1), 2,
+                           stride=1)[:, 0]  # S,H-1,W-1   (invalid = +inf)
+        x0 = torch.floor(x).clamp(0, W - 2).long()
+        y0 = torch.floor(y).clamp(0, H - 2).long()
+        ok_b &= _gather(hi, x0, y0) <= _gather(lo, x0, y0) * (1.0 + max_spread)
+    xn, yn = torch.round(x), torch.round(y)
+    inside = (xn >= 0) & (xn <= W - 1) & (yn >= 0) & (yn <= H - 1)  # S,N
+    inv_n = _gather(inv, xn.clamp(0, W - 1).long(), yn.clamp(0, H - 1).long())  # S,N
+    inv_n = torch.where(inside, inv_n, torch.zeros_like(inv_n))
+    inv_s = torch.where(ok_b, inv_b, inv_n)  # S,N
+    at = torch.where(ok_b.unsqueeze(1), xy, torch.stack([xn, yn], dim=1))  # S,2,N
+    return torch.where(inv_s > 0, 1.0 / inv_s.clamp(min=tiny), torch.zeros_like(inv_s)), at
 
 
 def _apply(R: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
@@ -120,8 +146,8 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     z_src = X_src[:, 2]  # S,N
     p = K_src @ X_src  # S,3,N
     src_xy = p[:, :2] / z_src.clamp(min=1e-12).unsqueeze(1)  # S,2,N
-    d_src = sample_depth(src_depth, src_xy)  # S,N
-    src_h = torch.cat([src_xy, torch.ones_like(z_src).unsqueeze(1)], dim=1)  # S,3,N
+    d_src, at = sample_depth(src_depth, src_xy)  # S,N ; S,2,N
+    src_h = torch.cat([at, torch.ones_like(z_src).unsqueeze(1)], dim=1)  # S,3,N
     Xs_src = (torch.linalg.inv(K_src) @ src_h) * d_src.unsqueeze(1)  # S,3,N   source camera frame
     Xs_ref = R.transpose(1, 2) @ (Xs_src - t.unsqueeze(-1))  # S,3,N   reference camera frame
     z_back = Xs_ref[:, 2]  # S,N
@@ -131,7 +157,7 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     inf = torch.full_like(z_back, float("inf"))
     err = torch.where(valid, (back_xy - pix_ref.to(dtype).unsqueeze(0)).norm(dim=1), inf)  # S,N
     ddiff = torch.where(valid, (z_back - depth_ref).abs() / depth_ref, inf)  # S,N
-    return Reprojection(src_xy=src_xy, src_points=Xs_ref, reproj_error=err, depth_diff=ddiff,
+    return Reprojection(src_xy=src_xy, src_at=at, src_points=Xs_ref, reproj_error=err, depth_diff=ddiff,
                         valid=valid)
 
 

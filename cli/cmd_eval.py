@@ -1,0 +1,106 @@
+"""`mvsrecon eval depth|points`: metrics against ground truth, as a table and JSON."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from .app import app, console
+
+eval_app = typer.Typer(help="Compare depth maps or point clouds with ground truth.", no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+def _floats(text: Optional[str], option: str) -> list[float]:
+    from mvsrecon.errors import InputError
+
+    if not text:
+        return []
+    try:
+        return [float(t) for t in text.split(",") if t.strip()]
+    except ValueError as e:
+        raise InputError(f"{option} takes comma-separated numbers, got {text!r}", fix=f"e.g. {option} 0.01,0.05") from e
+
+
+def _fmt(v, pct: bool = False) -> str:
+    if v is None:
+        return "–"
+    return f"{100 * v:.2f} %" if pct else f"{v:.6g}"
+
+
+def _write_json(path: Optional[Path], data: dict) -> None:
+    if path is None:
+        return
+    from mvsrecon.io.atomic import write_json_atomic
+
+    write_json_atomic(path, data)
+    console.print(f"wrote {path}")
+
+
+@eval_app.command("depth")
+def depth_cmd(
+    pred: Path = typer.Argument(..., help="Predicted depth map (.pfm, COLMAP .bin, .npy) or a folder of them."),
+    gt: Path = typer.Argument(..., help="Ground-truth depth map or folder (files matched by image name)."),
+    rel: str = typer.Option("0.01,0.02,0.05", "--rel", help="Relative error thresholds (comma-separated)."),
+    abs_: Optional[str] = typer.Option(None, "--abs", help="Absolute error thresholds in depth units, e.g. 0.01,0.05."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the metrics as JSON here."),
+    per_image: bool = typer.Option(False, "--per-image", help="Print one row per image."),
+) -> None:
+    """abs-rel, RMSE, % within relative / absolute thresholds and completeness over pixels valid in both."""
+    from mvsrecon.eval import evaluate_depth
+
+    r = evaluate_depth(pred, gt, rel_thresholds=_floats(rel, "--rel"), abs_thresholds=_floats(abs_, "--abs"))
+    keys = (["abs_rel", "rmse", "mae"] + [f"within_rel_{t:g}" for t in r["rel_thresholds"]]
+            + [f"within_abs_{t:g}" for t in r["abs_thresholds"]] + ["completeness", "pixels"])
+    table = Table(title=f"depth: {r['images']} image(s)")
+    table.add_column("image")
+    for k in keys:
+        table.add_column(k.replace("within_", "<").replace("rel_", "rel ").replace("abs_", "abs "), justify="right")
+
+    def row(name: str, m: dict) -> list[str]:
+        return [name] + [str(m[k]) if k == "pixels" else _fmt(m[k], pct=k.startswith("within") or k == "completeness")
+                         for k in keys]
+
+    if per_image:
+        for m in r["per_image"]:
+            table.add_row(*row(m["name"], m))
+    table.add_row(*row("[bold]all[/]", r["overall"]))
+    console.print(table)
+    if r["unmatched_pred"] or r["unmatched_gt"]:
+        console.print(f"[yellow]unmatched:[/] {len(r['unmatched_pred'])} prediction(s), "
+                      f"{len(r['unmatched_gt'])} ground-truth map(s)")
+    _write_json(json_out, r)
+
+
+@eval_app.command("points")
+def points_cmd(
+    cloud: Path = typer.Argument(..., help="Point cloud to evaluate (PLY)."),
+    gt: Path = typer.Argument(..., help="Ground truth: PLY cloud or mesh, or a synthetic scene's gt/ folder."),
+    tau: Optional[float] = typer.Option(None, "--tau", help="Distance threshold of precision/recall/F-score "
+                                                            "(default 1 % of the synthetic extent or GT bbox diagonal)."),
+    bbox: Optional[str] = typer.Option(None, "--bbox", help="Crop both to xmin,ymin,zmin,xmax,ymax,zmax."),
+    max_dist: Optional[float] = typer.Option(None, "--max-dist", help="Leave distances above this out of the means "
+                                                                      "(DTU style)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the mesh surface sampling."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the metrics as JSON here."),
+) -> None:
+    """Accuracy and completeness (mean, median; DTU) and precision / recall / F-score at tau (Tanks and Temples)."""
+    from mvsrecon.eval import evaluate_points
+
+    box = _floats(bbox, "--bbox") or None
+    with console.status("computing distances"):
+        m = evaluate_points(cloud, gt, tau=tau, bbox=box, max_dist=max_dist, seed=seed)
+    table = Table(title=f"points: {cloud.name} vs {Path(m['gt']).name} ({m['gt_kind']})")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k in ("accuracy_mean", "accuracy_median", "completeness_mean", "completeness_median", "overall"):
+        table.add_row(k.replace("_", " "), _fmt(m[k]))
+    table.add_row("tau", f"{m['tau']:.6g} ({m['tau_source']})")
+    for k in ("precision", "recall", "fscore"):
+        table.add_row(k if k != "fscore" else "F-score", _fmt(m[k], pct=True))
+    table.add_row("points / GT points", f"{m['points']:,} / {m['gt_points']:,}")
+    table.add_row("accuracy measured to", m["accuracy_to"])
+    console.print(table)
+    _write_json(json_out, m)

@@ -1,0 +1,86 @@
+"""`mvsrecon fuse WORKSPACE`: fuse a depth workspace's maps into one coloured point cloud."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from .app import app, console
+
+
+def summary_table(summary: dict, out: Path) -> Table:
+    """The fusion summary (a FusionSummary as a dict, as stage.json stores it) as a table."""
+    n = max(1, int(summary.get("pixels", 0)))
+    table = Table(title="fusion", show_header=True)
+    table.add_column("")
+    table.add_column("count", justify="right")
+    table.add_column("of depth pixels", justify="right")
+    table.add_row("reference views", f"{summary.get('views', 0):,}", "")
+    if summary.get("views_without_depth"):
+        table.add_row("views without depth map", f"{summary['views_without_depth']:,}", "")
+    table.add_row("pixels with depth", f"{summary.get('pixels', 0):,}", "100.0 %")
+    for key, label in (("low_confidence", "below --conf"), ("already_fused", "already fused"),
+                       ("inconsistent", "failed consistency"), ("kept", "kept")):
+        v = int(summary.get(key, 0))
+        table.add_row(label, f"{v:,}", f"{100 * v / n:.1f} %")
+    table.add_row("points written", f"{summary.get('points', 0):,}", "")
+    table.add_row("time", f"{summary.get('seconds', 0.0):.1f} s on {summary.get('device', '?')}", "")
+    table.add_row("output", str(out), "")
+    return table
+
+
+@app.command("fuse")
+def fuse_cmd(
+    workspace: Path = typer.Argument(..., help="Depth workspace (the folder the depth stage wrote)."),
+    conf: float = typer.Option(0.5, "--conf", help="Minimum confidence of a reference pixel (0..1)."),
+    method: str = typer.Option("dynamic", "--method",
+                               help="Consistency check: dynamic (MVSFormer's Tanks-and-Temples setting) or static "
+                                    "(fixed thresholds, MVSFormer's DTU setting)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output PLY (default WORKSPACE/fusion/fused.ply); "
+                                                           "its .vis is written beside it."),
+    voxel: Optional[float] = typer.Option(None, "--voxel", help="Merge the points inside each voxel of this size."),
+    num_sources: int = typer.Option(10, "--num-sources", help="Source views checked per reference."),
+    pix_base: float = typer.Option(4.0, "--pix-base", help="dynamic: level-n reprojection threshold is n/pix-base px."),
+    depth_base: float = typer.Option(1300.0, "--depth-base",
+                                     help="dynamic: level-n relative depth threshold is n/depth-base."),
+    max_reproj: float = typer.Option(1.0, "--max-reproj", help="static: largest reprojection error (px)."),
+    max_depth_diff: float = typer.Option(0.01, "--max-depth-diff", help="static: largest relative depth difference."),
+    min_views: int = typer.Option(2, "--min-views", help="static: agreeing sources needed (reference not counted)."),
+    no_mark: bool = typer.Option(False, "--no-mark",
+                                 help="Do not mark fused source pixels (emits a surface point once per view)."),
+    device: str = typer.Option("auto", "--device", help="torch device: auto, cpu or cuda."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo a fusion made with other options."),
+) -> None:
+    """Check every depth map against its source views and fuse the consistent pixels into a PLY."""
+    from mvsrecon.fusion import FusionConfig, default_output, run_fusion
+    from mvsrecon.pipeline.stage import read_marker
+
+    config = FusionConfig(method=method, conf=conf, num_sources=num_sources, pix_base=pix_base,
+                          depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
+                          min_views=min_views, voxel=voxel, mark_fused=not no_mark)
+    out = out if out is not None else default_output(workspace)
+    skipped = {}
+    with Progress(TextColumn("[bold]fuse[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[points]:>12,} points"), TimeElapsedColumn(), TimeRemainingColumn(),
+                  console=console, transient=False) as bar:
+        task = None
+        totals = {"points": 0}
+
+        def progress(event: str, **info) -> None:
+            nonlocal task
+            if event == "start":
+                task = bar.add_task("views", total=info["total"], points=0)
+            elif event == "view" and task is not None:
+                totals["points"] += info["kept"]
+                bar.update(task, advance=1, description=info["name"], points=totals["points"])
+            elif event == "skipped":
+                skipped["marker"] = info.get("marker")
+
+        path = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=progress)
+    marker = read_marker(path.parent) or {}
+    if skipped:
+        console.print(f"[yellow]already fused with these options[/] → {path} (pass --overwrite to redo)")
+    console.print(summary_table(marker.get("summary", {}), path))

@@ -1,0 +1,106 @@
+"""Fusion of a synthetic scene's ground-truth depth (exact, then noisy with gross outliers),
+measured against the GT mesh; and the fusion stage end to end (stage.json, PLY, .vis)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mvsrecon.errors import StageConfigError, WorkspaceError
+from mvsrecon.eval import load_ground_truth, mesh_distances
+from mvsrecon.fusion import FusionConfig, fuse_scene, read_vis, run_fusion
+from mvsrecon.fusion.gt_workspace import gt_depth_workspace
+from mvsrecon.fusion.workspace import load_scene
+from mvsrecon.io.pfm import read_pfm
+from mvsrecon.io.ply import read_ply
+
+NOISE = 3e-4  # relative; the dynamic check keeps ~92 % of the verifiable pixels at this level with 6 views
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    from mvsrecon.synthetic import render_synthetic
+
+    root = tmp_path_factory.mktemp("synthetic")
+    render_synthetic(root / "scene", seed=0, views=6, size=(128, 96), progress=False)
+    gt_depth_workspace(root / "scene", root / "exact")
+    gt_depth_workspace(root / "scene", root / "noisy", noise=NOISE, outliers=0.05, seed=1)
+    info = json.loads((root / "scene" / "gt" / "scene.json").read_text())
+    return root, load_ground_truth(root / "scene" / "gt"), info
+
+
+def _dist(pts, gt):
+    return mesh_distances(pts.xyz, gt.points, gt.faces)
+
+
+def test_exact_depth_lands_on_the_gt_surface(synthetic):
+    root, gt, info = synthetic
+    scene = load_scene(root / "exact")
+    tol = info["mesh"]["tolerance"]  # the GT mesh approximates curved primitives within this
+    pts, summary = fuse_scene(FusionConfig(average=False), scene, root / "exact", device="cpu")
+    assert len(pts) > 5000 and summary.inconsistent < 0.5 * summary.pixels
+    assert _dist(pts, gt).max() <= tol + 1e-5 * gt.extent  # float32 rounding only
+    # averaging with the sources mixes neighbouring surface samples at creases: small, rare deviations
+    avg, _ = fuse_scene(FusionConfig(), scene, root / "exact", device="cpu")
+    d = _dist(avg, gt)
+    assert np.quantile(d, 0.99) < 5e-4 * gt.extent and d.mean() < 5e-5 * gt.extent
+
+
+def test_noise_and_outliers(synthetic):
+    root, gt, _ = synthetic
+    exact, _ = fuse_scene(FusionConfig(mark_fused=False), load_scene(root / "exact"), root / "exact", device="cpu")
+    scene = load_scene(root / "noisy")
+    pts, _ = fuse_scene(FusionConfig(conf=0.0, mark_fused=False), scene, root / "noisy", device="cpu")
+    # outliers carry confidence 0.3 in this workspace (kept in play by --conf 0)
+    outlier = {i: read_pfm(root / "noisy" / "confidence" / f"{v.name}.pfm").reshape(-1) < 0.5
+               for i, v in enumerate(scene.views)}
+    is_out = np.array([outlier[v][p] for v, p in pts.origin])
+    n_out = sum(int(m.sum()) for m in outlier.values())
+    assert n_out > 1000
+    assert is_out.sum() <= 0.01 * n_out  # >= 99 % of the outliers removed
+    # inliers: of the pixels that exact depth verifies, >= 90 % are still kept with noise
+    verifiable = {(int(v), int(p)) for v, p in exact.origin if not outlier[int(v)][p]}
+    kept = {(int(v), int(p)) for v, p in pts.origin} & verifiable
+    assert len(kept) >= 0.9 * len(verifiable)
+    # the kept points are closer to the surface than the input noise, E|N(0, NOISE * depth)|
+    depth = np.array([read_pfm(root / "exact" / "depth" / f"{scene.views[v].name}.pfm").reshape(-1)[p]
+                      for v, p in pts.origin[::50]])
+    noise_level = NOISE * depth.mean() * np.sqrt(2 / np.pi)
+    assert _dist(pts, gt)[~is_out].mean() < noise_level
+
+
+def test_run_fusion_stage(synthetic, tmp_path):
+    root, _, _ = synthetic
+    ws = root / "exact"
+    out = tmp_path / "fused" / "fused.ply"
+    events = []
+    path = run_fusion(FusionConfig(), ws, out, device="cpu", progress=lambda e, **kw: events.append(e))
+    assert path == out and events[0] == "start" and events[-1] == "end"
+    cloud = read_ply(out)
+    marker = json.loads((out.parent / "stage.json").read_text())
+    assert marker["stage"] == "fusion" and marker["complete"]
+    assert len(cloud["xyz"]) == marker["summary"]["points"] > 0
+    assert {"normals", "rgb", "confidence", "num_views"} <= set(cloud)
+    vis = read_vis(out.with_name("fused.ply.vis"))
+    assert len(vis) == len(cloud["xyz"])
+    assert all(len(v) == n for v, n in zip(vis[:100], cloud["num_views"][:100]))
+    assert max(int(v.max()) for v in vis) < 6
+    # same config: skipped; different config: refused unless --overwrite
+    events.clear()
+    run_fusion(FusionConfig(), ws, out, device="cpu", progress=lambda e, **kw: events.append(e))
+    assert events == ["skipped"]
+    with pytest.raises(StageConfigError, match="conf"):
+        run_fusion(FusionConfig(conf=0.9), ws, out, device="cpu")
+    run_fusion(FusionConfig(conf=0.9), ws, out, device="cpu", overwrite=True)
+    assert json.loads((out.parent / "stage.json").read_text())["config"]["fusion"]["conf"] == 0.9
+    # never into the depth stage's own folder marker
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "stage.json").write_text(json.dumps({"stage": "depth"}))
+    with pytest.raises(WorkspaceError, match="'depth' stage"):
+        run_fusion(FusionConfig(), ws, tmp_path / "other" / "fused.ply", device="cpu", overwrite=True)
+
+
+def test_not_a_workspace(tmp_path):
+    with pytest.raises(WorkspaceError, match="no scene.json"):
+        run_fusion(FusionConfig(), tmp_path, device="cpu")
