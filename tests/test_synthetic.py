@@ -310,6 +310,16 @@ def test_sparse_model_loads_and_points_are_truly_visible(ws, gt):
     assert min(len(p.track.elements) for p in rec.points3D.values()) >= 2
 
 
+def test_workspace_is_accepted_as_it_is(ws, gt):
+    importer = pytest.importorskip("mvsrecon.scene.importer")
+    info, cams = gt
+    scene = importer.import_workspace(ws)
+    assert [v.name for v in scene.views] == [c["name"] for c in cams]
+    for v, c in zip(scene.views, cams):
+        assert np.allclose(v.K, c["K"], atol=1e-9) and np.allclose(v.T, c["T"], atol=1e-9)
+    assert len(scene.points) == info["sparse"]["points"]
+
+
 def test_texture_is_photo_consistent_and_rich(gt):
     """Colours agree across views at true correspondences (and not at wrong ones), and the
     images have texture everywhere a 7x7 NCC window would look."""

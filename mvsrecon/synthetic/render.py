@@ -147,7 +147,7 @@ def _edge_pixels(hits: Hits) -> np.ndarray:
         b = [slice(None), slice(None)]
         a[axis], b[axis] = slice(0, -1), slice(1, None)
         a, b = tuple(a), tuple(b)
-        diff = (prim[a] != prim[b]) | (np.einsum("ijk,ijk->ij", n[a], n[b]) < 0.999)
+        diff = (prim[a] != prim[b]) | (np.einsum("ijk,ijk->ij", n[a], n[b]) < 0.995)  # > ~6 deg: a crease
         edge[a] |= diff
         edge[b] |= diff
     return edge
