@@ -318,7 +318,11 @@ def call_cancellable(fn: Callable[..., Any], *args: Any, cancellable: bool = Tru
 
 @contextlib.contextmanager
 def colmap_log(log_dir: str | Path) -> Iterator[Path]:
-    """Send COLMAP's log to ``log_dir/colmap.log.<time>`` instead of the terminal."""
+    """Send COLMAP's log to ``log_dir/colmap.log.<time>`` instead of the terminal.
+
+    glog keeps writing to that file after the block (it cannot be pointed back to no file);
+    only the terminal settings are restored.
+    """
     pycolmap = _pycolmap()
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,6 @@ renaming finished temporary folders, and a rerun of an unfinished stage deletes 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import shutil
 import time
 from pathlib import Path
@@ -33,6 +32,7 @@ from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeEl
 from rich.table import Table
 
 from .. import sfm
+from ..config import to_dict
 from ..errors import InputError, StageConfigError, WorkspaceError
 from ..scene.prepare import PrepareConfig, prepare_scene
 from .stage import MARKER, check_stage, read_marker, write_marker
@@ -234,20 +234,6 @@ def sfm_summary_table(summary: dict) -> Table:
 # ----------------------------------------------------------------------------- prepare stage
 
 
-def workspace_fingerprint(root: str | Path) -> str:
-    """sha256 of the model files (or cams and pair.txt) of a workspace, to notice a changed input."""
-    root = Path(root)
-    h = hashlib.sha256()
-    files = sorted(p for p in root.rglob("*") if p.is_file() and (
-        p.suffix in (".bin", ".txt") and p.parent.name in ("sparse", "0", "cams") or p.name == "pair.txt"))
-    for p in files:
-        if "stereo" in p.parts:
-            continue
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
-
-
 def run_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path, *, overwrite: bool = False,
                 console: Console | None = None) -> Path:
     """Depth ranges and source views of ``workspace``'s views, written in MVSNet format to ``out``.
@@ -257,15 +243,16 @@ def run_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path, *, 
     folder. Returns ``out``, which :func:`mvsrecon.io.mvsnet.load_mvsnet_scene` reads.
     """
     from ..io.mvsnet import save_mvsnet_scene  # noqa: PLC0415
-    from ..scene.importer import import_workspace, resolve_workspace  # noqa: PLC0415
+    from ..scene.importer import find_workspace, import_workspace, workspace_fingerprint  # noqa: PLC0415
 
     conf.validate()
     workspace, out = Path(workspace), Path(out)
-    kind, root = resolve_workspace(workspace)
+    ws = find_workspace(workspace)
+    kind, root = ws.kind, ws.root
     if out.resolve() == root.resolve():
         raise InputError("the prepared scene cannot be written into the workspace it is read from", out,
                          "choose another output folder")
-    stage_conf = {**conf.__dict__, "input_workspace": workspace_fingerprint(root)}
+    stage_conf = {**to_dict(conf), "input_workspace": workspace_fingerprint(ws)}
     state = check_stage(out, PREPARE_STAGE, stage_conf, overwrite=overwrite)
     if state.done and (out / "pair.txt").is_file():
         return out

@@ -132,13 +132,26 @@ def detect_workspace(path: str | Path) -> str:
     return find_workspace(path).kind
 
 
-def _model_fingerprint(model_dir: Path) -> str:
+def _files_digest(files: list[Path], root: Path) -> str:
     h = hashlib.sha256()
-    for p in sorted(model_dir.iterdir()):
-        if p.is_file() and p.suffix in (".bin", ".txt"):
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
+    for p in files:
+        h.update(str(p.relative_to(root)).encode() + b"\0")
+        h.update(p.read_bytes())
     return h.hexdigest()[:16]
+
+
+def _model_fingerprint(model_dir: Path) -> str:
+    return _files_digest(sorted(p for p in model_dir.iterdir() if p.is_file() and p.suffix in (".bin", ".txt")),
+                         model_dir)
+
+
+def workspace_fingerprint(ws: Workspace) -> str:
+    """sha256 (16 hex digits) of what defines a workspace's cameras: its COLMAP model files, or
+    an MVSNet folder's cam files and pair.txt. Changes when the reconstruction is redone."""
+    if ws.model_dir is not None:
+        return _model_fingerprint(ws.model_dir)
+    files = sorted((ws.root / "cams").glob("*_cam.txt")) + [ws.root / "pair.txt"]
+    return _files_digest(files, ws.root)
 
 
 def undistorted_workspace(ws: Workspace, target: Path, *, num_threads: int = -1) -> Path:
