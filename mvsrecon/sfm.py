@@ -39,6 +39,7 @@ MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
 EXHAUSTIVE_WARN_IMAGES = 300
 """Above this many images exhaustive matching gets slow (n²/2 pairs): the stage warns."""
+NOT_AN_IMAGE = "not an image file"
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 """Camera models without lens distortion; every other model is undistorted before MVS."""
 
@@ -229,7 +230,7 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
 
     folder = Path(folder)
     images, others = list_images(folder)
-    skipped = [(p.name, "not an image file") for p in others]
+    skipped = [(p.name, NOT_AN_IMAGE) for p in others]
     names: list[str] = []
     duplicates: list[tuple[str, str]] = []
     sizes: dict[str, tuple[int, int]] = {}

@@ -152,6 +152,7 @@ def test_interrupted_or_failed_run_resumes_and_leaves_nothing_trusted(synthetic,
     (images / "notes.txt").write_text("not a photo")
     (images / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 definitely not a jpeg")
     shutil.copy(images / "0003.png", images / "0003_copy.png")
+    (images / "raw").mkdir()
     out = tmp_path / "out"
     conf = sfm.SfMConfig(num_threads=THREADS)
 
@@ -175,7 +176,10 @@ def test_interrupted_or_failed_run_resumes_and_leaves_nothing_trusted(synthetic,
     summary = stage_summary(out)
     assert {s["name"] for s in summary["skipped"]} == {"notes.txt", "broken.jpg"}
     assert summary["duplicates"] == [{"name": "0003_copy.png", "identical_to": "0003.png"}]
-    assert any("broken.jpg" in w for w in summary["warnings"])
+    warnings = "\n".join(summary["warnings"])
+    assert "broken.jpg" in warnings and "0003_copy.png: identical to 0003.png" in warnings
+    assert "1 file(s) that are not photos mvsrecon reads: notes.txt" in warnings
+    assert "sub-folders are not searched for photos: raw" in warnings
     assert summary["registered"] == 10
 
 

@@ -138,10 +138,7 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
         n_files = sum(1 for p in images.iterdir() if p.is_file())
         with steps.step("checking images", total=n_files) as advance:
             image_set = sfm.collect_images(images, out, on_image=advance)
-        for name, reason in image_set.skipped:
-            warnings.append(f"skipped {name}: {reason}")
-        for name, original in image_set.duplicates:
-            warnings.append(f"skipped {name}: identical to {original}")
+        warnings += _input_warnings(images, image_set)
         if image_set.rotated:
             warnings.append(f"{len(image_set.rotated)} photo(s) with an EXIF rotation were written upright "
                             f"into {out / 'images_upright'} (COLMAP ignores EXIF orientation)")
@@ -198,6 +195,23 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
     }
     write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
     return out
+
+
+def _input_warnings(images: Path, image_set: sfm.ImageSet) -> list[str]:
+    """One line per kind of file left out: other files (grouped), unreadable photos, duplicates."""
+    from ..io.images import IMAGE_EXTENSIONS  # noqa: PLC0415
+
+    warnings = []
+    others = [n for n, r in image_set.skipped if r == sfm.NOT_AN_IMAGE]
+    if others:
+        warnings.append(f"skipped {len(others)} file(s) that are not photos mvsrecon reads: "
+                        f"{sfm._name_list(others, 6)} (supported: {', '.join(IMAGE_EXTENSIONS)})")
+    warnings += [f"skipped {n}: {r}" for n, r in image_set.skipped if r != sfm.NOT_AN_IMAGE]
+    warnings += [f"skipped {n}: identical to {o}" for n, o in image_set.duplicates]
+    folders = sorted(p.name for p in images.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if folders:
+        warnings.append(f"sub-folders are not searched for photos: {sfm._name_list(folders, 6)}")
+    return warnings
 
 
 def _camera_hints(conf: sfm.SfMConfig, image_set: sfm.ImageSet, report: sfm.DatabaseReport) -> list[str]:
