@@ -27,7 +27,7 @@ def _floats(text: Optional[str], option: str) -> list[float]:
 def _fmt(v, pct: bool = False) -> str:
     if v is None:
         return "–"
-    return f"{100 * v:.2f} %" if pct else f"{v:.6g}"
+    return f"{100 * v:.1f}%" if pct else f"{v:.4g}"
 
 
 def _write_json(path: Optional[Path], data: dict) -> None:
@@ -37,6 +37,15 @@ def _write_json(path: Optional[Path], data: dict) -> None:
 
     write_json_atomic(path, data)
     console.print(f"wrote {path}")
+
+
+def _label(key: str) -> str:
+    """Row titles: within_rel_0.01 -> 'rel. error < 1%', within_abs_0.05 -> 'abs. error < 0.05'."""
+    if key.startswith("within_rel_"):
+        return f"rel. error < {100 * float(key[len('within_rel_'):]):g}%"
+    if key.startswith("within_abs_"):
+        return f"abs. error < {key[len('within_abs_'):]}"
+    return {"abs_rel": "abs rel", "completeness": "completeness", "rmse": "RMSE", "mae": "MAE"}.get(key, key)
 
 
 @eval_app.command("depth")
@@ -54,20 +63,25 @@ def depth_cmd(
     r = evaluate_depth(pred, gt, rel_thresholds=_floats(rel, "--rel"), abs_thresholds=_floats(abs_, "--abs"))
     keys = (["abs_rel", "rmse", "mae"] + [f"within_rel_{t:g}" for t in r["rel_thresholds"]]
             + [f"within_abs_{t:g}" for t in r["abs_thresholds"]] + ["completeness", "pixels"])
-    table = Table(title=f"depth: {r['images']} image(s)")
-    table.add_column("image")
+
+    def cell(m: dict, k: str) -> str:
+        return f"{m[k]:,}" if k == "pixels" else _fmt(m[k], pct=k.startswith("within") or k == "completeness")
+
+    table = Table(title=f"depth ({r['images']} images)")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
     for k in keys:
-        table.add_column(k.replace("within_", "<").replace("rel_", "rel ").replace("abs_", "abs "), justify="right")
-
-    def row(name: str, m: dict) -> list[str]:
-        return [name] + [str(m[k]) if k == "pixels" else _fmt(m[k], pct=k.startswith("within") or k == "completeness")
-                         for k in keys]
-
-    if per_image:
-        for m in r["per_image"]:
-            table.add_row(*row(m["name"], m))
-    table.add_row(*row("[bold]all[/]", r["overall"]))
+        table.add_row(_label(k), cell(r["overall"], k))
     console.print(table)
+    if per_image:
+        short = ["abs_rel", "rmse", keys[3] if len(keys) > 3 else "mae", "completeness", "pixels"]
+        rows = Table(title="per image")
+        rows.add_column("image", no_wrap=True, overflow="ellipsis", max_width=24)
+        for k in short:
+            rows.add_column(_label(k), justify="right")
+        for m in r["per_image"]:
+            rows.add_row(m["name"], *[cell(m, k) for k in short])
+        console.print(rows)
     if r["unmatched_pred"] or r["unmatched_gt"]:
         console.print(f"[yellow]unmatched:[/] {len(r['unmatched_pred'])} prediction(s), "
                       f"{len(r['unmatched_gt'])} ground-truth map(s)")

@@ -1,0 +1,62 @@
+"""`mvsrecon fuse`, `eval depth|points` and `mesh` end to end on the analytic plane workspace."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cli.main import main
+from fusion_scene import make_workspace
+from mvsrecon.io.ply import read_ply, write_mesh_ply
+from mvsrecon.scene.io import save_scene_json
+
+
+@pytest.fixture
+def plane_ws(tmp_path):
+    ws = tmp_path / "ws"
+    scene, _ = make_workspace(ws, n=5, noise=5e-4, seed=4)
+    scene.views = [v for v in scene.views]
+    save_scene_json(scene, ws / "scene.json")
+    return ws
+
+
+def test_fuse_eval_mesh_commands(plane_ws, tmp_path, capsys):
+    out = tmp_path / "fused" / "cloud.ply"
+    main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu"])
+    text = capsys.readouterr().out
+    assert out.is_file() and out.with_name("cloud.ply.vis").is_file()
+    assert "points written" in text and "failed consistency" in text
+    main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu"])
+    assert "already fused" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["fuse", str(plane_ws), "--out", str(out), "--conf", "0.9", "--device", "cpu"])
+    assert e.value.code == 2 and "--overwrite" in capsys.readouterr().err
+
+    # the plane z = 0 as a GT mesh
+    gt = tmp_path / "gt.ply"
+    write_mesh_ply(gt, np.array([[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]))
+    js = tmp_path / "points.json"
+    main(["eval", "points", str(out), str(gt), "--tau", "0.01", "--json", str(js)])
+    text = capsys.readouterr().out
+    m = json.loads(js.read_text())
+    assert "F-score" in text and m["precision"] > 0.99 and m["accuracy_mean"] < 1e-3
+    assert m["points"] == len(read_ply(out)["xyz"])
+
+    js = tmp_path / "depth.json"
+    main(["eval", "depth", str(plane_ws / "depth"), str(plane_ws / "depth"), "--abs", "0.01", "--json", str(js)])
+    d = json.loads(js.read_text())
+    assert d["images"] == 5 and d["overall"]["abs_rel"] == 0.0 and d["overall"]["within_abs_0.01"] == 1.0
+    assert "RMSE" in capsys.readouterr().out
+
+    main(["mesh", str(out), "--depth", "5", "--trim", "0.1"])
+    assert (out.parent / "mesh.ply").is_file() and "faces" in capsys.readouterr().out
+
+
+def test_fuse_command_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["fuse", str(tmp_path), "--device", "cpu"])
+    assert e.value.code == 2 and "no scene.json" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "points", str(tmp_path / "none.ply"), str(tmp_path)])
+    assert e.value.code == 2
