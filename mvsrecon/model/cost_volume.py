@@ -86,14 +86,14 @@ class CostAccumulator:
     """
 
     def __init__(self, ref_feat: torch.Tensor, hypotheses: torch.Tensor, ref_proj: torch.Tensor, groups: int,
-                 visibility: VisibilityNet, chunk_elements: int = 1 << 22, keep_weights: bool = False,
+                 visibility: VisibilityNet, chunk_elements: int = 1 << 23, keep_weights: bool = False,
                  with_similarity: bool = True):
         B, C, H, W = ref_feat.shape
         self.B, self.C, self.G, self.H, self.W = B, C, groups, H, W
         self.D = hypotheses.shape[1]
         self.ref = ref_feat.float().reshape(B, groups, C // groups, 1, H, W)  # B,G,Cg,1,H,W
-        norm = torch.linalg.vector_norm(self.ref, dim=1, keepdim=True).clamp_min(1e-12)  # B,1,Cg,1,H,W
-        self.ref_unit = self.ref / norm  # B,G,Cg,1,H,W
+        ref_norm = torch.sqrt((self.ref * self.ref).sum(dim=1)).clamp_min(1e-12)  # B,Cg,1,H,W
+        self.inv_ref_norm = 1.0 / ref_norm  # B,Cg,1,H,W
         self.hypotheses = hypotheses.float()  # B,D,H,W
         self.ref_proj_inv = torch.inverse(projection_4x4(ref_proj.float()))  # B,4,4
         self.visibility = visibility
@@ -117,12 +117,14 @@ class CostAccumulator:
             warped = F.grid_sample(src_feat, grid[:, d0 * H:d1 * H], mode="bilinear", padding_mode="zeros",
                                    align_corners=True)  # B,C,d*H,W
             warped = warped.reshape(B, G, C // G, d1 - d0, H, W)  # B,G,Cg,d,H,W
-            corr[:, :, d0:d1] = (self.ref * warped).mean(dim=2)  # B,G,d,H,W
+            prod = self.ref * warped  # B,G,Cg,d,H,W
+            corr[:, :, d0:d1] = prod.mean(dim=2)  # B,G,d,H,W
             if sim is not None:
-                w_norm = torch.linalg.vector_norm(warped, dim=1).clamp_min(1e-12)  # B,Cg,d,H,W
-                dot = (self.ref_unit * warped).sum(dim=1)  # B,Cg,d,H,W
-                sim[:, d0:d1] = (dot / w_norm).mean(dim=1)  # B,d,H,W
-            del warped
+                # Σ_g (ref/|ref|_G)(warped/|warped|_G), averaged over the Cg channels of a group
+                dot = prod.sum(dim=1).mul_(self.inv_ref_norm)  # B,Cg,d,H,W
+                w_norm = warped.square_().sum(dim=1).sqrt_().clamp_min_(1e-12)  # B,Cg,d,H,W
+                sim[:, d0:d1] = dot.div_(w_norm).mean(dim=1)  # B,d,H,W
+            del prod, warped
         return corr, sim
 
     def add(self, src_feat: torch.Tensor, src_proj: torch.Tensor) -> None:

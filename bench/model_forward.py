@@ -1,0 +1,234 @@
+"""Time and peak memory of one MVSFormer forward, per variant, size and number of source views.
+
+Every configuration runs in a fresh subprocess, so each peak (``VmHWM`` from
+/proc/self/status: the process's resident-set high-water mark, baseline included) is
+independent of the others. Weights are random (timing does not depend on them); the scene is
+a synthetic ring of cameras around the reference.
+
+    python bench/model_forward.py                                   # both variants, 512x640, 4/10/20 sources
+    python bench/model_forward.py --variants mvsformer-p --sources 4 20 --policies hybrid cache
+    python bench/model_forward.py --sizes 1024x1280 --sources 10 --device cuda
+    python bench/model_forward.py --fit-memory 24 --variants mvsformer   # largest size under 24 GiB
+
+``--policies`` picks how source features are kept between cascade stages (see
+``mvsrecon/model/sources.py``); ``official-call`` runs the official call signature (all views in
+one tensor, every source's features cached), i.e. our network used the way the official code is.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+
+
+def _vm_hwm_mb() -> float:
+    """Peak resident set size of this process in MB (VmHWM), or ru_maxrss where /proc is absent."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource  # noqa: PLC0415
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _scene(num_sources: int, height: int, width: int):
+    """Reference at the origin and sources on a ring 0.1 away, looking at depth ~1.6 (proj at image res)."""
+    import numpy as np  # noqa: PLC0415
+    f = 0.8 * width
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float32)
+    poses = [np.eye(4, dtype=np.float32)]
+    for i in range(num_sources):
+        a = 2 * math.pi * i / max(1, num_sources)
+        c = np.array([0.1 * math.cos(a), 0.1 * math.sin(a), 0.0])
+        yaw, pitch = -c[0] / 1.6, c[1] / 1.6
+        Ry = np.array([[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0], [-math.sin(yaw), 0, math.cos(yaw)]])
+        Rx = np.array([[1, 0, 0], [0, math.cos(pitch), -math.sin(pitch)], [0, math.sin(pitch), math.cos(pitch)]])
+        R = Rx @ Ry
+        T = np.eye(4, dtype=np.float32)
+        T[:3, :3], T[:3, 3] = R, -R @ c
+        poses.append(T)
+    return K, poses
+
+
+def child(args) -> None:
+    """One configuration: build, (warm up), time ``--repeats`` forwards, print one JSON line."""
+    import torch  # noqa: PLC0415
+
+    from mvsrecon.model import build_mvsformer, make_proj  # noqa: PLC0415
+
+    torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    if dev.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    H, W = args.height, args.width
+    S = args.num_sources
+    torch.manual_seed(0)
+    model = build_mvsformer(args.variant).to(dev)
+    K, poses = _scene(S, H, W)
+    projs = [make_proj(K, T, device=dev) for T in poses]
+    gen = torch.Generator().manual_seed(1)
+    base_images = [torch.randn(1, 3, H, W, generator=gen) for _ in range(2)]
+    base_mb = _vm_hwm_mb()
+
+    class LazySources:
+        """Sources made on access (as a loader reading from disk would), none held between accesses."""
+
+        def __len__(self):
+            return S
+
+        def __getitem__(self, i):
+            return base_images[1].roll(i * 7, dims=-1).to(dev), projs[i + 1]
+
+    def forward():
+        with torch.inference_mode():
+            if args.policy == "official-call":
+                imgs = torch.stack([base_images[0]] + [base_images[1].roll(i * 7, dims=-1) for i in range(S)],
+                                   dim=1).to(dev)  # 1,V,3,H,W
+                proj = {}
+                for s in range(1, 5):
+                    p = torch.cat(projs, dim=0).unsqueeze(0).clone()  # 1,V,2,4,4
+                    p[:, :, 1, :2, :] *= 2.0 ** (s - 4)
+                    proj[f"stage{s}"] = p
+                dv = torch.linspace(1.0, 2.2, 192, device=dev).unsqueeze(0)
+                out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], autocast_dtype=args.amp_dtype)
+            else:
+                out = model.infer(base_images[0].to(dev), projs[0], LazySources(), 1.0, 2.2,
+                                  source_features=args.policy, autocast_dtype=args.amp_dtype)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            return out
+
+    times = []
+    for r in range(args.warmup + args.repeats):
+        t0 = time.perf_counter()
+        out = forward()
+        if r >= args.warmup:
+            times.append(time.perf_counter() - t0)
+        del out
+    res = dict(variant=args.variant, H=H, W=W, sources=S, policy=args.policy, threads=args.threads,
+               device=args.device, seconds=min(times), seconds_all=times, peak_mb=_vm_hwm_mb(),
+               baseline_mb=base_mb)
+    if dev.type == "cuda":
+        res["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
+    print("RESULT " + json.dumps(res), flush=True)
+
+
+def run_config(args, variant, H, W, S, policy) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
+           "--width", str(W), "--num-sources", str(S), "--policy", policy, "--threads", str(args.threads),
+           "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup)]
+    if args.amp:
+        cmd += ["--amp", args.amp]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    for line in p.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    return dict(variant=variant, H=H, W=W, sources=S, policy=policy, error=(p.stderr.strip().splitlines() or ["?"])[-1])
+
+
+def _row(r: dict) -> str:
+    if "error" in r:
+        return f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | error: {r['error']} | | |"
+    extra = f" (GPU {r['cuda_peak_mb']:.0f})" if "cuda_peak_mb" in r else ""
+    return (f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | {r['seconds']:.2f} | "
+            f"{r['peak_mb']:.0f}{extra} | {r['baseline_mb']:.0f} |")
+
+
+def machine_line(args) -> str:
+    import torch  # noqa: PLC0415
+    dev = args.device
+    if dev.startswith("cuda") and torch.cuda.is_available():
+        dev += f" ({torch.cuda.get_device_name(0)})"
+    return (f"machine: {_cpu_model()}, {os.cpu_count()} cores visible, {args.threads} torch threads, "
+            f"torch {torch.__version__}, python {platform.python_version()}, device {dev}")
+
+
+def fit_memory(args, variant: str, policy: str, S: int) -> None:
+    """Largest 4:5 size (multiples of 64) whose peak stays under ``--fit-memory`` GiB.
+
+    Peak memory is affine in the pixel count at fixed views, so two measured sizes give the
+    line; the predicted size is then measured to confirm (and stepped down if it is over).
+    """
+    budget = args.fit_memory * 1024.0
+    probes = [(512, 640), (768, 960)]
+    pts = [run_config(args, variant, h, w, S, policy) for h, w in probes]
+    for r in pts:
+        print(_row(r), flush=True)
+    (p0, m0), (p1, m1) = [(r["H"] * r["W"], r["peak_mb"]) for r in pts]
+    slope = (m1 - m0) / (p1 - p0)
+    pixels = p0 + (budget - m0) / slope
+    k = int(math.sqrt(pixels / (64 * 80)))  # H = 64k, W = 80k
+    while k > 0:
+        h, w = 64 * k, 80 * k
+        r = run_config(args, variant, h, w, S, policy)
+        print(_row(r) + f"  predicted {m0 + slope * (h * w - p0):.0f} MB", flush=True)
+        if "error" not in r and r["peak_mb"] <= budget:
+            print(f"largest 4:5 size under {args.fit_memory} GiB for {variant} ({S} sources, {policy}): {h}x{w}")
+            return
+        k -= 1
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variants", nargs="+", default=["mvsformer", "mvsformer-p"])
+    ap.add_argument("--sizes", nargs="+", default=["512x640"], help="HxW, e.g. 512x640 1200x1600")
+    ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20])
+    ap.add_argument("--policies", nargs="+", default=["hybrid"],
+                    help="source-feature policies: hybrid, cache, recompute, official-call")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--amp", default=None, choices=[None, "bfloat16", "float16"])
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
+                    help="find the largest 4:5 size whose peak fits in GIB (uses the first --sources and --policies)")
+    # child-only
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--variant", help=argparse.SUPPRESS)
+    ap.add_argument("--height", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--width", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--num-sources", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--policy", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        import torch  # noqa: PLC0415
+        args.amp_dtype = getattr(torch, args.amp) if args.amp else None
+        child(args)
+        return
+    print(machine_line(args))
+    print("peak = VmHWM of a fresh process per row (baseline: after building the model, before the first forward)")
+    print("| variant | size | sources | policy | s / forward | peak MB | baseline MB |")
+    print("|---|---|---|---|---|---|---|")
+    if args.fit_memory:
+        for v in args.variants:
+            fit_memory(args, v, args.policies[0], args.sources[0])
+        return
+    for v in args.variants:
+        for size in args.sizes:
+            H, W = (int(x) for x in size.lower().split("x"))
+            for policy in args.policies:
+                for S in args.sources:
+                    print(_row(run_config(args, v, H, W, S, policy)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
