@@ -30,6 +30,7 @@ from typing import Any, Iterator
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from .. import sfm
 from ..config import to_dict
@@ -45,6 +46,15 @@ _SFM_OUTPUTS = ("database.db", "sparse", "dense", "logs", "images_upright", ".ma
 # ----------------------------------------------------------------------------- progress
 
 
+class _StatusColumn(SpinnerColumn):
+    """A spinner while a step runs, then a green tick, or a red cross for a failed step."""
+
+    def render(self, task):  # noqa: ANN001
+        if task.fields.get("failed"):
+            return Text("✗", style="red")
+        return super().render(task)
+
+
 class Steps:
     """A rich progress display with one line per step: spinner, elapsed time, then a tick.
 
@@ -56,7 +66,8 @@ class Steps:
     def __init__(self, console: Console | None = None):
         self.console = console or Console(stderr=True)
         self.times: dict[str, float] = {}
-        self.progress = Progress(SpinnerColumn(finished_text="[green]✓[/]"), TextColumn("{task.description}"),
+        self.progress = Progress(_StatusColumn(finished_text=Text("✓", style="green")),
+                                 TextColumn("{task.description}"),
                                  BarColumn(), TextColumn("{task.fields[count]}"), TimeElapsedColumn(),
                                  console=self.console, transient=False)
 
@@ -69,7 +80,7 @@ class Steps:
 
     @contextlib.contextmanager
     def step(self, name: str, total: int | None = None) -> Iterator[Any]:
-        task = self.progress.add_task(name, total=total, count=f"0/{total}" if total else "")
+        task = self.progress.add_task(name, total=total, count=f"0/{total}" if total else "", failed=False)
         start = time.perf_counter()
         done = [0]
 
@@ -80,7 +91,7 @@ class Steps:
         try:
             yield advance
         except BaseException:
-            self.progress.update(task, description=f"[red]✗ {name}[/]")
+            self.progress.update(task, description=f"[red]{name}[/]", failed=True)
             self.progress.stop_task(task)
             raise
         finally:
