@@ -8,7 +8,9 @@ The steps, each a function the SfM stage (:mod:`mvsrecon.pipeline.sfm_stage`) ca
    applies it; upright copies make both see the same pixels).
 2. :func:`extract_features` - SIFT into the COLMAP database. COLMAP skips images whose
    keypoints and descriptors are already in the database, so an interrupted extraction resumes
-   where it stopped. An EXIF focal length becomes the camera's focal-length prior.
+   where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
+   whose EXIF names the same camera, focal length and size share one camera, others get one
+   camera each (COLMAP's AUTO mode) unless ``single_camera``.
 3. :func:`match_features` - exhaustive or sequential matching plus geometric verification
    (pairs already matched in the database are skipped too).
 4. :func:`build_model` - incremental or global mapping; the model that registers the most

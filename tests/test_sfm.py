@@ -319,3 +319,26 @@ def test_cli_sfm_prints_the_summary(synthetic, sfm_out, capsys):
     assert "structure from motion" in text and "10 / 10" in text and "scene preparation" in text
     assert (sfm_out / "mvsnet" / "pair.txt").is_file()
     assert all(len(v["sources"]) <= 4 for v in read_marker(sfm_out / "mvsnet")["summary"]["views"])
+
+
+def test_exif_focal_length_becomes_the_prior(synthetic, tmp_path):
+    import pycolmap
+    from PIL import Image
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name in ("0000.png", "0001.png"):
+        exif = Image.Exif()
+        exif[0x010F], exif[0x0110] = "Canon", "Canon EOS 600D"  # make, model
+        exif.get_ifd(0x8769)[0xA405] = 28  # focal length in 35 mm film: 28 mm
+        Image.open(synthetic / "images" / name).convert("RGB").save(
+            folder / name.replace(".png", ".jpg"), exif=exif.tobytes(), quality=95)
+    found = sfm.collect_images(folder, tmp_path)
+    db = tmp_path / "database.db"
+    sfm.extract_features(db, found, sfm.SfMConfig(num_threads=THREADS))
+    report = sfm.read_database_report(db)
+    assert report.cameras_with_prior == report.num_cameras >= 1
+    d = pycolmap.Database.open(str(db))
+    focal = d.read_all_cameras()[0].params[0]
+    d.close()
+    assert focal == pytest.approx(28 / np.hypot(36, 24) * np.hypot(320, 240), rel=1e-3)  # diagonal FOV
