@@ -342,3 +342,19 @@ def test_exif_focal_length_becomes_the_prior(synthetic, tmp_path):
     focal = d.read_all_cameras()[0].params[0]
     d.close()
     assert focal == pytest.approx(28 / np.hypot(36, 24) * np.hypot(320, 240), rel=1e-3)  # diagonal FOV
+
+
+def test_sequential_matcher_matches_only_nearby_frames(sfm_out, tmp_path):
+    import pycolmap
+
+    db = tmp_path / "database.db"
+    shutil.copy(sfm_out / "database.db", db)
+    d = pycolmap.Database.open(str(db))
+    d.clear_matches()
+    d.clear_two_view_geometries()
+    d.close()
+    sfm.match_features(db, sfm.SfMConfig(matcher="sequential", sequential_overlap=2, num_threads=THREADS))
+    pairs = sfm.read_database_report(db).verified_pairs
+    order = {f"{i:04d}.png": i for i in range(10)}
+    gaps = {abs(order[a] - order[b]) for a, b, _ in pairs}
+    assert gaps == {1, 2}, gaps  # overlap 2 (quadratic overlap adds i + 2^k, k < 2: the same)
