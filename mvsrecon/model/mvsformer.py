@@ -235,8 +235,13 @@ class MVSFormer(nn.Module):
         H, W = ref_image.shape[-2:]
         n = self.config.num_hypotheses.__len__()
 
-        def image(i: int) -> torch.Tensor:
-            img = ref_image if i == 0 else sources[i - 1][0]
+        projs: dict[int, torch.Tensor] = {0: ref_proj}
+
+        def image(i: int) -> torch.Tensor:  # one access of sources[i - 1] per backbone pass
+            if i == 0:
+                img = ref_image
+            else:
+                img, projs[i] = sources[i - 1]
             if img.dim() == 3:
                 img = img.unsqueeze(0)
             if tuple(img.shape[-2:]) != (H, W):
@@ -245,8 +250,9 @@ class MVSFormer(nn.Module):
             return img.to(dev)
 
         def proj(i: int, s: int) -> torch.Tensor:
-            p = ref_proj if i == 0 else sources[i - 1][1]
-            return stage_proj(p.reshape(-1, 2, 4, 4).to(dev), s, n)
+            if i not in projs:
+                projs[i] = sources[i - 1][1]
+            return stage_proj(projs[i].reshape(-1, 2, 4, 4).to(dev), s, n)
 
         tmp = self.config.default_temperatures if tmp is None else tmp
         views = _Views(1 + len(sources), image, proj)
