@@ -6,7 +6,7 @@ confidence, :func:`mvsrecon.geometry.consistency.reproject` makes the round trip
 reference's ranked sources (batched over sources, chunked over pixels), and the dynamic or
 static check decides. A kept pixel becomes the mean of the reference's 3D point and the
 agreeing sources' points; its colour, normal (rotated to world) and confidence are the means
-over the same views, and its visibility is the reference plus the agreeing sources.
+over the same views (read at the nearest pixel of each source), and its visibility is the reference plus the agreeing sources.
 
 Duplicates: a kept pixel marks the source pixels it agreed with as *fused*, and fused pixels
 are not emitted again when their view becomes the reference (as COLMAP's fusion does). The
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..geometry.consistency import dynamic_agreement, reproject, sample_bilinear, static_agreement
+from ..geometry.consistency import dynamic_agreement, reproject, static_agreement
 from ..scene.model import Scene
 from .workspace import MapCache, normal_path, views_with_depth
 
@@ -185,29 +185,37 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
 
 def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: FusionConfig, device, dtype,
                    want_normals: bool):
-    """Source maps padded to a common size: depth (S,H,W), conf (S,1,H,W), image (S,3,H,W) uint8,
-    normal (S,3,H,W) or None, K (S,3,3), T (S,4,4)."""
+    """Source maps padded to a common size: depth (S,H,W) and attributes (S,H,W,C) float with
+    channels rgb (3), confidence (1) and, with normals, the normal (3) in each source's camera
+    frame; K (S,3,3), T (S,4,4)."""
     S = len(sources)
     maps = [cache.get(s) for s in sources]
     Hm = max(m.depth.shape[0] for m in maps)
     Wm = max(m.depth.shape[1] for m in maps)
     depth = torch.zeros(S, Hm, Wm, dtype=dtype, device=device)
-    cmap = torch.zeros(S, 1, Hm, Wm, dtype=dtype, device=device)
-    img = torch.zeros(S, 3, Hm, Wm, dtype=torch.uint8, device=device)
-    nrm = torch.zeros(S, 3, Hm, Wm, dtype=dtype, device=device) if want_normals else None
+    attr = torch.zeros(S, Hm, Wm, 7 if want_normals else 4, dtype=dtype, device=device)  # channels last
     for j, m in enumerate(maps):
         h, w = m.depth.shape
         d = m.depth
         if conf.method == "static":  # the MVSNet/Gipuma filter drops unconfident source depths
             d = torch.where(m.confidence >= conf.conf, d, torch.zeros_like(d))
         depth[j, :h, :w] = d
-        cmap[j, 0, :h, :w] = m.confidence
-        img[j, :, :h, :w] = m.image
-        if nrm is not None:
-            nrm[j, :, :h, :w] = m.normal
+        attr[j, :h, :w, :3] = m.image.permute(1, 2, 0)
+        attr[j, :h, :w, 3] = m.confidence
+        if want_normals:
+            attr[j, :h, :w, 4:] = m.normal.permute(1, 2, 0)
     K = torch.tensor(np.stack([scene.views[s].K for s in sources]), dtype=dtype, device=device)
     T = torch.tensor(np.stack([scene.views[s].T for s in sources]), dtype=dtype, device=device)
-    return depth, cmap, img, nrm, K, T
+    return depth, attr, K, T
+
+
+def _nearest(attr: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """attr (S,H,W,C), positions xy (S,2,K) inside the maps -> (S,C,K) values at the nearest pixels."""
+    S, H, W, C = attr.shape
+    x = torch.round(xy[:, 0]).clamp(0, W - 1).long()  # S,K
+    y = torch.round(xy[:, 1]).clamp(0, H - 1).long()  # S,K
+    rows = torch.arange(S, device=attr.device).unsqueeze(1)  # S,1
+    return attr.reshape(S, H * W, C)[rows, y * W + x].transpose(1, 2)  # S,C,K
 
 
 def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -284,8 +292,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
     """The points of reference view ``r`` (its candidate pixels checked against ``sources``)."""
     view = scene.views[r]
     H, W = ref.depth.shape
-    src_depth, src_conf, src_img, src_nrm, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype,
-                                                                         want_normals)
+    src_depth, src_attr, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype, want_normals)
     S = len(sources)
     K_ref = torch.tensor(view.K, dtype=dtype, device=dev)
     T_ref = torch.tensor(view.T, dtype=dtype, device=dev)
@@ -322,18 +329,16 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
         X_ref = (K_inv @ pk) * d[k]  # 3,K   reference camera frame
         X = _masked_mean(X_ref, rep.src_points[:, :, k], A, count) if conf.average else X_ref  # 3,K
         xyz = (R_ref_t @ (X - t_ref.unsqueeze(1))).T  # K,3   world
-        col_src, _ = sample_bilinear(src_img, xy)  # S,3,K
-        rgb = _masked_mean(flat_img[:, idx[k]].to(dtype), col_src, A, count)  # 3,K
-        conf_src, _ = sample_bilinear(src_conf, xy)  # S,1,K
-        cpt = _masked_mean(flat_conf[idx[k]].unsqueeze(0), conf_src, A, count)[0]  # K
+        at = _nearest(src_attr, xy)  # S,C,K   colour, confidence, normal of the source pixels read
+        rgb = _masked_mean(flat_img[:, idx[k]].to(dtype), at[:, :3], A, count)  # 3,K
+        cpt = _masked_mean(flat_conf[idx[k]].unsqueeze(0), at[:, 3:4], A, count)[0]  # K
         normals = None
         if want_normals:
             n_ref = R_ref_t @ flat_nrm[:, idx[k]]  # 3,K   world
-            n_src, _ = sample_bilinear(src_nrm, xy)  # S,3,K   source camera frames
-            n_src = R_src_t @ n_src  # S,3,K   world
+            n_src = R_src_t @ at[:, 4:7]  # S,3,K   world
             n = _masked_mean(n_ref, n_src, A, count)  # 3,K
-            norm = n.norm(dim=0, keepdim=True)  # 1,K
-            n_ref_norm = n_ref.norm(dim=0, keepdim=True).clamp(min=1e-12)
+            norm = torch.sqrt((n * n).sum(dim=0, keepdim=True))  # 1,K
+            n_ref_norm = torch.sqrt((n_ref * n_ref).sum(dim=0, keepdim=True)).clamp(min=1e-12)
             n = torch.where(norm > 1e-6, n / norm.clamp(min=1e-12), n_ref / n_ref_norm)  # 3,K
             normals = n.T.contiguous().cpu().numpy().astype(np.float32)
         vis_mask = torch.cat([torch.ones_like(A[:1]), A])  # 1+S,K

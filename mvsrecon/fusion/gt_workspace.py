@@ -9,6 +9,7 @@ to measure against. With ``colmap=True`` it also writes the COLMAP dense layout 
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -70,8 +71,15 @@ def gt_depth_workspace(synthetic_dir: str | Path, out: str | Path, *, noise: flo
             write_colmap_array(out / "stereo" / "depth_maps" / f"{v.name}.geometric.bin", noisy)
             write_colmap_array(out / "stereo" / "normal_maps" / f"{v.name}.geometric.bin", n_cam)
     if colmap:
+        from ..io.colmap_model import write_colmap_model
+
         shutil.copytree(src / "images", out / "images", dirs_exist_ok=True)
-        shutil.copytree(src / "sparse", out / "sparse", dirs_exist_ok=True)
+        # COLMAP's MVS code lifts pixel (col, row) through K as is, i.e. it treats integer pixel
+        # coordinates as pixel centres, like us; our COLMAP writer adds the 0.5 of COLMAP's SfM
+        # convention, so take it off here for the model that stereo fusion reads.
+        mvs = Scene(views=[replace(v, K=v.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]))
+                           for v in scene.views], points=scene.points, point_colors=scene.point_colors)
+        write_colmap_model(mvs, out / "sparse")
         names = [v.name for v in scene.views]
         (out / "stereo" / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
         (out / "stereo" / "patch-match.cfg").write_text("".join(

@@ -85,6 +85,15 @@ def _gather(maps: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor) -> torch.Ten
     return torch.gather(maps.reshape(S, H * W), 1, yi * W + xi)
 
 
+def smooth_blocks(inv: torch.Tensor, max_spread: float) -> torch.Tensor:
+    """inv (S,H,W) inverse depth (0 = invalid) -> (S,H-1,W-1) bool: the 2x2 block with top-left
+    pixel (y, x) is valid and its inverse depths agree within ``max_spread`` (relative)."""
+    a, b, c, d = inv[:, :-1, :-1], inv[:, :-1, 1:], inv[:, 1:, :-1], inv[:, 1:, 1:]
+    hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
+    lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
+    return (lo > 0) & (hi <= lo * (1.0 + max_spread))
+
+
 def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
                  max_spread: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth of S depth maps at S sets of points, and the pixel position it belongs to.
@@ -100,17 +109,19 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
     valid = depth > 0
     tiny = torch.finfo(depth.dtype).tiny
     inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))
-    inv_b, ok_b = sample_bilinear(inv.unsqueeze(1), xy, valid)  # S,1,N ; S,N
-    inv_b = inv_b[:, 0]  # S,N
     x, y = xy[:, 0], xy[:, 1]
     if H > 1 and W > 1:
-        # spread of the 2x2 block whose top-left corner is (floor x, floor y)
-        hi = F.max_pool2d(inv.unsqueeze(1), 2, stride=1)[:, 0]  # S,H-1,W-1   (invalid = 0)
-        lo = -F.max_pool2d(-torch.where(valid, inv, torch.full_like(inv, float("inf"))).unsqueeze(1), 2,
-                           stride=1)[:, 0]  # S,H-1,W-1   (invalid = +inf)
+        # bilinear where the point is inside the pixel-centre rectangle and its 2x2 block is smooth
+        # (all four valid, so the weights of grid_sample's zero padding never enter)
+        inside_b = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)  # S,N
         x0 = torch.floor(x).clamp(0, W - 2).long()
         y0 = torch.floor(y).clamp(0, H - 2).long()
-        ok_b &= _gather(hi, x0, y0) <= _gather(lo, x0, y0) * (1.0 + max_spread)
+        ok_b = inside_b & _gather(smooth_blocks(inv, max_spread), x0, y0)  # S,N
+        inv_b = F.grid_sample(inv.unsqueeze(1), _grid(xy.to(inv.dtype), H, W), mode="bilinear",
+                              padding_mode="zeros", align_corners=True)[:, 0, 0]  # S,N
+    else:
+        ok_b = torch.zeros_like(x, dtype=torch.bool)
+        inv_b = torch.zeros_like(x)
     xn, yn = torch.round(x), torch.round(y)
     inside = (xn >= 0) & (xn <= W - 1) & (yn >= 0) & (yn <= H - 1)  # S,N
     inv_n = _gather(inv, xn.clamp(0, W - 1).long(), yn.clamp(0, H - 1).long())  # S,N
@@ -155,7 +166,8 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     back_xy = q[:, :2] / z_back.clamp(min=1e-12).unsqueeze(1)  # S,2,N
     valid = (z_src > 0) & (d_src > 0) & (z_back > 0)  # S,N
     inf = torch.full_like(z_back, float("inf"))
-    err = torch.where(valid, (back_xy - pix_ref.to(dtype).unsqueeze(0)).norm(dim=1), inf)  # S,N
+    delta = back_xy - pix_ref.to(dtype).unsqueeze(0)  # S,2,N
+    err = torch.where(valid, torch.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2), inf)  # S,N
     ddiff = torch.where(valid, (z_back - depth_ref).abs() / depth_ref, inf)  # S,N
     return Reprojection(src_xy=src_xy, src_at=at, src_points=Xs_ref, reproj_error=err, depth_diff=ddiff,
                         valid=valid)
@@ -171,17 +183,16 @@ def dynamic_agreement(rep: Reprojection, *, pix_base: float = 4.0, depth_base: f
     level n. rep with (S,N) errors -> (keep (N,) bool, agree (S,N) bool), where ``agree`` is the
     agreement at the loosest level (the sources a fused point averages, as the official code does).
     """
-    S = rep.reproj_error.shape[0]
+    S, N = rep.reproj_error.shape
     top = S if max_level is None else min(int(max_level), S)
-    N = rep.reproj_error.shape[1]
-    keep = torch.zeros(N, dtype=torch.bool, device=rep.reproj_error.device)
-    agree = torch.zeros_like(rep.valid)
     if top < min_level:
-        return keep, agree
-    for n in range(min_level, top + 1):
-        agree = (rep.reproj_error < n / pix_base) & (rep.depth_diff < n / depth_base)  # S,N
-        keep |= agree.sum(dim=0) >= n
-    return keep, agree
+        return (torch.zeros(N, dtype=torch.bool, device=rep.valid.device), torch.zeros_like(rep.valid))
+    # a source agrees at level n iff n > level, its smallest (real-valued) passing level
+    level = torch.maximum(rep.reproj_error * pix_base, rep.depth_diff * depth_base)  # S,N
+    ranked = torch.sort(level, dim=0).values[min_level - 1:top]  # L,N   the n-th best source at row n - min_level
+    n = torch.arange(min_level, top + 1, dtype=level.dtype, device=level.device).unsqueeze(1)  # L,1
+    keep = (ranked < n).any(dim=0)  # N   at least n sources agree at some level n
+    return keep, level < top
 
 
 def static_agreement(rep: Reprojection, *, max_reproj: float = 1.0, max_depth_diff: float = 0.01,
