@@ -19,21 +19,24 @@ The steps, each a function the SfM stage (:mod:`mvsrecon.pipeline.sfm_stage`) ca
 5. :func:`undistort` - a standard COLMAP dense workspace (``images/``, ``sparse/``, ``stereo/``)
    with PINHOLE cameras, which COLMAP's own MVS tools and ours both read.
 
-pycolmap's calls are opaque and long; :func:`call_cancellable` runs them in a worker thread so
-that Ctrl-C cancels them cleanly, and :func:`colmap_log` sends COLMAP's log to a file.
+pycolmap's calls are opaque and long, and their native threads ignore Ctrl-C: :func:`colmap_steps`
+runs steps 2-5 in a child process (:func:`run_isolated`) that Ctrl-C kills outright, reporting
+each step to the parent's progress display; :func:`colmap_log` sends COLMAP's log to a file.
 """
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
+import multiprocessing
 import os
+import queue
 import shutil
-import threading
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from . import errors
 from .config import to_dict
 from .errors import ImageReadError, InputError, SfMError
 
@@ -285,38 +288,76 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
 # ----------------------------------------------------------------------------- plumbing
 
 
-def call_cancellable(fn: Callable[..., Any], *args: Any, cancellable: bool = True, **kwargs: Any) -> Any:
-    """Run a long pycolmap call in a worker thread; Ctrl-C cancels it and re-raises.
+def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[..., None] | None = None,
+                 stderr_file: str | Path | None = None, **kwargs: Any) -> Any:
+    """Run ``target(*args, emit=..., **kwargs)`` in a fresh process and return its result.
 
-    pycolmap releases the GIL, so the main thread stays responsive to signals. Calls that take
-    a ``cancellation_token`` get one (``cancellable``); others finish before the interrupt
-    propagates.
+    pycolmap's long calls run native threads that neither Python signals nor its cancellation
+    token stop (a cancelled call returns while its threads go on writing the database, and a
+    second call on the same database then aborts the process). In a child process, Ctrl-C
+    kills them all at once: the parent kills the child and re-raises KeyboardInterrupt, and the
+    database is left as a kill leaves it, which :func:`repair_database` handles on resume. A
+    native crash of pycolmap becomes an SfMError instead of taking the caller down.
+
+    ``target`` must be a module-level function taking ``emit``; each ``emit(*event)`` in the
+    child calls ``on_event(*event)`` here. MvsreconErrors raised in the child are re-raised
+    here with their message, path and fix. The child's native stderr goes to ``stderr_file``.
     """
-    pycolmap = _pycolmap()
-    token = pycolmap.CancellationToken() if cancellable else None
-    if token is not None:
-        kwargs["cancellation_token"] = token
-    result: dict[str, Any] = {}
-
-    def work() -> None:
-        try:
-            result["value"] = fn(*args, **kwargs)
-        except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
-            result["error"] = e
-
-    thread = threading.Thread(target=work, name=f"pycolmap-{getattr(fn, '__name__', 'call')}", daemon=True)
-    thread.start()
+    ctx = multiprocessing.get_context("spawn")
+    messages = ctx.Queue()
+    child = ctx.Process(target=_child_main, args=(target, args, kwargs, messages,
+                                                  None if stderr_file is None else str(stderr_file)),
+                        daemon=True, name=f"mvsrecon-{getattr(target, '__name__', 'pycolmap')}")
+    child.start()
     try:
-        while thread.is_alive():
-            thread.join(0.2)
+        while True:
+            try:
+                kind, *payload = messages.get(timeout=0.2)
+            except queue.Empty:
+                if child.is_alive():
+                    continue
+                try:  # the child may have put its last message just before exiting
+                    kind, *payload = messages.get(timeout=1.0)
+                except queue.Empty:
+                    raise SfMError(f"pycolmap stopped unexpectedly (exit code {child.exitcode})",
+                                   stderr_file, "rerun the same command to resume; if it fails again, "
+                                                "the COLMAP log beside this file says where it stopped") from None
+            if kind == "event":
+                if on_event is not None:
+                    on_event(*payload)
+            elif kind == "result":
+                return payload[0]
+            elif kind == "error":
+                name, message, path, fix = payload
+                raise getattr(errors, name, SfMError)(message, path, fix)
+            else:  # "crash": an unexpected Python exception in the child
+                raise RuntimeError(payload[0])
     except KeyboardInterrupt:
-        if token is not None:
-            token.cancel()
-        thread.join()
+        child.kill()
         raise
-    if "error" in result:
-        raise result["error"]
-    return result.get("value")
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+
+
+def _child_main(target: Callable[..., Any], args: tuple, kwargs: dict, messages: Any,
+                stderr_file: str | None) -> None:
+    """Body of the :func:`run_isolated` child: run ``target``, report its result or error."""
+    import signal  # noqa: PLC0415
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C does
+    if stderr_file is not None:
+        Path(stderr_file).parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(stderr_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(fd, 2)
+    try:
+        value = target(*args, emit=lambda *event: messages.put(("event", *event)), **kwargs)
+        messages.put(("result", value))
+    except errors.MvsreconError as e:
+        messages.put(("error", type(e).__name__, e.message, None if e.path is None else str(e.path), e.fix))
+    except BaseException as e:  # noqa: BLE001 - reported to the parent
+        messages.put(("crash", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
 
 
 @contextlib.contextmanager
@@ -349,9 +390,55 @@ def _threads(conf: SfMConfig) -> int:
 # ----------------------------------------------------------------------------- features
 
 
+def repair_database(database: str | Path) -> list[str]:
+    """Remove what a killed extraction leaves half-written in a COLMAP database.
+
+    COLMAP's image reader runs ahead of the feature writer and writes each photo's camera and
+    rig first, so a kill leaves cameras and rigs of photos the database does not have (a resumed
+    extraction makes new ones, and the model would carry the orphans), and possibly a photo
+    without features. This deletes photos without keypoints or descriptors, then the frames,
+    cameras and rigs no photo uses. Returns the names of the photos removed.
+    """
+    import sqlite3  # noqa: PLC0415
+
+    database = Path(database)
+    if not database.is_file():
+        return []
+    con = sqlite3.connect(database)
+    try:
+        with con:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            if not {"images", "cameras", "keypoints", "descriptors"} <= tables:
+                return []
+            rows = con.execute("SELECT image_id, name FROM images WHERE image_id NOT IN "
+                               "(SELECT image_id FROM keypoints) OR image_id NOT IN "
+                               "(SELECT image_id FROM descriptors)").fetchall()
+            for table in ("keypoints", "descriptors", "images"):
+                con.executemany(f"DELETE FROM {table} WHERE image_id = ?", [(i,) for i, _ in rows])
+            for table in {"matches", "two_view_geometries"} & tables:  # pair_id = id1 * 2^31-1 + id2
+                con.executemany(f"DELETE FROM {table} WHERE pair_id / 2147483647 = ? OR pair_id % 2147483647 = ?",
+                                [(i, i) for i, _ in rows])
+            if {"frames", "frame_data"} <= tables:
+                con.execute("DELETE FROM frame_data WHERE sensor_type = 0 AND data_id NOT IN "
+                            "(SELECT image_id FROM images)")  # sensor type 0: camera
+                con.execute("DELETE FROM frames WHERE frame_id NOT IN (SELECT frame_id FROM frame_data)")
+            con.execute("DELETE FROM cameras WHERE camera_id NOT IN (SELECT camera_id FROM images)")
+            if {"rigs", "rig_sensors", "frames"} <= tables:
+                con.execute("DELETE FROM rig_sensors WHERE rig_id NOT IN (SELECT rig_id FROM frames)")
+                con.execute("DELETE FROM rigs WHERE rig_id NOT IN (SELECT rig_id FROM frames)")
+    finally:
+        con.close()
+    return [name for _, name in rows]
+
+
 def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) -> None:
-    """SIFT features of every image of ``images`` into ``database`` (resumes a partial database)."""
+    """SIFT features of every image of ``images`` into ``database``.
+
+    Resumes a partial database: images whose features are there are skipped (COLMAP's own
+    check), after :func:`repair_database` removed what an interruption left half-written.
+    """
     pycolmap = _pycolmap()
+    repair_database(database)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = conf.camera_model
     if conf.camera_params:
@@ -368,9 +455,9 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
         listing = "; ".join(f"{w}x{h}: {len(n)} (e.g. {n[0]})" for (w, h), n in by_size.items())
         raise InputError(f"--single-camera needs photos of one size, found {listing}", images.source,
                          "drop --single-camera, or remove the photos of the other sizes")
-    call_cancellable(pycolmap.extract_features, Path(database), images.folder, image_names=list(images.names),
-                     camera_mode=mode, reader_options=reader, extraction_options=extraction,
-                     device=pycolmap.Device.cpu)
+    pycolmap.extract_features(Path(database), images.folder, image_names=list(images.names),
+                              camera_mode=mode, reader_options=reader, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)
 
 
 def match_features(database: str | Path, conf: SfMConfig) -> None:
@@ -384,11 +471,11 @@ def match_features(database: str | Path, conf: SfMConfig) -> None:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = conf.sequential_overlap
         pairing.num_threads = _threads(conf)
-        call_cancellable(pycolmap.match_sequential, Path(database), matching_options=matching,
-                         pairing_options=pairing, verification_options=verification, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(Path(database), matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
     else:
-        call_cancellable(pycolmap.match_exhaustive, Path(database), matching_options=matching,
-                         verification_options=verification, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(Path(database), matching_options=matching,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
 
 
 @dataclass
@@ -427,7 +514,8 @@ def read_database_report(database: str | Path) -> DatabaseReport:
             if geom.config not in good or len(geom.inlier_matches) == 0:
                 continue
             a, b = pycolmap.pair_id_to_image_pair(pair_id)
-            pairs.append((names[a], names[b], int(len(geom.inlier_matches))))
+            if a in names and b in names:
+                pairs.append((names[a], names[b], int(len(geom.inlier_matches))))
     finally:
         db.close()
     return DatabaseReport(num_features, prior, len(cameras), sorted(pairs))
@@ -486,8 +574,7 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
         options.min_model_size = 2
         out = work_dir / "global"
         out.mkdir(parents=True, exist_ok=True)
-        consider(call_cancellable(pycolmap.global_mapping, Path(database), Path(image_dir), out,
-                                  options=options, cancellable=False), "global")
+        consider(pycolmap.global_mapping(Path(database), Path(image_dir), out, options=options), "global")
     else:
         for relaxed in (False, True):
             if relaxed and (not conf.relaxed_retry or best is None or best.num_reg_images() >= num_images):
@@ -500,8 +587,7 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
                 _relax(options)
             out = work_dir / ("incremental_relaxed" if relaxed else "incremental")
             out.mkdir(parents=True, exist_ok=True)
-            consider(call_cancellable(pycolmap.incremental_mapping, Path(database), Path(image_dir), out,
-                                      options=options),
+            consider(pycolmap.incremental_mapping(Path(database), Path(image_dir), out, options=options),
                      "incremental (relaxed)" if relaxed else "incremental")
     if best is None or best.num_reg_images() < 2:
         raise no_model_error(read_database_report(database), num_images, Path(database).parent)
@@ -566,8 +652,8 @@ def undistort(sparse_dir: str | Path, image_dir: str | Path, out_dir: str | Path
     pycolmap = _pycolmap()
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = max_image_size
-    call_cancellable(pycolmap.undistort_images, Path(out_dir), Path(sparse_dir), Path(image_dir),
-                     output_type="COLMAP", undistort_options=options, num_threads=num_threads)
+    pycolmap.undistort_images(Path(out_dir), Path(sparse_dir), Path(image_dir), output_type="COLMAP",
+                              undistort_options=options, num_threads=num_threads)
     return Path(out_dir)
 
 
@@ -575,3 +661,57 @@ def needs_undistortion(rec: Any) -> list[str]:
     """Names of the camera models in ``rec`` that carry lens distortion (empty when pinhole only)."""
     return sorted({c.model_name for c in rec.cameras.values() if c.model_name not in UNDISTORTED_MODELS})
 
+
+
+# ----------------------------------------------------------------------------- the child-process jobs
+
+
+STEP_NAMES = ("extracting features", "matching", "mapping", "undistorting")
+
+
+def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Callable[..., None]) -> dict:
+    """Steps 2-5 (module docstring) for the SfM stage, meant to run under :func:`run_isolated`.
+
+    Writes ``out/database.db``, the kept model to ``out/.sparse.tmp`` and the dense workspace
+    to ``out/.dense.tmp`` (the stage renames them when it accepts them), COLMAP's log to
+    ``out/logs``. Emits ``("start", step)`` and ``("done", step)`` for each step of
+    :data:`STEP_NAMES`. Returns the facts the stage summary needs.
+    """
+    out = Path(out)
+    database = out / "database.db"
+    with colmap_log(out / "logs"):
+        emit("start", "extracting features")
+        extract_features(database, images, conf)
+        emit("done", "extracting features")
+        features = read_database_report(database).num_features
+
+        emit("start", "matching")
+        match_features(database, conf)
+        emit("done", "matching")
+
+        emit("start", "mapping")
+        mapping = build_model(database, images.folder, out / ".mapping", conf, num_images=len(images.names))
+        write_model(mapping.reconstruction, out / ".sparse.tmp")
+        stats = model_stats(mapping.reconstruction, images.names)
+        shutil.rmtree(out / ".mapping", ignore_errors=True)
+        emit("done", "mapping")
+
+        emit("start", "undistorting")
+        undistort(out / ".sparse.tmp", images.folder, out / ".dense.tmp",
+                  max_image_size=conf.undistort_max_image_size, num_threads=_threads(conf))
+        emit("done", "undistorting")
+        report = read_database_report(database)
+    return {"features": features, "stats": stats, "num_models": mapping.num_models,
+            "attempts": mapping.attempts, "verified_pairs": len(report.verified_pairs),
+            "cameras_with_prior": report.cameras_with_prior, "num_cameras": report.num_cameras}
+
+
+def undistort_job(sparse_dir: str | Path, image_dir: str | Path, out_dir: str | Path, *,
+                  emit: Callable[..., None], num_threads: int = -1) -> str:
+    """:func:`undistort` for :func:`run_isolated` (Ctrl-C safe); COLMAP's log in ``out_dir/logs``."""
+    out_dir = Path(out_dir)
+    with colmap_log(out_dir / "logs"):
+        emit("start", "undistorting")
+        undistort(sparse_dir, image_dir, out_dir, num_threads=num_threads)
+        emit("done", "undistorting")
+    return str(out_dir)

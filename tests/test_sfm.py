@@ -146,7 +146,30 @@ def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
     assert set(sfm.read_database_report(db).num_features) == set(full.names)
 
 
-def test_interrupted_or_failed_run_resumes_and_leaves_nothing_trusted(synthetic, tmp_path, monkeypatch):
+def _ctrl_c_when(monkeypatch, step: str, after: float) -> None:
+    """Deliver a Ctrl-C (KeyboardInterrupt) ``after`` seconds into the stage's step ``step``."""
+    import signal
+
+    from mvsrecon.pipeline import sfm_stage
+
+    def ctrl_c(*_):
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        raise KeyboardInterrupt
+
+    start = sfm_stage.Steps.start
+
+    def start_and_arm(self, name, total=None):
+        start(self, name, total)
+        if name == step:
+            signal.signal(signal.SIGALRM, ctrl_c)
+            signal.setitimer(signal.ITIMER_REAL, after)
+
+    monkeypatch.setattr(sfm_stage.Steps, "start", start_and_arm)
+
+
+def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path, monkeypatch):
+    import pycolmap
+
     images = tmp_path / "images"
     shutil.copytree(synthetic / "images", images)
     (images / "notes.txt").write_text("not a photo")
@@ -154,33 +177,46 @@ def test_interrupted_or_failed_run_resumes_and_leaves_nothing_trusted(synthetic,
     shutil.copy(images / "0003.png", images / "0003_copy.png")
     (images / "raw").mkdir()
     out = tmp_path / "out"
-    conf = sfm.SfMConfig(num_threads=THREADS)
+    conf = sfm.SfMConfig(num_threads=1, max_image_size=-1, max_num_features=20000)
 
-    def interrupted(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(sfm, "match_features", interrupted)
+    _ctrl_c_when(monkeypatch, "extracting features", 0.6)
     with pytest.raises(KeyboardInterrupt):
         run_sfm(conf, images, out)
     monkeypatch.undo()
     marker = read_marker(out)
     assert marker is not None and marker["complete"] is False
-    assert (out / "database.db").is_file() and not (out / "sparse").exists() and not (out / "dense").exists()
+    assert not (out / "sparse").exists() and not (out / "dense").exists()
+    d = pycolmap.Database.open(str(out / "database.db"))
+    extracted = [im.name for im in d.read_all_images() if d.exists_descriptors(im.image_id)]
+    d.close()
+    assert len(extracted) < 10, "the interrupt came too late to test anything"
     (out / "dense").mkdir()  # a stale, half-written output must not survive the rerun
     (out / "dense" / "junk").write_text("x")
 
-    run_sfm(conf, images, out)
+    run_sfm(conf, images, out)  # repairs the killed extraction's database, then resumes
     assert read_marker(out)["complete"] is True and not (out / "dense" / "junk").exists()
-    log = "".join(p.read_text(errors="replace") for p in (out / "logs").iterdir())
-    assert log.count("IMAGE_EXISTS") >= 10  # the rerun reused every extracted image
+    log = "".join(p.read_text(errors="replace") for p in (out / "logs").glob("colmap.log*"))
+    assert log.count("IMAGE_EXISTS") == len(extracted)  # finished images were not recomputed
     summary = stage_summary(out)
+    assert summary["registered"] == 10
     assert {s["name"] for s in summary["skipped"]} == {"notes.txt", "broken.jpg"}
     assert summary["duplicates"] == [{"name": "0003_copy.png", "identical_to": "0003.png"}]
     warnings = "\n".join(summary["warnings"])
     assert "broken.jpg" in warnings and "0003_copy.png: identical to 0003.png" in warnings
     assert "1 file(s) that are not photos mvsrecon reads: notes.txt" in warnings
     assert "sub-folders are not searched for photos: raw" in warnings
-    assert summary["registered"] == 10
+
+
+def test_ctrl_c_during_matching_leaves_a_resumable_folder(synthetic, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    conf = sfm.SfMConfig(num_threads=1)
+    _ctrl_c_when(monkeypatch, "matching", 0.05)
+    with pytest.raises(KeyboardInterrupt):
+        run_sfm(conf, synthetic / "images", out)
+    monkeypatch.undo()
+    assert read_marker(out)["complete"] is False and not (out / "sparse").exists()
+    run_sfm(conf, synthetic / "images", out)
+    assert stage_summary(out)["registered"] == 10
 
 
 def test_collect_images_notes_every_bad_file(synthetic, tmp_path):
@@ -358,3 +394,38 @@ def test_sequential_matcher_matches_only_nearby_frames(sfm_out, tmp_path):
     order = {f"{i:04d}.png": i for i in range(10)}
     gaps = {abs(order[a] - order[b]) for a, b, _ in pairs}
     assert gaps == {1, 2}, gaps  # overlap 2 (quadratic overlap adds i + 2^k, k < 2: the same)
+
+
+def test_repair_database_drops_half_written_photos(synthetic, sfm_out, tmp_path):
+    import sqlite3
+
+    db = tmp_path / "database.db"
+    shutil.copy(sfm_out / "database.db", db)
+    con = sqlite3.connect(db)
+    with con:  # as a kill between the photo's row and its features would leave it
+        con.execute("DELETE FROM keypoints WHERE image_id = (SELECT image_id FROM images WHERE name = '0004.png')")
+        con.execute("INSERT INTO cameras (model, width, height, params, prior_focal_length) "
+                    "SELECT model, width, height, params, prior_focal_length FROM cameras LIMIT 1")
+    con.close()
+
+    def counts():
+        c = sqlite3.connect(db)
+        try:
+            return [c.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("images", "cameras", "frames")]
+        finally:
+            c.close()
+
+    def geometries():
+        c = sqlite3.connect(db)
+        try:
+            return c.execute("SELECT COUNT(*) FROM two_view_geometries").fetchone()[0]
+        finally:
+            c.close()
+
+    with_0004 = sum("0004.png" in p[:2] for p in sfm.read_database_report(db).verified_pairs)
+    before = geometries()
+    assert counts() == [10, 11, 10] and with_0004 > 0
+    assert sfm.repair_database(db) == ["0004.png"]
+    assert counts() == [9, 9, 9] and geometries() <= before - with_0004  # its matches went too
+    sfm.extract_features(db, sfm.collect_images(synthetic / "images", tmp_path), sfm.SfMConfig(num_threads=THREADS))
+    assert counts() == [10, 10, 10] and min(sfm.read_database_report(db).num_features.values()) > 100

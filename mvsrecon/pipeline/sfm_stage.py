@@ -59,8 +59,9 @@ class Steps:
     """A rich progress display with one line per step: spinner, elapsed time, then a tick.
 
     ``with steps.step("matching"):`` for an opaque step, ``with steps.step("checking images",
-    total=n) as advance:`` for a loop (call ``advance()`` per item). ``times`` collects the
-    seconds each step took.
+    total=n) as advance:`` for a loop (call ``advance()`` per item); :meth:`start` and
+    :meth:`finish` do the same for steps reported as events by another process. ``times``
+    collects the seconds each step took, in order.
     """
 
     def __init__(self, console: Console | None = None):
@@ -70,33 +71,54 @@ class Steps:
                                  TextColumn("{task.description}"),
                                  BarColumn(), TextColumn("{task.fields[count]}"), TimeElapsedColumn(),
                                  console=self.console, transient=False)
+        self._open: tuple[Any, str, float, int | None] | None = None
+        self._done = 0
 
     def __enter__(self) -> "Steps":
         self.progress.start()
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        if self._open is not None:
+            self.finish(failed=True)
         self.progress.stop()
+
+    def start(self, name: str, total: int | None = None) -> None:
+        """Begin step ``name`` (finishing any open one)."""
+        if self._open is not None:
+            self.finish()
+        task = self.progress.add_task(name, total=total, count=f"0/{total}" if total else "", failed=False)
+        self._open, self._done = (task, name, time.perf_counter(), total), 0
+
+    def advance(self, *_: Any) -> None:
+        """One more item of the open step done."""
+        if self._open is not None:
+            task, _, _, total = self._open
+            self._done += 1
+            self.progress.update(task, advance=1, count=f"{self._done}/{total}" if total else "")
+
+    def finish(self, failed: bool = False) -> None:
+        """End the open step: a tick, or a red cross when it ``failed``."""
+        if self._open is None:
+            return
+        task, name, start, total = self._open
+        self._open = None
+        self.times[name] = round(time.perf_counter() - start, 3)
+        if failed:
+            self.progress.update(task, description=f"[red]{name}[/]", failed=True)
+            self.progress.stop_task(task)
+        else:
+            self.progress.update(task, total=total or 1, completed=total or 1)
 
     @contextlib.contextmanager
     def step(self, name: str, total: int | None = None) -> Iterator[Any]:
-        task = self.progress.add_task(name, total=total, count=f"0/{total}" if total else "", failed=False)
-        start = time.perf_counter()
-        done = [0]
-
-        def advance(*_: Any) -> None:
-            done[0] += 1
-            self.progress.update(task, advance=1, count=f"{done[0]}/{total}" if total else "")
-
+        self.start(name, total)
         try:
-            yield advance
+            yield self.advance
         except BaseException:
-            self.progress.update(task, description=f"[red]{name}[/]", failed=True)
-            self.progress.stop_task(task)
+            self.finish(failed=True)
             raise
-        finally:
-            self.times[name] = round(time.perf_counter() - start, 3)
-        self.progress.update(task, total=total or 1, completed=total or 1)
+        self.finish()
 
 
 def _remove(path: Path) -> None:
@@ -144,8 +166,8 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
     write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, complete=False)
 
     warnings: list[str] = []
-    database = out / "database.db"
-    with sfm.colmap_log(out / "logs"), Steps(console) as steps:
+    mapping_step = f"mapping ({conf.mapper})"
+    with Steps(console) as steps:
         n_files = sum(1 for p in images.iterdir() if p.is_file())
         with steps.step("checking images", total=n_files) as advance:
             image_set = sfm.collect_images(images, out, on_image=advance)
@@ -157,51 +179,41 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
             warnings.append(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
                             "for video frames --matcher sequential is much faster")
 
-        with steps.step("extracting features"):
-            sfm.extract_features(database, image_set, conf)
-        report = sfm.read_database_report(database)
-        featureless = [n for n in image_set.names if report.num_features.get(n, 0) == 0]
-        if featureless:
-            warnings.append(f"no features found in {len(featureless)} photo(s): {sfm._name_list(featureless)}")
-        hints = _camera_hints(conf, image_set, report)
+        def on_event(kind: str, step: str) -> None:
+            if kind == "start":
+                steps.start(mapping_step if step == "mapping" else step)
+            else:
+                steps.finish()
 
-        with steps.step("matching"):
-            sfm.match_features(database, conf)
+        result = sfm.run_isolated(sfm.colmap_steps, out, image_set, conf, on_event=on_event,
+                                  stderr_file=out / "logs" / "pycolmap.stderr")
 
-        with steps.step(f"mapping ({conf.mapper})"):
-            mapping = sfm.build_model(database, image_set.folder, out / ".mapping", conf,
-                                      num_images=len(image_set.names))
-        rec = mapping.reconstruction
-        stats = sfm.model_stats(rec, image_set.names)
-        if stats["unregistered_names"]:
-            warnings.append(f"{len(stats['unregistered_names'])} of {stats['images']} photos did not register: "
-                            f"{sfm._name_list(stats['unregistered_names'])}")
-        if mapping.num_models > 1:
-            warnings.append(f"the photos form {mapping.num_models} separate models; kept the largest "
-                            f"({stats['registered']} photos)")
-        sfm.write_model(rec, out / ".sparse.tmp")
-        (out / ".sparse.tmp").rename(out / "sparse")
-        _remove(out / ".mapping")
+    featureless = [n for n in image_set.names if result["features"].get(n, 0) == 0]
+    if featureless:
+        warnings.append(f"no features found in {len(featureless)} photo(s): {sfm._name_list(featureless)}")
+    stats = result["stats"]
+    if stats["unregistered_names"]:
+        warnings.append(f"{len(stats['unregistered_names'])} of {stats['images']} photos did not register: "
+                        f"{sfm._name_list(stats['unregistered_names'])}")
+    if result["num_models"] > 1:
+        warnings.append(f"the photos form {result['num_models']} separate models; kept the largest "
+                        f"({stats['registered']} photos)")
+    (out / ".sparse.tmp").rename(out / "sparse")
+    (out / ".dense.tmp").rename(out / "dense")
 
-        with steps.step("undistorting"):
-            sfm.undistort(out / "sparse", image_set.folder, out / ".dense.tmp",
-                          max_image_size=conf.undistort_max_image_size, num_threads=sfm._threads(conf))
-        (out / ".dense.tmp").rename(out / "dense")
-
-    report = sfm.read_database_report(database)
     summary = {
         **stats,
         "files": n_files,
         "skipped": [{"name": n, "reason": r} for n, r in image_set.skipped],
         "duplicates": [{"name": n, "identical_to": o} for n, o in image_set.duplicates],
         "rotated": image_set.rotated,
-        "verified_pairs": len(report.verified_pairs),
-        "cameras_with_exif_focal": report.cameras_with_prior,
-        "mapping_attempts": mapping.attempts,
-        "models": mapping.num_models,
+        "verified_pairs": result["verified_pairs"],
+        "cameras_with_exif_focal": result["cameras_with_prior"],
+        "mapping_attempts": result["attempts"],
+        "models": result["num_models"],
         "times": [[step, seconds] for step, seconds in steps.times.items()],
         "warnings": warnings,
-        "hints": hints,
+        "hints": _camera_hints(conf, image_set, result),
         "dense": str(out / "dense"),
     }
     write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
@@ -225,11 +237,11 @@ def _input_warnings(images: Path, image_set: sfm.ImageSet) -> list[str]:
     return warnings
 
 
-def _camera_hints(conf: sfm.SfMConfig, image_set: sfm.ImageSet, report: sfm.DatabaseReport) -> list[str]:
+def _camera_hints(conf: sfm.SfMConfig, image_set: sfm.ImageSet, result: dict) -> list[str]:
     """Advice on the camera options, from what the photos and their EXIF say."""
     hints = []
     one_size = len(set(image_set.sizes.values())) == 1
-    if not conf.single_camera and report.num_cameras > 1 and report.cameras_with_prior == 0 and one_size:
+    if not conf.single_camera and result["num_cameras"] > 1 and result["cameras_with_prior"] == 0 and one_size:
         hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
                      "camera with a fixed zoom took them, --single-camera gives more accurate poses")
         if conf.mapper == "global":

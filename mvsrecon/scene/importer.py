@@ -169,8 +169,10 @@ def undistorted_workspace(ws: Workspace, target: Path, *, num_threads: int = -1)
         if target.exists():
             shutil.rmtree(target)
         tmp.parent.mkdir(parents=True, exist_ok=True)
-        sfm.undistort(ws.model_dir, ws.image_dir, tmp, num_threads=num_threads)
+        sfm.run_isolated(sfm.undistort_job, ws.model_dir, ws.image_dir, tmp, num_threads=num_threads,
+                         stderr_file=tmp.parent / f"{tmp.name}.stderr")
         tmp.rename(target)
+        (tmp.parent / f"{tmp.name}.stderr").unlink(missing_ok=True)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise WorkspaceError(f"cannot write the undistorted images ({e.strerror or e})", target,
