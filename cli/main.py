@@ -14,6 +14,7 @@ from . import cmd_preview  # noqa: F401,E402
 from . import cmd_infer  # noqa: F401,E402
 from . import cmd_run  # noqa: F401,E402
 from . import cmd_sfm  # noqa: F401,E402
+from . import cmd_train  # noqa: F401,E402
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,389 @@
+"""The trainer: ``train(config, run_dir, resume=False, options=None) -> TrainResult``.
+
+Each optimiser step takes the step's batch (``sampler.py`` / ``batch.py``), splits it into
+sub-batches of the size table's entry, accumulates ``loss / n_sub`` gradients over them
+(official gradient accumulation), then steps AdamW and the warm-up + cosine schedule.
+Every ``checkpoint_every`` steps and at the end it writes a resumable checkpoint and
+exports ``model.pth`` with the official key names (layout in ``checkpoint.py``).
+
+``--resume`` restores the model, optimiser, scheduler, scaler and RNG states of
+``checkpoints/last.pt`` and continues at its step; since a batch is a pure function of
+(seed, step), the resumed run computes the same losses as an uninterrupted one (on
+deterministic CPU kernels). A non-finite loss stops the run with a TrainingError before
+the optimiser touches the weights; the last good checkpoint stays as it was. (With fp16
+autocast a non-finite loss is first treated as a scaler overflow: its step is skipped,
+and only ``FP16_OVERFLOW_LIMIT`` of them in a row stop the run.)
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from .. import __version__
+from ..config import changed_keys, config_hash, to_dict
+from ..errors import InputError, MvsreconError, StageConfigError
+from ..io.atomic import write_json_atomic
+from ..model import build_mvsformer
+from .batch import BatchSource, stage_projections
+from .checkpoint import (export_model, initial_state_dict, load_training_state, save_training_state,
+                         set_rng_state)
+from .config import AMP_MODES, TrainConfig, TrainOptions
+from .datasets import TrainingSet, open_training_set
+from .forward import install_drop_path, training_forward
+from .loss import cascade_loss
+from .sampler import BatchPlan, MultiScaleSampler
+from .schedule import build_optimizer, build_scheduler, group_lrs, reset_group_settings
+
+FP16_OVERFLOW_LIMIT = 20
+LOG_COLUMNS = ["step", "epoch", "loss", "stage1", "stage2", "stage3", "stage4", "lr_cnn", "lr_vit", "height",
+               "width", "sub_batch", "seconds", "samples_per_s"]
+
+
+class TrainingError(MvsreconError):
+    """Training cannot go on (non-finite loss, a run folder in another state)."""
+
+
+@dataclass
+class TrainResult:
+    """What a ``train`` call did."""
+
+    run_dir: Path
+    start_step: int
+    """Steps already done when this call began (0, or the resumed checkpoint's)."""
+    step: int
+    """Steps done when it ended."""
+    total_steps: int
+    """The schedule's length."""
+    losses: list[float] = field(default_factory=list)
+    """Loss of every step this call ran."""
+    lrs: list[dict[str, float]] = field(default_factory=list)
+    """Learning rates of every step this call ran."""
+    model_path: Path | None = None
+    checkpoint: Path | None = None
+    seconds: float = 0.0
+    step_seconds: list[float] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- run folder
+
+def _check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> Path | None:
+    """Validate the folder for a new run or a resume; returns the checkpoint to resume from."""
+    marker = run_dir / "config.json"
+    last = run_dir / "checkpoints" / "last.pt"
+    if resume:
+        if not last.is_file():
+            raise InputError("nothing to resume: the run folder has no checkpoints/last.pt", run_dir,
+                             "start a new run without --resume, or point --out at an existing run")
+        try:
+            old = json.loads(marker.read_text())
+        except (OSError, ValueError) as e:
+            raise TrainingError("the run folder's config.json is missing or unreadable", marker,
+                                "resume needs the config the run was started with") from e
+        if old.get("config_hash") != config_hash(config):
+            keys = changed_keys(old.get("config", {}), to_dict(config))
+            raise StageConfigError(f"the run was started with another config (changed: {', '.join(keys) or '?'})",
+                                   run_dir, "resume with the same config (RUN/config.json), or start a new run; "
+                                            "to continue training under a new recipe set init_weights to "
+                                            "RUN/checkpoints/last.pt in a new run folder")
+        return last
+    if marker.exists() or last.exists():
+        raise TrainingError("the folder already holds a training run", run_dir,
+                            "pass --resume to continue it, or choose a new --out folder")
+    return None
+
+
+class CsvLog:
+    """``log.csv`` with one row per step; on resume rows past the checkpoint are dropped."""
+
+    def __init__(self, path: Path, keep_until: int | None):
+        self.path = path
+        rows = []
+        if keep_until is not None and path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if r.get("step", "").isdigit() and int(r["step"]) <= keep_until]
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, LOG_COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, LOG_COLUMNS)
+
+    def write(self, row: dict[str, Any]) -> None:
+        self.writer.writerow({k: row.get(k, "") for k in LOG_COLUMNS})
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _tensorboard(run_dir: Path, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # noqa: PLC0415 - optional dependency
+    except Exception:  # noqa: BLE001 - tensorboard not installed (or broken): CSV only
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+# ----------------------------------------------------------------------------- devices
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but CUDA is not available", fix="use --device cpu")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise InputError(f"unknown device {name!r}", fix="use auto, cpu or cuda")
+    return torch.device(name)
+
+
+def _amp_dtype(amp: str | None, device: torch.device) -> torch.dtype | None:
+    if amp is None or amp in ("", "none", "fp32"):
+        return None
+    if amp not in AMP_MODES:
+        raise InputError(f"unknown --amp {amp!r}", fix="use bf16 or fp16 (or leave it out for float32)")
+    if amp == "fp16" and device.type != "cuda":
+        raise InputError("fp16 autocast needs CUDA", fix="use --amp bf16 on the CPU, or no --amp")
+    return torch.bfloat16 if amp == "bf16" else torch.float16
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _batches(source: BatchSource, start: int, end: int, workers: int) -> Iterator[tuple[BatchPlan, dict]]:
+    if workers <= 0:
+        for step in range(start, end):
+            yield source[step]
+        return
+    loader = torch.utils.data.DataLoader(source, batch_size=None, sampler=range(start, end), num_workers=workers,
+                                         persistent_workers=False, prefetch_factor=2,
+                                         generator=torch.Generator().manual_seed(0))  # own RNG: keeps the global one
+    yield from loader
+
+
+def _sub_batches(batch: dict[str, torch.Tensor], size: int, device: torch.device) -> Iterator[dict[str, Any]]:
+    B = batch["imgs"].shape[0]
+    for b0 in range(0, B, size):
+        sub = {k: v[b0:b0 + size].to(device, non_blocking=True) for k, v in batch.items()}
+        sub["stages"] = stage_projections(sub["proj"])
+        yield sub
+
+
+def build_training_set(config: TrainConfig) -> TrainingSet:
+    d = config.data
+    return open_training_set(d.kind, d.root, scans=d.scans, lights=d.lights, num_depths=d.num_depths,
+                             interval_scale=d.interval_scale)
+
+
+def build_model(config: TrainConfig) -> torch.nn.Module:
+    """The variant after ``torch.manual_seed(config.seed)`` (the same initial weights every time; the
+    global generator then drives stochastic depth, and its state goes into every checkpoint)."""
+    torch.manual_seed(config.seed)
+    return build_mvsformer(config.variant)
+
+
+class _Bar:
+    def __init__(self, console: Console, enabled: bool, total: int, start: int):
+        self.progress = Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("loss {task.fields[loss]}"), TextColumn("lr {task.fields[lr]}"),
+                                 TextColumn("{task.fields[speed]}"), TextColumn("{task.fields[size]}"),
+                                 TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not enabled)
+        self.task = self.progress.add_task("train", total=total, completed=start, loss="-", lr="-", speed="",
+                                           size="")
+
+    def __enter__(self):
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.progress.stop()
+
+    def update(self, loss: float, lr: float, speed: float, size: tuple[int, int]) -> None:
+        self.progress.update(self.task, advance=1, loss=f"{loss:.4f}", lr=f"{lr:.2e}", speed=f"{speed:.2f} samples/s",
+                             size=f"{size[0]}x{size[1]}")
+
+
+# ----------------------------------------------------------------------------- train
+
+def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, options: TrainOptions | None = None,
+          console: Console | None = None) -> TrainResult:
+    """Train ``config`` into ``run_dir`` (or continue it with ``resume``); returns what was done."""
+    options = options or TrainOptions()
+    config.validate()
+    run_dir = Path(run_dir)
+    console = console or Console(stderr=True)
+    resume_from = _check_run_dir(run_dir, config, resume)
+    device = resolve_device(options.device)
+    amp_dtype = _amp_dtype(options.amp, device)
+    old_threads = torch.get_num_threads()
+    if options.threads:
+        torch.set_num_threads(int(options.threads))
+    try:
+        return _train(config, run_dir, resume_from, options, console, device, amp_dtype)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options: TrainOptions, console: Console,
+           device: torch.device, amp_dtype: torch.dtype | None) -> TrainResult:
+    t_start = time.perf_counter()
+    ds = build_training_set(config)
+    sampler = MultiScaleSampler(len(ds), config.scales, config.seed)
+    total = config.max_steps or config.epochs * sampler.steps_per_epoch
+    source = BatchSource(ds, sampler, config.data, config.augment, config.seed)
+
+    model = build_model(config)
+    init_optimizer_state = None
+    if config.init_weights and resume_from is None:
+        sd, init_optimizer_state = initial_state_dict(config.init_weights, model)
+        model.load_state_dict(sd, strict=True)
+    model.to(device).train()
+    install_drop_path(model)
+    optimizer = build_optimizer(model, config.optim)
+    if init_optimizer_state is not None:  # official fine-tune: reuse the moments, reset the learning rates
+        optimizer.load_state_dict(init_optimizer_state)
+        reset_group_settings(optimizer, config.optim)
+    scheduler = build_scheduler(optimizer, config.optim, total)
+    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+
+    start = 0
+    if resume_from is not None:
+        state = load_training_state(resume_from)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        if scaler is not None and state.get("scaler"):
+            scaler.load_state_dict(state["scaler"])
+        set_rng_state(state["rng"])
+        start = int(state["step"])
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run_dir / "config.json", {"config": to_dict(config), "config_hash": config_hash(config),
+                                                    "version": __version__, "dataset": ds.describe(),
+                                                    "steps_per_epoch": sampler.steps_per_epoch, "total_steps": total})
+    end = min(total, options.stop_at_step) if options.stop_at_step else total
+    result = TrainResult(run_dir=run_dir, start_step=start, step=start, total_steps=total)
+    log = CsvLog(run_dir / "log.csv", keep_until=start)
+    tb = _tensorboard(run_dir, options.tensorboard)
+    conf_dict, conf_hash = to_dict(config), config_hash(config)
+    last_ckpt = resume_from
+    overflows = 0
+
+    def checkpoint(step: int, epoch: int) -> None:
+        nonlocal last_ckpt
+        ck = run_dir / "checkpoints"
+        periodic = save_training_state(ck / f"step_{step:07d}.pt", model=model, optimizer=optimizer,
+                                       scheduler=scheduler, scaler=scaler, step=step, config=conf_dict,
+                                       config_hash=conf_hash)
+        last_ckpt = _link_or_copy(periodic, ck / "last.pt")
+        for old in sorted(ck.glob("step_*.pt"))[:-config.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+        result.model_path = export_model(run_dir / "model.pth", model, step=step, epoch=epoch)
+        result.checkpoint = last_ckpt
+
+    try:
+        with _Bar(console, options.progress, total, start) as bar:
+            t_prev = time.perf_counter()
+            for plan, batch in _batches(source, start, end, options.workers):
+                lrs = group_lrs(optimizer)
+                optimizer.zero_grad(set_to_none=True)
+                n_sub = max(1, batch["imgs"].shape[0] // plan.sub_batch)
+                loss_sum, parts_sum, finite = 0.0, {f"stage{s}": 0.0 for s in range(1, 5)}, True
+                for sub in _sub_batches(batch, plan.sub_batch, device):
+                    outputs = training_forward(model, sub["imgs"], sub["stages"], sub["depth_range"][:, 0],
+                                               sub["depth_range"][:, 1], autocast_dtype=amp_dtype)
+                    loss, parts = cascade_loss(outputs, sub["depth"], sub["mask"], config.stage_weights)
+                    value = float(loss.detach())
+                    if not math.isfinite(value):
+                        finite = False
+                        if scaler is None:
+                            _log_failure(log, plan, value, lrs, parts)
+                            raise TrainingError(
+                                f"the loss became {value} at step {plan.step + 1} (size {plan.size[0]}x"
+                                f"{plan.size[1]}): training diverged; stopped before updating the weights",
+                                last_ckpt, "the last good checkpoint is kept as it was"
+                                + (f" ({last_ckpt})" if last_ckpt else " (none was written yet)")
+                                + "; lower optim.lr or try --amp bf16, and start a new run with "
+                                  "init_weights set to that checkpoint")
+                    loss = loss / n_sub
+                    (scaler.scale(loss) if scaler is not None else loss).backward()
+                    loss_sum += value / n_sub
+                    for k in parts_sum:
+                        parts_sum[k] += parts[k] / n_sub
+                if scaler is not None:
+                    overflows = 0 if finite else overflows + 1
+                    if overflows >= FP16_OVERFLOW_LIMIT:
+                        raise TrainingError(f"the fp16 loss was not finite for {overflows} steps in a row "
+                                            f"(step {plan.step + 1})", last_ckpt,
+                                            "use --amp bf16 or no --amp; the last good checkpoint is kept")
+                if config.optim.grad_clip:
+                    if scaler is not None:
+                        scaler.unscale_(optimizer)
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
+                if scaler is not None:
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    optimizer.step()
+                scheduler.step()
+                step = plan.step + 1
+                now = time.perf_counter()
+                seconds, t_prev = now - t_prev, now
+                speed = batch["imgs"].shape[0] / max(seconds, 1e-9)
+                row = {"step": step, "epoch": plan.epoch + 1, "loss": f"{loss_sum:.6f}",
+                       **{k: f"{v:.6f}" for k, v in parts_sum.items()}, "lr_cnn": f"{lrs.get('cnn', 0.0):.6e}",
+                       "lr_vit": f"{lrs.get('vit', 0.0):.6e}", "height": plan.size[0], "width": plan.size[1],
+                       "sub_batch": plan.sub_batch, "seconds": f"{seconds:.3f}", "samples_per_s": f"{speed:.3f}"}
+                log.write(row)
+                if tb is not None:
+                    tb.add_scalar("train/loss", loss_sum, step)
+                    for k, v in parts_sum.items():
+                        tb.add_scalar(f"train/loss_{k}", v, step)
+                    for k, v in lrs.items():
+                        tb.add_scalar(f"train/lr_{k}", v, step)
+                result.losses.append(loss_sum)
+                result.lrs.append(lrs)
+                result.step_seconds.append(seconds)
+                result.step = step
+                bar.update(loss_sum, lrs.get("cnn", 0.0), speed, plan.size)
+                if step % config.checkpoint_every == 0 or step == end:
+                    checkpoint(step, plan.epoch + 1)
+    finally:
+        log.close()
+        if tb is not None:
+            tb.close()
+    if result.model_path is None and (run_dir / "model.pth").is_file():
+        result.model_path, result.checkpoint = run_dir / "model.pth", last_ckpt
+    result.seconds = time.perf_counter() - t_start
+    return result
+
+
+def _link_or_copy(src: Path, dst: Path) -> Path:
+    """Make ``dst`` the same file as ``src`` (a hard link, else a copy), replacing it atomically."""
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+    return dst
+
+
+def _log_failure(log: CsvLog, plan: BatchPlan, value: float, lrs: dict[str, float], parts: dict[str, float]) -> None:
+    log.write({"step": plan.step + 1, "epoch": plan.epoch + 1, "loss": str(value),
+               **{k: parts.get(k, "") for k in ("stage1", "stage2", "stage3", "stage4")},
+               "lr_cnn": lrs.get("cnn", ""), "lr_vit": lrs.get("vit", ""), "height": plan.size[0],
+               "width": plan.size[1], "sub_batch": plan.sub_batch})
+
