@@ -1,6 +1,8 @@
 """`mvsrecon sfm IMAGES OUT` (poses from photos) and `mvsrecon prepare WORKSPACE [OUT]`."""
 from __future__ import annotations
 
+import contextlib
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -11,6 +13,17 @@ from .app import app, console, err_console
 
 
 
+@contextlib.contextmanager
+def _interruptible():
+    """Ctrl-C: say how to resume and exit 130. (typer turns KeyboardInterrupt into an exit code
+    that ``cli.app.main`` drops in non-standalone mode, so the status must be set here.)"""
+    try:
+        yield
+    except KeyboardInterrupt:
+        err_console.print("[red]interrupted[/] (rerun the same command to resume)")
+        sys.exit(130)
+
+
 def _print_warnings(warnings: list[str]) -> None:
     for w in warnings:
         err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
@@ -19,7 +32,8 @@ def _print_warnings(warnings: list[str]) -> None:
 def _prepare(workspace: Path, out: Path, conf, overwrite: bool) -> None:
     from mvsrecon.pipeline.sfm_stage import prepare_summary_table, run_prepare, stage_summary
 
-    run_prepare(conf, workspace, out, overwrite=overwrite, console=err_console)
+    with _interruptible():
+        run_prepare(conf, workspace, out, overwrite=overwrite, console=err_console)
     summary = stage_summary(out)
     _print_warnings(summary.get("warnings", []))
     console.print(prepare_summary_table(summary))
@@ -62,7 +76,8 @@ def sfm_command(
                      max_image_size=max_image_size, max_num_features=max_features, matcher=matcher,
                      sequential_overlap=overlap, mapper=mapper, undistort_max_image_size=undistort_max_size,
                      seed=seed, num_threads=threads)
-    run_sfm(conf, images, out, overwrite=overwrite, console=err_console)
+    with _interruptible():
+        run_sfm(conf, images, out, overwrite=overwrite, console=err_console)
     summary = stage_summary(out)
     _print_warnings(summary.get("warnings", []))
     for hint in summary.get("hints", []):

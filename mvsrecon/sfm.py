@@ -27,10 +27,15 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import multiprocessing
+import json
 import os
-import queue
+import pickle
+import select
 import shutil
+import subprocess
+import sys
+import threading
+import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -290,74 +295,96 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
 
 def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[..., None] | None = None,
                  stderr_file: str | Path | None = None, **kwargs: Any) -> Any:
-    """Run ``target(*args, emit=..., **kwargs)`` in a fresh process and return its result.
+    """Run ``target(*args, emit=..., **kwargs)`` in a fresh Python process; return its result.
 
     pycolmap's long calls run native threads that neither Python signals nor its cancellation
     token stop (a cancelled call returns while its threads go on writing the database, and a
     second call on the same database then aborts the process). In a child process, Ctrl-C
     kills them all at once: the parent kills the child and re-raises KeyboardInterrupt, and the
-    database is left as a kill leaves it, which :func:`repair_database` handles on resume. A
-    native crash of pycolmap becomes an SfMError instead of taking the caller down.
+    database is left as a kill leaves it (SQLite keeps it consistent; :func:`repair_database`
+    tidies it on resume). A native crash of pycolmap becomes an SfMError instead of taking
+    the caller down.
 
-    ``target`` must be a module-level function taking ``emit``; each ``emit(*event)`` in the
-    child calls ``on_event(*event)`` here. MvsreconErrors raised in the child are re-raised
-    here with their message, path and fix. The child's native stderr goes to ``stderr_file``.
+    ``target`` is a module-level function taking ``emit``; each ``emit(*event)`` in the child
+    calls ``on_event(*event)`` here. Arguments are pickled; events and the result must be
+    JSON values. MvsreconErrors raised in the child are re-raised here with their message,
+    path and fix. The child's stdout and stderr (native logs, crash dumps) go to ``stderr_file``.
+    The child is started as ``python -m mvsrecon.sfm``, so scripts need no ``__main__`` guard.
     """
-    ctx = multiprocessing.get_context("spawn")
-    messages = ctx.Queue()
-    child = ctx.Process(target=_child_main, args=(target, args, kwargs, messages,
-                                                  None if stderr_file is None else str(stderr_file)),
-                        daemon=True, name=f"mvsrecon-{getattr(target, '__name__', 'pycolmap')}")
-    child.start()
-    try:
-        while True:
-            try:
-                kind, *payload = messages.get(timeout=0.2)
-            except queue.Empty:
-                if child.is_alive():
-                    continue
-                try:  # the child may have put its last message just before exiting
-                    kind, *payload = messages.get(timeout=1.0)
-                except queue.Empty:
-                    raise SfMError(f"pycolmap stopped unexpectedly (exit code {child.exitcode})",
-                                   stderr_file, "rerun the same command to resume; if it fails again, "
-                                                "the COLMAP log beside this file says where it stopped") from None
-            if kind == "event":
-                if on_event is not None:
-                    on_event(*payload)
-            elif kind == "result":
-                return payload[0]
-            elif kind == "error":
-                name, message, path, fix = payload
-                raise getattr(errors, name, SfMError)(message, path, fix)
-            else:  # "crash": an unexpected Python exception in the child
-                raise RuntimeError(payload[0])
-    except KeyboardInterrupt:
-        child.kill()
-        raise
-    finally:
-        if child.is_alive():
-            child.kill()
-        child.join()
-
-
-def _child_main(target: Callable[..., Any], args: tuple, kwargs: dict, messages: Any,
-                stderr_file: str | None) -> None:
-    """Body of the :func:`run_isolated` child: run ``target``, report its result or error."""
-    import signal  # noqa: PLC0415
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C does
     if stderr_file is not None:
         Path(stderr_file).parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(stderr_file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        os.dup2(fd, 2)
+    read_fd, write_fd = os.pipe()
+    log = open(stderr_file, "ab") if stderr_file is not None else subprocess.DEVNULL  # noqa: SIM115
     try:
-        value = target(*args, emit=lambda *event: messages.put(("event", *event)), **kwargs)
-        messages.put(("result", value))
+        child = subprocess.Popen([sys.executable, "-m", "mvsrecon.sfm", "--child", str(write_fd)],
+                                 stdin=subprocess.PIPE, stdout=log, stderr=log, pass_fds=(write_fd,))
+    finally:
+        os.close(write_fd)
+        if log is not subprocess.DEVNULL:
+            log.close()
+    buffer = b""
+    try:
+        child.stdin.write(pickle.dumps((target.__module__, target.__name__, args, kwargs)))
+        child.stdin.close()
+        while True:
+            ready, _, _ = select.select([read_fd], [], [], 0.2)
+            if not ready:
+                continue
+            chunk = os.read(read_fd, 1 << 16)
+            if not chunk:  # the child closed its end without a result: it died
+                child.wait()
+                raise SfMError(f"pycolmap stopped unexpectedly (exit code {child.returncode})", stderr_file,
+                               "rerun the same command to resume; if it fails again, this file and the "
+                               "COLMAP log beside it say where it stopped")
+            buffer += chunk
+            while b"\n" in buffer:
+                line, buffer = buffer.split(b"\n", 1)
+                kind, *payload = json.loads(line)
+                if kind == "event":
+                    if on_event is not None:
+                        on_event(*payload)
+                elif kind == "result":
+                    return payload[0]
+                elif kind == "error":
+                    name, message, path, fix = payload
+                    raise getattr(errors, name, SfMError)(message, path, fix)
+                else:  # "crash": an unexpected Python exception in the child
+                    raise RuntimeError(f"in the pycolmap child process: {payload[0]}")
+    finally:
+        os.close(read_fd)
+        if child.poll() is None:
+            child.kill()
+        child.wait()
+
+
+def _child_main(fd: int) -> None:
+    """Body of a :func:`run_isolated` child: read the job from stdin, report on pipe ``fd``."""
+    import importlib  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches us too: the parent decides
+    parent = os.getppid()
+
+    def watch_parent() -> None:  # never outlive a parent that was killed (-9) or crashed
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(3)
+
+    threading.Thread(target=watch_parent, daemon=True).start()
+    channel = os.fdopen(fd, "w", buffering=1)
+
+    def send(*message: Any) -> None:
+        channel.write(json.dumps(list(message)) + "\n")
+        channel.flush()
+
+    module, name, args, kwargs = pickle.load(sys.stdin.buffer)
+    try:
+        target = getattr(importlib.import_module(module), name)
+        send("result", target(*args, emit=lambda *event: send("event", *event), **kwargs))
     except errors.MvsreconError as e:
-        messages.put(("error", type(e).__name__, e.message, None if e.path is None else str(e.path), e.fix))
+        send("error", type(e).__name__, e.message, None if e.path is None else str(e.path), e.fix)
     except BaseException as e:  # noqa: BLE001 - reported to the parent
-        messages.put(("crash", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+        send("crash", f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
 
 
 @contextlib.contextmanager
@@ -715,3 +742,9 @@ def undistort_job(sparse_dir: str | Path, image_dir: str | Path, out_dir: str | 
         undistort(sparse_dir, image_dir, out_dir, num_threads=num_threads)
         emit("done", "undistorting")
     return str(out_dir)
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--child":
+    from mvsrecon.sfm import _child_main as _main  # the importable copy, not this __main__ one
+
+    _main(int(sys.argv[2]))

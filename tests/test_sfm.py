@@ -429,3 +429,24 @@ def test_repair_database_drops_half_written_photos(synthetic, sfm_out, tmp_path)
     assert counts() == [9, 9, 9] and geometries() <= before - with_0004  # its matches went too
     sfm.extract_features(db, sfm.collect_images(synthetic / "images", tmp_path), sfm.SfMConfig(num_threads=THREADS))
     assert counts() == [10, 10, 10] and min(sfm.read_database_report(db).num_features.values()) > 100
+
+
+def test_cli_ctrl_c_exits_130_with_a_resume_note(synthetic, tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "sfm", str(synthetic / "images"), str(out),
+                             "--threads", "1", "--max-image-size", "-1", "--max-features", "20000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 60
+    while not (out / "database.db").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted (rerun the same command to resume)" in err and "Traceback" not in err
+    assert read_marker(out)["complete"] is False
