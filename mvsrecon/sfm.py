@@ -728,7 +728,10 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
                   max_image_size=conf.undistort_max_image_size, num_threads=_threads(conf))
         emit("done", "undistorting")
         report = read_database_report(database)
+    pycolmap = _pycolmap()
     return {"features": features, "stats": stats, "num_models": mapping.num_models,
+            "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
+                         "colmap_build": str(pycolmap.COLMAP_build)},
             "attempts": mapping.attempts, "verified_pairs": len(report.verified_pairs),
             "cameras_with_prior": report.cameras_with_prior, "num_cameras": report.num_cameras}
 

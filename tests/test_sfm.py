@@ -87,6 +87,7 @@ def test_layout_marker_and_summary(sfm_out):
     assert [s for s, _ in summary["times"]] == ["checking images", "extracting features", "matching",
                                                 "mapping (incremental)", "undistorting"]
     assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
+    assert summary["versions"]["pycolmap"] and "COLMAP" in summary["versions"]["colmap"]
 
 
 def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):

@@ -215,6 +215,7 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
         "warnings": warnings,
         "hints": _camera_hints(conf, image_set, result),
         "dense": str(out / "dense"),
+        "versions": result["versions"],
     }
     write_marker(out, SFM_STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
     return out
