@@ -35,6 +35,7 @@ from rich.text import Text
 from .. import sfm
 from ..config import to_dict
 from ..errors import InputError, StageConfigError, WorkspaceError
+from ..io.images import is_image_file
 from ..scene.prepare import PrepareConfig, prepare_scene
 from .stage import MARKER, check_stage, read_marker, write_marker
 
@@ -168,8 +169,9 @@ def run_sfm(conf: sfm.SfMConfig, images: str | Path, out: str | Path, *, overwri
     warnings: list[str] = []
     mapping_step = f"mapping ({conf.mapper})"
     with Steps(console) as steps:
-        n_files = sum(1 for p in images.iterdir() if p.is_file())
-        with steps.step("checking images", total=n_files) as advance:
+        files = [p for p in images.iterdir() if p.is_file()]
+        n_files = len(files)
+        with steps.step("checking images", total=sum(map(is_image_file, files))) as advance:
             image_set = sfm.collect_images(images, out, on_image=advance)
         warnings += _input_warnings(images, image_set)
         if image_set.rotated:
