@@ -94,9 +94,9 @@ def test_unets_keep_the_volume_shape():
             out = net(v)
             assert out.shape == (1, D, 16, 24)
             import mvsrecon.model.layers as layers
-            layers.FAST_3D = False
+            layers.FAST_PATH = False
             try:
                 slow = net(v)
             finally:
-                layers.FAST_3D = True
+                layers.FAST_PATH = True
             torch.testing.assert_close(out, slow, rtol=1e-4, atol=1e-4)  # the oneDNN path agrees

@@ -20,7 +20,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .layers import ConvBnAct
+from .layers import ConvBnAct, conv_fast, fast_path_ok
 
 
 def projection_4x4(proj: torch.Tensor) -> torch.Tensor:
@@ -64,7 +64,12 @@ class VisibilityNet(nn.Module):
         self.out = nn.Conv2d(8, 1, 1)
 
     def forward(self, entropy: torch.Tensor) -> torch.Tensor:
+        if fast_path_ok(entropy, self):  # one channel: give it channels-last strides so the convs run NHWC
+            B, _, H, W = entropy.shape
+            entropy = entropy.contiguous().as_strided(entropy.shape, (H * W, 1, W, 1))  # B,1,H,W
         x = self.conv3(self.conv2(self.conv1(entropy)))  # B,1,H,W -> B,8,H,W
+        if fast_path_ok(x, self):
+            return conv_fast(x, self.out.weight, self.out.bias, self.out, "sigmoid")  # B,1,H,W
         return torch.sigmoid(self.out(x))  # B,1,H,W
 
 
@@ -117,13 +122,16 @@ class CostAccumulator:
             warped = F.grid_sample(src_feat, grid[:, d0 * H:d1 * H], mode="bilinear", padding_mode="zeros",
                                    align_corners=True)  # B,C,d*H,W
             warped = warped.reshape(B, G, C // G, d1 - d0, H, W)  # B,G,Cg,d,H,W
-            prod = self.ref * warped  # B,G,Cg,d,H,W
-            corr[:, :, d0:d1] = prod.mean(dim=2)  # B,G,d,H,W
+            if sim is not None:
+                w_sq = torch.zeros(B, C // G, d1 - d0, H, W, device=warped.device)  # B,Cg,d,H,W
+                for g in range(G):
+                    w_sq.addcmul_(warped[:, g], warped[:, g])  # Σ_g warped² (no full-size temporary)
+            prod = warped.mul_(self.ref)  # B,G,Cg,d,H,W  (in place: the warped map is not needed again)
+            torch.mean(prod, dim=2, out=corr[:, :, d0:d1])  # B,G,d,H,W
             if sim is not None:
                 # Σ_g (ref/|ref|_G)(warped/|warped|_G), averaged over the Cg channels of a group
                 dot = prod.sum(dim=1).mul_(self.inv_ref_norm)  # B,Cg,d,H,W
-                w_norm = warped.square_().sum(dim=1).sqrt_().clamp_min_(1e-12)  # B,Cg,d,H,W
-                sim[:, d0:d1] = dot.div_(w_norm).mean(dim=1)  # B,d,H,W
+                sim[:, d0:d1] = dot.div_(w_sq.sqrt_().clamp_min_(1e-12)).mean(dim=1)  # B,d,H,W
             del prod, warped
         return corr, sim
 

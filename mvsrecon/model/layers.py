@@ -4,11 +4,12 @@ Every block is ``conv -> norm -> activation`` with the submodules named ``conv``
 ``norm``; the activation has no parameters. BatchNorm uses PyTorch's defaults (eps 1e-5,
 momentum 0.1), as the official code does.
 
-3D inference fast path: with batch 1, PyTorch's CPU heuristic sends these 3D convs to its
-slow im2col kernel (it tests N*C*D*H > 20480). In eval mode without gradients on a CPU
-float32 input the 3D blocks instead call oneDNN directly on channels-last-3d tensors, with
-the BatchNorm folded into the conv and the ReLU fused (5-15x faster; results agree to
-float32 rounding). ``FAST_3D`` switches it off.
+CPU inference fast path (eval mode, no gradients, float32 on CPU; ``FAST_PATH`` switches it
+off): the blocks call oneDNN directly with the BatchNorm folded into the conv weights and
+the activation fused, so conv, norm and activation are one pass over the output. For the
+3D U-Nets this matters most: with batch 1, PyTorch's own heuristic sends their convs to a
+slow im2col kernel (it tests N*C*D*H > 20480), 5-15x slower than oneDNN on
+channels-last-3d tensors. Results agree with the plain modules to float32 rounding.
 """
 from __future__ import annotations
 
@@ -30,6 +31,51 @@ _ACTIVATIONS = {
     "sigmoid": torch.sigmoid,
     "none": lambda x: x,
 }
+# our activation -> oneDNN post-op (attr, scalars, algorithm) of mkldnn::_convolution_pointwise
+_ONEDNN_ACT = {
+    "leaky_relu": ("leaky_relu", [0.1], None), "relu": ("relu", [], None), "swish": ("swish", [], None),
+    "gelu": ("gelu", [], "none"), "sigmoid": ("sigmoid", [], None), "none": ("none", [], None),
+}
+
+FAST_PATH = True
+
+
+def fast_path_ok(x: torch.Tensor, module: nn.Module) -> bool:
+    """True when ``module`` may run through oneDNN directly (CPU float32 inference)."""
+    return (FAST_PATH and not module.training and not torch.is_grad_enabled() and x.device.type == "cpu"
+            and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
+            and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+
+
+def fold_batchnorm(weight: torch.Tensor, bias: torch.Tensor | None, norm: nn.Module,
+                   out_dim: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Conv weight and bias with an eval-mode BatchNorm folded in (``out_dim``: the weight's output-channel axis)."""
+    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)  # C_out
+    shape = [1] * weight.dim()
+    shape[out_dim] = -1
+    shift = norm.bias - norm.running_mean * scale if bias is None else norm.bias + (bias - norm.running_mean) * scale
+    return weight * scale.reshape(shape), shift
+
+
+def conv_fast(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, conv: nn.Module,
+              act: str = "none") -> torch.Tensor:
+    """oneDNN (transposed) convolution with ``conv``'s geometry and a fused activation."""
+    attr, scalars, algorithm = _ONEDNN_ACT[act]
+    if isinstance(conv, (nn.ConvTranspose2d, nn.ConvTranspose3d)):
+        return torch.ops.mkldnn._convolution_transpose_pointwise(
+            x, weight, bias, list(conv.padding), list(conv.output_padding), list(conv.stride), list(conv.dilation),
+            conv.groups, attr, scalars, algorithm)
+    return torch.ops.mkldnn._convolution_pointwise(x, weight, bias, list(conv.padding), list(conv.stride),
+                                                   list(conv.dilation), conv.groups, attr, scalars, algorithm)
+
+
+def conv_add_(out: torch.Tensor, x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
+    """``out += conv(x)`` in one oneDNN pass when the fast path applies (returns ``out``)."""
+    if fast_path_ok(x, conv) and out.dtype == torch.float32:
+        return torch.ops.mkldnn._convolution_pointwise_.binary(
+            out, x, conv.weight, conv.bias, list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups,
+            "add", None, None, [], None)
+    return out.add_(conv(x))
 
 
 class ConvBnAct(nn.Module):
@@ -45,6 +91,9 @@ class ConvBnAct(nn.Module):
         self.act_name = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if fast_path_ok(x, self):
+            w, b = fold_batchnorm(self.conv.weight, self.conv.bias, self.norm)
+            return conv_fast(x, w, b, self.conv, self.act_name)  # B,C_out,H/stride,W/stride
         return self.act(self.norm(self.conv(x)))  # B,C_in,H,W -> B,C_out,H/stride,W/stride
 
     def extra_repr(self) -> str:
@@ -59,40 +108,18 @@ class DeconvBnAct(nn.Module):
         self.conv = nn.ConvTranspose2d(in_ch, out_ch, 4, stride=2, padding=1)
         self.norm = nn.BatchNorm2d(out_ch)
         self.act = _ACTIVATIONS[act]
+        self.act_name = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if fast_path_ok(x, self):
+            w, b = fold_batchnorm(self.conv.weight, self.conv.bias, self.norm, out_dim=1)
+            return conv_fast(x, w, b, self.conv, self.act_name)  # B,C_out,2H,2W
         return self.act(self.norm(self.conv(x)))  # B,C_in,H,W -> B,C_out,2H,2W
-
-
-FAST_3D = True
-
-
-def _fast_3d_ok(x: torch.Tensor, module: nn.Module) -> bool:
-    return (FAST_3D and not module.training and not torch.is_grad_enabled() and x.device.type == "cpu"
-            and x.dtype == torch.float32 and x.dim() == 5 and torch.backends.mkldnn.is_available()
-            and hasattr(torch.ops, "mkldnn") and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
-
-
-def _folded(conv_weight: torch.Tensor, norm: nn.BatchNorm3d, out_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Conv weight and bias with an eval-mode BatchNorm folded in (``out_dim``: the weight's output-channel axis)."""
-    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)  # C_out
-    shape = [1] * conv_weight.dim()
-    shape[out_dim] = -1
-    return conv_weight * scale.reshape(shape), norm.bias - norm.running_mean * scale
 
 
 def channels_last_3d(x: torch.Tensor) -> torch.Tensor:
     """(B,C,D,H,W) in channels-last-3d memory order (same shape)."""
     return x.contiguous(memory_format=torch.channels_last_3d)
-
-
-def conv3d_fast(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride, padding,
-                act: str = "none") -> torch.Tensor:
-    """oneDNN 3D conv (+ fused ``relu``) on a channels-last-3d input; dilation 1, groups 1."""
-    stride = [stride] * 3 if isinstance(stride, int) else list(stride)
-    padding = [padding] * 3 if isinstance(padding, int) else list(padding)
-    return torch.ops.mkldnn._convolution_pointwise(channels_last_3d(x), weight, bias, padding, stride, [1, 1, 1],
-                                                   1, act, [], None)
 
 
 class Conv3dBnReLU(nn.Module):
@@ -104,9 +131,9 @@ class Conv3dBnReLU(nn.Module):
         self.norm = nn.BatchNorm3d(out_ch)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _fast_3d_ok(x, self):
-            w, b = _folded(self.conv.weight, self.norm, 0)
-            return conv3d_fast(x, w, b, self.conv.stride, self.conv.padding, "relu")  # B,C_out,D/s,H/s,W/s
+        if fast_path_ok(x, self):
+            w, b = fold_batchnorm(self.conv.weight, None, self.norm)
+            return conv_fast(channels_last_3d(x), w, b, self.conv, "relu")  # B,C_out,D/s,H/s,W/s
         return F.relu(self.norm(self.conv(x)), inplace=True)  # B,C_in,D,H,W -> B,C_out,D/s,H/s,W/s
 
 
@@ -121,10 +148,7 @@ class Deconv3dBnReLU(nn.Module):
         self.norm = nn.BatchNorm3d(out_ch)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _fast_3d_ok(x, self):
-            w, b = _folded(self.conv.weight, self.norm, 1)
-            c = self.conv
-            return torch.ops.mkldnn._convolution_transpose_pointwise(
-                channels_last_3d(x), w, b, list(c.padding), list(c.output_padding), list(c.stride), [1, 1, 1], 1,
-                "relu", [], None)  # B,C_out,D*s,H*s,W*s
+        if fast_path_ok(x, self):
+            w, b = fold_batchnorm(self.conv.weight, None, self.norm, out_dim=1)
+            return conv_fast(channels_last_3d(x), w, b, self.conv, "relu")  # B,C_out,D*s,H*s,W*s
         return F.relu(self.norm(self.conv(x)), inplace=True)  # B,C_in,D,H,W -> B,C_out,D*s,H*s,W*s

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from .layers import Conv3dBnReLU, Deconv3dBnReLU, _fast_3d_ok, channels_last_3d, conv3d_fast
+from .layers import Conv3dBnReLU, Deconv3dBnReLU, channels_last_3d, conv_fast, fast_path_ok
 
 
 class EncoderLevel(nn.Module):
@@ -45,7 +45,7 @@ class CostUNet3D(nn.Module):
             self.to_logits = nn.Conv3d(base, 1, 1)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        fast = _fast_3d_ok(volume, self)
+        fast = fast_path_ok(volume, self)
         if fast:
             volume = channels_last_3d(volume)  # B,8,D,H,W (channels-last memory order)
         skip1 = self.enc1(volume)  # B,16,D/s,H/2,W/2
@@ -58,5 +58,5 @@ class CostUNet3D(nn.Module):
         x = self.up1(x).add_(volume)  # B,8,D,H,W
         if fast:
             c = self.to_logits
-            return conv3d_fast(x, c.weight, c.bias, c.stride, c.padding).squeeze(1).contiguous()  # B,D,H,W
+            return conv_fast(x, c.weight, c.bias, c, "none").squeeze(1).contiguous()  # B,D,H,W
         return self.to_logits(x).squeeze(1)  # B,D,H,W
