@@ -115,6 +115,10 @@ class CostAccumulator:
         B, C, G, D, H, W = self.B, self.C, self.G, self.D, self.H, self.W
         src_feat = src_feat.float()
         grid = warp_grid(projection_4x4(src_proj.float()), self.ref_proj_inv, self.hypotheses, H, W)  # B,D*H,W,2
+        if torch.is_grad_enabled():  # training: differentiable, out-of-place, no similarity
+            warped = F.grid_sample(src_feat, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+            warped = warped.reshape(B, G, C // G, D, H, W)  # B,G,Cg,D,H,W
+            return (self.ref * warped).mean(dim=2), None  # B,G,D,H,W
         corr = torch.empty(B, G, D, H, W, device=src_feat.device)  # B,G,D,H,W
         sim = torch.empty(B, D, H, W, device=src_feat.device) if self.with_similarity else None  # B,D,H,W
         for d0 in range(0, D, self.chunk):
@@ -138,23 +142,29 @@ class CostAccumulator:
     def add(self, src_feat: torch.Tensor, src_proj: torch.Tensor) -> None:
         """Fuse one source view: src_feat (B,C,H,W), src_proj (B,2,4,4) at this stage's resolution."""
         corr, sim = self.correlate(src_feat, src_proj)  # B,G,D,H,W ; B,D,H,W
-        weight = self.visibility(correlation_entropy(corr))  # B,1,H,W
+        weight = self.visibility(correlation_entropy(corr.detach()))  # B,1,H,W
         if self.visibility_weights is not None:
             self.visibility_weights.append(weight)
-        weighted = corr.mul_(weight.unsqueeze(1))  # B,G,D,H,W
-        if self.volume_sum is None:
-            self.volume_sum, self.weight_sum, self.similarity = weighted, weight, sim
+        if torch.is_grad_enabled():  # keep autograd's saved tensors intact
+            weighted = corr * weight.unsqueeze(1)  # B,G,D,H,W
+            first = self.volume_sum is None
+            self.volume_sum = weighted if first else self.volume_sum + weighted
+            self.weight_sum = weight if first else self.weight_sum + weight
+        elif self.volume_sum is None:
+            self.volume_sum, self.weight_sum = corr.mul_(weight.unsqueeze(1)), weight  # B,G,D,H,W ; B,1,H,W
         else:
-            self.volume_sum.add_(weighted)  # B,G,D,H,W
+            self.volume_sum.add_(corr.mul_(weight.unsqueeze(1)))  # B,G,D,H,W
             self.weight_sum = self.weight_sum + weight  # B,1,H,W
-            if sim is not None:
-                self.similarity.add_(sim)  # B,D,H,W
+        if sim is not None:
+            self.similarity = sim if self.similarity is None else self.similarity.add_(sim)  # B,D,H,W
         self.count += 1
 
     def fused(self) -> torch.Tensor:
-        """Weighted mean over the sources added so far: (B,G,D,H,W)."""
+        """Weighted mean over the sources added so far: (B,G,D,H,W). Call once (it divides in place)."""
         if self.volume_sum is None:
             raise ValueError("no source view was added")
+        if torch.is_grad_enabled():
+            return self.volume_sum / (self.weight_sum.unsqueeze(1) + 1e-6)  # B,G,D,H,W
         return self.volume_sum.div_(self.weight_sum.unsqueeze(1) + 1e-6)  # B,G,D,H,W
 
 

@@ -43,8 +43,8 @@ FAST_PATH = True
 def fast_path_ok(x: torch.Tensor, module: nn.Module) -> bool:
     """True when ``module`` may run through oneDNN directly (CPU float32 inference)."""
     return (FAST_PATH and not module.training and not torch.is_grad_enabled() and x.device.type == "cpu"
-            and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
-            and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+            and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+            and torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
 
 
 def fold_batchnorm(weight: torch.Tensor, bias: torch.Tensor | None, norm: nn.Module,

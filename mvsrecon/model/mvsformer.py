@@ -97,7 +97,11 @@ def variant_config(variant: str) -> MVSFormerConfig:
 
 
 class CascadeStage(nn.Module):
-    """One cascade stage's learned parts: the visibility CNN and the cost-volume U-Net."""
+    """One cascade stage's learned parts: the visibility CNN and the cost-volume U-Net.
+
+    In eval mode depth is the temperature soft-argmax; in training mode, as in the official
+    code, it is the hypothesis at the argmax of the probability (the loss uses the volumes).
+    """
 
     def __init__(self, groups: int, num_hypotheses: int):
         super().__init__()
@@ -107,10 +111,15 @@ class CascadeStage(nn.Module):
     def forward(self, volume: torch.Tensor, hypotheses: torch.Tensor, temperature: float) -> dict[str, torch.Tensor]:
         logits = self.regularizer(volume).float()  # B,G,D,H,W -> B,D,H,W
         probability = F.softmax(logits, dim=1)  # B,D,H,W
+        if self.training:
+            index = probability.argmax(dim=1, keepdim=True)  # B,1,H,W
+            depth = torch.gather(hypotheses, 1, index).squeeze(1)  # B,H,W
+        else:
+            depth = regress_depth(logits, hypotheses, temperature)  # B,H,W
         return {
-            "depth": regress_depth(logits, hypotheses, temperature),  # B,H,W
+            "depth": depth,  # B,H,W
             "prob_volume": probability,  # B,D,H,W
-            "photometric_confidence": photometric_confidence(probability),  # B,H,W
+            "photometric_confidence": photometric_confidence(probability).detach(),  # B,H,W
             "depth_values": hypotheses,  # B,D,H,W
             "prob_volume_pre": logits,  # B,D,H,W
         }
@@ -296,7 +305,7 @@ class MVSFormer(nn.Module):
                 hyps = refined_inverse_hypotheses(stage_out["depth"].detach(), stage_out["depth_values"], D,
                                                   self.config.range_ratios[si], h, w)  # B,D,h,w
             acc = CostAccumulator(ref_feat, hyps, views.proj(0, s), self.config.groups, stage.visibility,
-                                  keep_weights=debug is not None)
+                                  keep_weights=debug is not None, with_similarity=not self.training)
             if debug is not None:
                 debug(f"features_stage{s}", ref_feat)
             for i in range(views.count - 1):
@@ -312,7 +321,8 @@ class MVSFormer(nn.Module):
             with amp():
                 stage_out = stage(volume, hyps, temps[si])  # dict of B,D,h,w / B,h,w
             del volume
-            stage_out["sim_depth"] = similarity_depth(acc.similarity, hyps)  # B,h,w
+            if not self.training:
+                stage_out["sim_depth"] = similarity_depth(acc.similarity, hyps)  # B,h,w
             del acc
             stage_out["photometric_confidence"] = upsample_nearest(stage_out["photometric_confidence"], (Hp, Wp))
             conf_sum += stage_out["photometric_confidence"]  # B,Hp,Wp

@@ -13,6 +13,11 @@ import torch.nn as nn
 from .layers import Conv3dBnReLU, Deconv3dBnReLU, channels_last_3d, conv_fast, fast_path_ok
 
 
+def _add(x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+    """x + skip, in place when no gradient is recorded (x is a ReLU output autograd may need)."""
+    return x.add_(skip) if not torch.is_grad_enabled() else x + skip
+
+
 class EncoderLevel(nn.Module):
     """Strided conv (``down``) then a conv at the new resolution (``conv``)."""
 
@@ -51,11 +56,11 @@ class CostUNet3D(nn.Module):
         skip1 = self.enc1(volume)  # B,16,D/s,H/2,W/2
         skip2 = self.enc2(skip1)  # B,32,D/s²,H/4,W/4
         x = self.enc3(skip2)  # B,64,D/s³,H/8,W/8
-        x = self.up3(x).add_(skip2)  # B,32,D/s²,H/4,W/4
+        x = _add(self.up3(x), skip2)  # B,32,D/s²,H/4,W/4
         del skip2
-        x = self.up2(x).add_(skip1)  # B,16,D/s,H/2,W/2
+        x = _add(self.up2(x), skip1)  # B,16,D/s,H/2,W/2
         del skip1
-        x = self.up1(x).add_(volume)  # B,8,D,H,W
+        x = _add(self.up1(x), volume)  # B,8,D,H,W
         if fast:
             c = self.to_logits
             return conv_fast(x, c.weight, c.bias, c, "none").squeeze(1).contiguous()  # B,D,H,W
