@@ -5,6 +5,7 @@ Command modules (``cli/cmd_*.py``) import ``app`` from here and register their c
 """
 from __future__ import annotations
 
+import errno
 import sys
 import traceback
 
@@ -25,6 +26,7 @@ console = Console()
 err_console = Console(stderr=True)
 
 _state = {"debug": False}
+_USER_OS_ERRORS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT}
 
 
 def _version(value: bool) -> None:
@@ -52,7 +54,12 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     _state["debug"] = "--debug" in args
     try:
-        app(args=args, standalone_mode=False)
+        rc = app(args=args, standalone_mode=False)
+        # without standalone mode click returns (not raises) the exit code of an interrupted command
+        if isinstance(rc, int) and rc:
+            if rc == 130:
+                err_console.print("[red]interrupted[/] (rerun the same command to resume)")
+            sys.exit(rc)
     except MvsreconError as e:
         err_console.print(f"[bold red]error:[/] [red]{e.message}[/]", highlight=False)
         if e.path is not None:
@@ -74,6 +81,12 @@ def main(argv: list[str] | None = None) -> None:
         if isinstance(e, click.exceptions.ClickException):
             e.show()
             sys.exit(e.exit_code)
+        if isinstance(e, OSError) and e.errno in _USER_OS_ERRORS:  # a full or read-only disk
+            err_console.print(f"[bold red]error:[/] [red]{e.strerror}[/]", highlight=False)
+            if e.filename:
+                err_console.print(f"  [red]path:[/] {e.filename}", highlight=False)
+            err_console.print("  [yellow]fix:[/] free disk space or choose a writable output folder", highlight=False)
+            sys.exit(2)
         if _state["debug"]:
             traceback.print_exc()
         err_console.print(f"[bold red]unexpected error:[/] {type(e).__name__}: {e}", highlight=False)
