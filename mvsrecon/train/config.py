@@ -241,8 +241,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "data.min_resize": 0.375}),
     "synthetic": _preset("mvsformer-p", "synthetic", {"64": 2}, **{
         "scales.sizes": [[64, 64]], "scales.order": "random", "scales.batch_size": 2,
-        "data.num_src": 2, "data.min_resize": 0.1, "epochs": 1, "max_steps": 24,
-        "optim.lr": 3e-3, "optim.warmup_steps": 3, "checkpoint_every": 12}),
+        "data.num_src": 2, "data.min_resize": 0.1, "epochs": 1, "max_steps": 32,
+        "optim.lr": 5e-3, "optim.warmup_steps": 3, "checkpoint_every": 16}),
 }
 """Named recipes: the three official ones (DTU twins / dino, BlendedMVS fine-tune of twins) and a CPU smoke run."""
 
