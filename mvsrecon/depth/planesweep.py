@@ -1,29 +1,34 @@
 """A weights-free multi-view plane-sweep depth estimator (torch, CPU).
 
-How it works, coarse to fine (default scales 4x, 2x, 1x):
+How it works, coarse to fine (scales 4x, 2x, 1x by default; fewer for small images):
 
-1. **Hypotheses.** At the coarsest scale, fronto-parallel planes uniform in inverse depth over
-   the view's ``(near, far)`` range. At each finer scale, per-pixel hypotheses in a narrow band
-   (``band`` times the previous scale's spacing either side) around the upsampled estimate,
-   like the cascade of the MVSFormer network.
-2. **Photo-consistency.** For each source (accessed one at a time) and each chunk of
-   hypotheses, the source's grey image is warped into the reference with ``grid_sample``
+1. **Hypotheses.** The first stage sweeps planes over the view's whole ``(near, far)`` range,
+   uniform in inverse depth: fronto-parallel ones, plus a family tilted about the camera's x
+   axis (``tilts_deg``; ground-like surfaces seen at a grazing angle, which fronto-parallel
+   windows match badly, as in Gallup et al.'s multi-direction plane sweep). Each finer stage
+   searches a per-pixel band of ``band`` previous steps either side of the upsampled estimate,
+   like the cascade of the MVSFormer network. Because every hypothesis of a band is the
+   previous surface shifted in inverse depth, a window compares the reference with the source
+   warped through that surface, so finer stages follow slanted surfaces too.
+2. **Photo-consistency.** For each source (accessed one at a time) and chunk of hypotheses the
+   source's grey image is warped into the reference with ``grid_sample``
    (:mod:`mvsrecon.geometry.warp`) and compared with the reference by zero-mean NCC over a
-   small window, computed with box filters (:mod:`mvsrecon.depth.ncc`).
-3. **Occlusion-robust aggregation.** Per pixel and hypothesis, a running best-``top_k`` of the
-   sources' NCC is kept; the score is their mean, so a source that is occluded or out of view
-   at a pixel does not spoil the match there.
-4. **Winner-take-all** over the hypotheses, refined to sub-hypothesis precision by a parabola
-   through the winner's and its neighbours' scores.
-5. **Confidence** (see :func:`calibrated_confidence`): a logistic model of the probability
-   that the depth is within 1 % of the truth, fitted on rendered scenes with exact ground
-   truth, from three cues: the winning score, the soft-max probability mass around the winner
-   at the coarsest scale (is the match unique over the whole range?) and the agreement of the
-   fine estimate with the coarse one.
+   ``(2r+1)^2`` window, computed with box filters (:mod:`mvsrecon.depth.ncc`).
+3. **Occlusion-robust aggregation.** Per pixel and hypothesis a running best-``k`` of the
+   sources' NCC is kept and averaged, so a source that is occluded or out of view there does not
+   spoil the match (``top_k``: 1 at the first stage, whose large windows straddle occlusions
+   most, 2 after). Samples outside a source count as "no evidence" (NCC 0), not as a mismatch.
+   The first stage's scores are box-filtered (``aggregate_radius``); finer stages use shiftable
+   windows (``shift_radius``: each pixel takes the best window near it), which keeps depth edges
+   from fattening.
+4. **Winner-take-all** per pixel, refined by a parabola through the winner's and its
+   neighbours' scores.
+5. **Confidence** :func:`calibrated_confidence` = P(relative depth error < 1 %), a logistic
+   model of cues from the cost curves, fitted on rendered scenes with exact ground truth.
 6. **Normals** from the depth map (:func:`mvsrecon.geometry.normals.normals_from_depth`).
 
-Memory is bounded: the cost of one scale is held as ``top_k`` x hypotheses x pixels float32,
-and temporaries are processed in chunks of hypotheses sized by ``chunk_mb``.
+Memory is bounded: a stage holds ``k`` x hypotheses x pixels float32 scores; temporaries are
+made per chunk of hypotheses (``chunk_pixels``), one source at a time.
 """
 from __future__ import annotations
 
@@ -37,96 +42,137 @@ import torch
 import torch.nn.functional as F
 
 from ..config import to_dict
-from ..errors import EstimationError
+from ..errors import EstimationError, InputError
 from ..geometry.normals import normals_from_depth
-from ..geometry.warp import (inside_image, project_inverse_depths, resize_intrinsics, source_rays,
-                             warp_image)
+from ..geometry.warp import (grid_rays, inside_grid, inside_image, project_inverse_depths,
+                             resize_intrinsics, sample_grid, source_rays)
 from .base import DepthResult, ViewData
-from .ncc import RefWindows, insert_best_k, ncc, reference_windows
+from .ncc import box_mean, insert_best_k, ncc, reference_windows
 
 ALGORITHM_VERSION = 1
-"""Bumped whenever a change alters the output for the same settings (hashed into settings())."""
+"""Bumped whenever a change alters the output for the same settings (part of settings())."""
 
-INVALID_SCORE = -1.0
-"""Score of a (pixel, hypothesis, source) whose sample falls outside the source or behind it."""
+NO_EVIDENCE = 0.0
+"""Score of a (pixel, hypothesis, source) whose sample falls outside the source or behind it:
+the NCC of unrelated texture, not the worst possible, so that where a surface leaves some
+sources' views the hypotheses that stay inside them are not preferred."""
 
 
 @dataclass
 class PlaneSweepConfig:
-    """Settings of the plane-sweep estimator (all of them change the output)."""
+    """Settings of the plane-sweep estimator (all but ``chunk_pixels`` change the output)."""
 
-    scales: tuple[int, ...] = (4, 2, 1)
-    """Downsampling factor of each stage, coarsest first (the last should be 1)."""
-    hypotheses: tuple[int, ...] = (96, 16, 8)
-    """Depth hypotheses per stage (the first: planes over the whole range)."""
-    band: tuple[float, ...] = (3.0, 3.0)
-    """Half-width of each finer stage's search band, in hypothesis spacings of the stage before."""
-    window_radius: tuple[int, ...] = (3, 3, 3)
-    """NCC window radius per stage (window side 2r+1)."""
-    top_k: int = 3
-    """How many of the best-matching sources are averaged per pixel and hypothesis."""
+    coarsest_scale: int = 8
+    """Downsampling of the first stage; each later stage halves it, down to 1."""
+    min_coarse_side: int = 160
+    """...but the first stage's longer side is kept at least this long (small images start finer)."""
+    coarse_step_px: float = 0.5
+    """First-stage planes (per family, uniform in inverse depth over the range) are spaced so
+    that a pixel's projection into a typical close source (the median of the three with the
+    least parallax) moves about this far, in first-stage pixels, from one plane to the next..."""
+    coarse_hypotheses: tuple[int, int] = (48, 160)
+    """...with at least / at most this many planes per family."""
+    tilts_deg: tuple[float, ...] = (60.0,)
+    """Extra plane families at the first stage: normals tilted this far from the optical axis
+    toward the image's down direction (60: a ground plane under a camera pitched 30 deg down)."""
+    fine_hypotheses: int = 16
+    """Hypotheses per pixel at each finer stage."""
+    band: float = 2.0
+    """Half-width of a finer stage's band, in steps of the stage before."""
+    final_stages: int = 1
+    """Stages at full resolution (each narrows the previous one's band)."""
+    window_radius: int = 3
+    """NCC window radius (side 2r+1) at every stage."""
+    top_k: tuple[int, int] = (1, 2)
+    """Best sources averaged per pixel and hypothesis: (first stage, finer stages)."""
+    aggregate_radius: int = 2
+    """Box filter over the first stage's scores before its winner is taken (0: none)."""
+    shift_radius: int = 2
+    """Shiftable windows at finer stages: best score within this radius (0: none)."""
     min_std: float = 0.01
     """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence."""
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
-    edge_bands: bool = True
-    """Near depth edges, split a finer stage's hypotheses between two bands (both surfaces)."""
-    chunk_mb: int = 512
-    """Working memory for one chunk of hypotheses (the peak is a few times this)."""
+    chunk_pixels: int = 1 << 20
+    """Hypotheses x pixels per chunk of work (speed and memory only, not the output)."""
 
     def validate(self) -> None:
-        from ..errors import InputError
-
-        n = len(self.scales)
-        if n == 0 or len(self.hypotheses) != n or len(self.window_radius) != n or len(self.band) != n - 1:
-            raise InputError(
-                "plane-sweep settings disagree: scales, hypotheses and window_radius need one entry "
-                "per stage and band one entry per stage after the first",
-                fix=f"got scales={self.scales}, hypotheses={self.hypotheses}, "
-                    f"window_radius={self.window_radius}, band={self.band}")
-        if any(s < 1 for s in self.scales) or any(d < 2 for d in self.hypotheses) or self.top_k < 1:
+        if (self.coarsest_scale < 1 or len(self.coarse_hypotheses) != 2 or min(self.coarse_hypotheses) < 2
+                or self.coarse_hypotheses[0] > self.coarse_hypotheses[1] or self.coarse_step_px <= 0
+                or self.fine_hypotheses < 2 or self.final_stages < 1):
             raise InputError("plane-sweep settings out of range",
-                             fix="scales >= 1, hypotheses >= 2 per stage, top_k >= 1")
+                             fix="coarsest_scale >= 1, coarse_hypotheses = (min, max) with 2 <= min <= max, "
+                                 "coarse_step_px > 0, fine_hypotheses >= 2, final_stages >= 1")
+        if len(self.top_k) != 2 or min(self.top_k) < 1 or self.window_radius < 1 or self.band <= 0:
+            raise InputError("plane-sweep settings out of range",
+                             fix="top_k = (first stage, finer stages) >= 1, window_radius >= 1, band > 0")
+        if any(not -89.0 <= t <= 89.0 for t in self.tilts_deg) or self.chunk_pixels < 1:
+            raise InputError("plane-sweep settings out of range",
+                             fix="tilts_deg within [-89, 89], chunk_pixels >= 1")
+
+    def scales(self, width: int, height: int) -> list[int]:
+        """Downsampling factor of each stage for a (width, height) reference, coarsest first."""
+        s = self.coarsest_scale
+        while s > 1 and max(width, height) / s < self.min_coarse_side:
+            s //= 2
+        out = [s]
+        while s > 1:
+            s = max(1, s // 2)
+            out.append(s)
+        return out + [1] * (self.final_stages - 1)
 
 
 # --------------------------------------------------------------------------- confidence
 
+CONFIDENCE_FEATURES = ("score", "coarse_score", "coarse_mass", "fine_mass", "disagreement", "sources")
+"""The cues of :func:`calibrated_confidence`, in the order of ``CONFIDENCE_MODEL["weights"]``."""
+
 CONFIDENCE_MODEL = {
-    "target": "relative depth error < 1%",
-    "bias": -6.0,
-    "score": 8.0,
-    "coarse_mass": 3.0,
-    "disagreement": -1.0,
+    "target": "P(|depth - true depth| / true depth < 0.01)",
+    "weights": [8.0, 2.0, 2.0, 0.0, -1.0, 0.5],
+    "bias": -8.0,
+    "fitted_on": "placeholder",
 }
-"""Logistic-regression weights of :func:`calibrated_confidence` (fitted by
-``bench/depth_planesweep.py --calibrate`` on rendered scenes; see there)."""
+"""Logistic-regression weights of :func:`calibrated_confidence`. Refit with
+``python bench/depth_planesweep.py --calibrate`` (rendered scenes, seeds other than the tests')."""
 
 
-def calibrated_confidence(score: torch.Tensor, coarse_mass: torch.Tensor,
-                          disagreement: torch.Tensor) -> torch.Tensor:
-    """P(relative depth error < 1 %) under a logistic model of three cues.
+def confidence_features(score: torch.Tensor, coarse_score: torch.Tensor, coarse_mass: torch.Tensor,
+                        fine_mass: torch.Tensor, disagreement: torch.Tensor,
+                        sources: torch.Tensor) -> torch.Tensor:
+    """Stack the cues, transformed, into (F,H,W) (F = len(CONFIDENCE_FEATURES)).
 
-    score (H,W) winning mean best-k NCC in [-1,1]; coarse_mass (H,W) soft-max probability
-    within one hypothesis of the winner at the coarsest stage, in [0,1]; disagreement (H,W)
-    distance of the final inverse depth from the upsampled coarse one, in coarse hypothesis
-    spacings -> (H,W) confidence in [0,1].
-
-    The target is the same question MVSFormer's confidence answers (how sure is the network
-    that the depth lies in its winning hypothesis bin, whose width at its last stage is about
-    1 % of the depth), so ``--conf 0.5`` keeps, for either estimator, the pixels that are more
-    likely than not within about 1 % of the truth.
+    score (H,W) final winning NCC score in [-1,1]; coarse_score (H,W) first-stage winning score;
+    coarse_mass (H,W) first-stage soft-max probability within one step of the winner (is the
+    match unique over the whole range?); fine_mass (H,W) the same at the last stage;
+    disagreement (H,W) |final - upsampled first-stage inverse depth| in first-stage steps;
+    sources (H,W) how many sources see the winning hypothesis.
     """
-    m = CONFIDENCE_MODEL
-    z = (m["bias"] + m["score"] * score + m["coarse_mass"] * coarse_mass
-         + m["disagreement"] * disagreement)
-    return torch.sigmoid(z)
+    return torch.stack([score, coarse_score, coarse_mass, fine_mass,
+                        torch.log1p(disagreement.clamp(min=0, max=1e3)),
+                        sources.float().clamp(max=3.0) / 3.0])
 
 
-# --------------------------------------------------------------------------- images
+def calibrated_confidence(features: torch.Tensor, model: dict | None = None) -> torch.Tensor:
+    """P(relative depth error < 1 %) under the logistic model: features (F,H,W) -> (H,W) in [0,1].
+
+    Why this target: fusion accepts a depth when its neighbours agree within 1 % (its
+    ``max_depth_diff``), and MVSFormer's confidence is the probability mass the network puts on
+    its winning hypothesis bins, whose last-stage width is of that order; so with ``--conf 0.5``
+    both estimators keep the pixels that are more likely than not right to about 1 %. The model
+    is fitted on rendered scenes, whose images are noise-free; on real photos the NCC of a correct
+    match is lower, so this confidence errs on the cautious side there.
+    """
+    m = CONFIDENCE_MODEL if model is None else model
+    w = torch.tensor(m["weights"], dtype=features.dtype).reshape(-1, 1, 1)
+    return torch.sigmoid((features * w).sum(0) + m["bias"])
+
+
+# --------------------------------------------------------------------------- images and cameras
 
 
 def _grey(image: np.ndarray, what: str) -> torch.Tensor:
-    """(H,W,3) / (H,W,1) / (H,W) image -> (H,W) float32 grey in [-0.5, 0.5]."""
+    """(H,W,3) / (H,W,4) / (H,W,1) / (H,W) image -> (H,W) float32 grey in [-0.5, 0.5]."""
     a = np.asarray(image)
     if a.ndim == 3 and a.shape[2] in (3, 4):
         a = a[..., :3]
@@ -136,20 +182,20 @@ def _grey(image: np.ndarray, what: str) -> torch.Tensor:
         raise EstimationError(f"{what}: image of shape {a.shape} is not (H,W,3) RGB",
                               fix="pass RGB uint8 images")
     if a.shape[0] < 2 or a.shape[1] < 2:
-        raise EstimationError(f"{what}: image of shape {a.shape} is too small")
+        raise EstimationError(f"{what}: image of shape {a.shape} is too small", fix="pass the full image")
     if a.dtype == np.uint8:
         scale = 1.0 / 255.0
     elif a.dtype == np.uint16:
         scale = 1.0 / 65535.0
     elif np.issubdtype(a.dtype, np.floating):
-        scale = 1.0 if np.nanmax(a) <= 1.5 else 1.0 / 255.0
+        finite = a[np.isfinite(a)]
+        scale = 1.0 if finite.size == 0 or finite.max() <= 1.5 else 1.0 / 255.0
     else:
-        raise EstimationError(f"{what}: image dtype {a.dtype} is not supported", fix="pass uint8 RGB")
-    t = torch.from_numpy(np.ascontiguousarray(a)).to(torch.float32)
+        raise EstimationError(f"{what}: image dtype {a.dtype} is not supported", fix="pass RGB uint8 images")
+    t = torch.from_numpy(np.array(a, dtype=np.float32))
     if t.dim() == 3:
         t = t @ torch.tensor([0.299, 0.587, 0.114])  # H,W
-    t = torch.nan_to_num(t * scale, nan=0.0, posinf=1.0, neginf=0.0)
-    return t - 0.5
+    return torch.nan_to_num(t * scale, nan=0.0, posinf=1.0, neginf=0.0) - 0.5
 
 
 def _resize(grey: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -177,6 +223,71 @@ def _check_camera(view: ViewData, what: str) -> tuple[np.ndarray, np.ndarray]:
     return K, T
 
 
+def _check_range(depth_range, name: str) -> tuple[float, float]:
+    try:
+        near, far = (float(v) for v in depth_range)
+    except (TypeError, ValueError) as e:
+        raise EstimationError(f"view {name!r}: depth range {depth_range!r} is not (near, far)",
+                              fix="pass two numbers 0 < near < far") from e
+    if not (math.isfinite(near) and math.isfinite(far)) or near <= 0 or far <= near:
+        raise EstimationError(
+            f"view {name!r}: depth range ({near}, {far}) is empty, inverted or not positive",
+            fix="the range must satisfy 0 < near < far; recompute the scene's depth ranges")
+    return near, far
+
+
+def overlap_and_parallax(K_ref: np.ndarray, K_src: np.ndarray, T_rel: np.ndarray,
+                         ref_size: tuple[int, int], src_size: tuple[int, int],
+                         q_lo: float, q_hi: float, n: int = 24, m: int = 9) -> tuple[float, float]:
+    """How much a source can tell about the reference's depth in a range of inverse depths.
+
+    K_ref, K_src (3,3), T_rel (4,4) reference-to-source, sizes (W,H), inverse-depth range ->
+    (overlap: fraction of an n x n x m sample of the reference frustum that lands inside the
+    source, parallax: the largest shift in source pixels of a sampled reference pixel between
+    the two ends of the range).
+    """
+    W, H = ref_size
+    Ws, Hs = src_size
+    a, b = source_rays(torch.from_numpy(K_ref), torch.from_numpy(K_src), torch.from_numpy(T_rel), H, W)
+    ys = torch.linspace(0, H - 1, n).round().long()
+    xs = torch.linspace(0, W - 1, n).round().long()
+    a = a[:, ys][:, :, xs]  # 3,n,n
+    q = torch.linspace(q_lo, q_hi, m, dtype=a.dtype).reshape(m, 1, 1)  # m,1,1
+    xy, front = project_inverse_depths(a, b, q, eps=1e-9)  # (m,n,n,2), (m,n,n)
+    inside = front & inside_image(xy, Ws, Hs)  # m,n,n
+    overlap = float(inside.double().mean())
+    both = front[0] & front[-1]  # n,n
+    if not inside.any() or not both.any():
+        return overlap, 0.0 if not inside.any() else float("inf")
+    return overlap, float((xy[-1] - xy[0]).norm(dim=-1)[both].max())
+
+
+def tilted_plane_hypotheses(K: torch.Tensor, tilt_deg: float, D: int, size: tuple[int, int],
+                            q_lo: float, q_hi: float, min_ratio: float = 0.3) -> torch.Tensor:
+    """Inverse depths of a family of parallel planes, per pixel.
+
+    K (3,3) intrinsics of a (W,H) image; planes ``n^T X = d`` with ``n = (0, sin t, cos t)`` in
+    the camera frame (t = 0: fronto-parallel) -> (D,H,W) inverse depths ``q = (n . K^-1 u) / d``
+    with ``1/d`` uniform over the values that put the pixels, whose rays meet the planes at
+    least ``min_ratio`` as squarely as the squarest ray, inside ``[q_lo, q_hi]``. Pixels whose
+    ray does not meet the planes in front of the camera get -1 (out of every range).
+    """
+    W, H = size
+    t = math.radians(tilt_deg)
+    n = torch.tensor([0.0, math.sin(t), math.cos(t)], dtype=torch.float64)
+    y, x = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
+                          indexing="ij")
+    rays = torch.linalg.inv(K.to(torch.float64)) @ torch.stack([x, y, torch.ones_like(x)]).reshape(3, -1)
+    cos_in = (n @ rays).reshape(H, W)  # H,W
+    top = float(cos_in.max())
+    if top <= 0:
+        return torch.full((D, H, W), -1.0)
+    low = max(float(cos_in[cos_in > 0].min()), min_ratio * top)
+    w = torch.linspace(q_lo / top, q_hi / low, D, dtype=torch.float64).reshape(D, 1, 1)
+    q = cos_in.unsqueeze(0) * w  # D,H,W
+    return torch.where(cos_in.unsqueeze(0) > 0, q, torch.full_like(q, -1.0)).float()
+
+
 # --------------------------------------------------------------------------- the estimator
 
 
@@ -187,17 +298,23 @@ class _Source:
     K: np.ndarray
     T_rel: np.ndarray
     size: tuple[int, int]
+    parallax: float  # full-resolution pixels over the depth range
 
 
 @dataclass
 class _Stage:
-    """One stage's result at its own resolution."""
+    """One stage's winners at its own resolution (all (H,W))."""
 
-    q: torch.Tensor  # H,W refined inverse depth
-    score: torch.Tensor  # H,W winning score
-    mass: torch.Tensor  # H,W soft-max mass around the winner
-    n_valid: torch.Tensor  # H,W sources that saw the winner
-    step: torch.Tensor  # H,W inverse-depth step between the winner and its nearest neighbour
+    q: torch.Tensor
+    """Refined inverse depth."""
+    score: torch.Tensor
+    """Winning aggregated NCC."""
+    mass: torch.Tensor
+    """Soft-max probability within one step of the winner."""
+    n_valid: torch.Tensor
+    """Sources that see the winning hypothesis."""
+    step: torch.Tensor
+    """Inverse-depth step from the winner to its nearest neighbouring hypothesis."""
     info: dict = field(default_factory=dict)
 
 
@@ -210,44 +327,48 @@ class PlaneSweepEstimator:
         conf = conf or PlaneSweepConfig()
         if overrides:
             conf = PlaneSweepConfig(**{**to_dict(conf), **overrides})
-        conf.scales = tuple(conf.scales)
-        conf.hypotheses = tuple(conf.hypotheses)
-        conf.band = tuple(conf.band)
-        conf.window_radius = tuple(conf.window_radius)
+        conf.tilts_deg = tuple(float(t) for t in conf.tilts_deg)
+        conf.top_k = tuple(int(k) for k in conf.top_k)
         conf.validate()
         self.conf = conf
 
     def settings(self) -> dict[str, Any]:
-        return {"estimator": self.name, "version": ALGORITHM_VERSION, **to_dict(self.conf),
-                "confidence_model": dict(CONFIDENCE_MODEL)}
-
-    # ------------------------------------------------------------------ public
+        conf = to_dict(self.conf)
+        conf.pop("chunk_pixels")  # speed and memory only
+        return {"estimator": self.name, "version": ALGORITHM_VERSION, **conf,
+                "confidence_model": {k: v for k, v in CONFIDENCE_MODEL.items() if k != "fitted_on"}}
 
     def estimate(self, ref: ViewData, sources: Sequence[ViewData],
                  depth_range: tuple[float, float]) -> DepthResult:
+        return self.estimate_with_features(ref, sources, depth_range)[0]
+
+    def estimate_with_features(self, ref: ViewData, sources: Sequence[ViewData],
+                               depth_range: tuple[float, float]) -> tuple[DepthResult, torch.Tensor]:
+        """:meth:`estimate`, plus the (F,H,W) confidence cues (for calibration)."""
         t0 = time.perf_counter()
-        near, far = self._check_range(depth_range, ref.name)
+        near, far = _check_range(depth_range, ref.name)
         K_ref, T_ref = _check_camera(ref, f"reference view {ref.name!r}")
         grey_ref = _grey(ref.image, f"reference view {ref.name!r}")
         H, W = grey_ref.shape
         q_lo, q_hi = 1.0 / far, 1.0 / near
 
-        used, skipped = self._select_sources(sources, K_ref, T_ref, (W, H), q_lo, q_hi)
+        used, skipped = self._usable_sources(sources, K_ref, T_ref, (W, H), q_lo, q_hi)
         if not used:
+            why = "; ".join(f"{s['name']}: {s['reason']}" for s in skipped)
             raise EstimationError(
                 f"reference view {ref.name!r}: none of its {len(sources)} source views can be used"
-                + (f" ({'; '.join(s['name'] + ': ' + s['reason'] for s in skipped)})" if skipped else ""),
-                fix="check the view selection (source views must overlap the reference with a baseline)")
+                + (f" ({why})" if why else ""),
+                fix="check the view selection: sources must overlap the reference, with a baseline")
 
         with torch.no_grad():
             stages: list[_Stage] = []
-            for si, scale in enumerate(self.conf.scales):
+            for scale in self.conf.scales(W, H):
                 ts = time.perf_counter()
-                stage = self._run_stage(si, grey_ref, K_ref, sources, used, q_lo, q_hi,
+                stage = self._run_stage(scale, grey_ref, K_ref, sources, used, q_lo, q_hi,
                                         stages[-1] if stages else None)
                 stage.info["time_s"] = round(time.perf_counter() - ts, 3)
                 stages.append(stage)
-            depth, conf, normal = self._finish(stages, grey_ref, K_ref)
+            depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
 
         info = {
             "estimator": self.name,
@@ -255,158 +376,133 @@ class PlaneSweepEstimator:
             "sources_used": [s.name for s in used],
             "sources_skipped": skipped,
             "stages": [s.info for s in stages],
-            "valid_fraction": float((depth > 0).mean()),
+            "valid_fraction": round(float((depth > 0).mean()), 4),
             "time_s": round(time.perf_counter() - t0, 3),
         }
-        return DepthResult(depth=depth, confidence=conf, normal=normal, info=info)
+        return DepthResult(depth=depth, confidence=conf, normal=normal, info=info), features
 
-    # ------------------------------------------------------------------ checks
+    # ------------------------------------------------------------------ sources
 
     @staticmethod
-    def _check_range(depth_range, name: str) -> tuple[float, float]:
-        try:
-            near, far = (float(v) for v in depth_range)
-        except (TypeError, ValueError) as e:
-            raise EstimationError(f"view {name!r}: depth range {depth_range!r} is not (near, far)",
-                                  fix="pass two numbers 0 < near < far") from e
-        if not (math.isfinite(near) and math.isfinite(far)) or near <= 0 or far <= near:
-            raise EstimationError(
-                f"view {name!r}: depth range ({near}, {far}) is empty, inverted or not positive",
-                fix="the range must satisfy 0 < near < far; recompute the scene's depth ranges")
-        return near, far
-
-    def _select_sources(self, sources: Sequence[ViewData], K_ref: np.ndarray, T_ref: np.ndarray,
+    def _usable_sources(sources: Sequence[ViewData], K_ref: np.ndarray, T_ref: np.ndarray,
                         ref_size: tuple[int, int], q_lo: float, q_hi: float
                         ) -> tuple[list[_Source], list[dict]]:
-        """Sources that overlap the reference and have a baseline; the rest, with the reason."""
+        """Sources that overlap the reference with a baseline; the others, with the reason."""
         used, skipped = [], []
-        W, H = ref_size
         for i in range(len(sources)):
             src = sources[i]
             name = src.name or f"source {i}"
             try:
                 K_s, T_s = _check_camera(src, f"source view {name!r}")
-                grey = _grey(src.image, f"source view {name!r}")
+                shape = np.shape(src.image)
+                if len(shape) not in (2, 3) or shape[0] < 2 or shape[1] < 2:
+                    raise EstimationError(f"source view {name!r}: image of shape {shape} is not (H,W,3)")
             except EstimationError as e:
                 skipped.append({"name": name, "reason": e.message})
                 continue
-            Hs, Ws = grey.shape
+            size = (int(shape[1]), int(shape[0]))
             T_rel = T_s @ np.linalg.inv(T_ref)
-            overlap, parallax = _overlap_and_parallax(K_ref, K_s, T_rel, (W, H), (Ws, Hs), q_lo, q_hi)
+            overlap, parallax = overlap_and_parallax(K_ref, K_s, T_rel, ref_size, size, q_lo, q_hi)
             if overlap <= 0.0:
                 skipped.append({"name": name, "reason": "no overlap with the reference"})
             elif parallax < 1.0:
-                skipped.append({"name": name, "reason": f"no baseline (parallax {parallax:.2g} px over the depth range)"})
+                skipped.append({"name": name, "reason": f"no baseline (parallax {parallax:.2g} px over the range)"})
             else:
-                used.append(_Source(i, name, K_s, T_rel, (Ws, Hs)))
+                used.append(_Source(i, name, K_s, T_rel, size, parallax))
         return used, skipped
 
     # ------------------------------------------------------------------ stages
 
-    def _run_stage(self, si: int, grey_ref: torch.Tensor, K_ref: np.ndarray,
+    def _run_stage(self, scale: int, grey_ref: torch.Tensor, K_ref: np.ndarray,
                    sources: Sequence[ViewData], used: list[_Source], q_lo: float, q_hi: float,
                    prev: _Stage | None) -> _Stage:
         c = self.conf
-        scale, D, r = c.scales[si], c.hypotheses[si], c.window_radius[si]
         H0, W0 = grey_ref.shape
         W, H = _level_size(W0, H0, scale)
         K_l = resize_intrinsics(torch.from_numpy(K_ref), (W0, H0), (W, H))
-        refw = reference_windows(_resize(grey_ref, (W, H)), r, c.min_std)
+        refw = reference_windows(_resize(grey_ref, (W, H)), c.window_radius, c.min_std)
 
-        if prev is None:  # planes over the whole range
-            hyp = torch.linspace(q_lo, q_hi, D).reshape(D, 1, 1).expand(D, H, W)  # D,H,W
+        if prev is None:  # plane families over the whole range
+            parallax = float(np.median(sorted(s.parallax for s in used)[:3])) / scale
+            lo, hi = c.coarse_hypotheses
+            Df = int(min(hi, max(lo, math.ceil(parallax / c.coarse_step_px) + 1)))
+            hyp = torch.cat([tilted_plane_hypotheses(K_l, t, Df, (W, H), q_lo, q_hi)
+                             for t in (0.0, *c.tilts_deg)])  # D,H,W
+            k = min(c.top_k[0], len(used))
         else:
-            hyp = self._band_hypotheses(prev, c.band[si - 1], c.window_radius[si - 1], D, (W, H),
-                                        q_lo, q_hi, c.edge_bands)  # D,H,W
+            Df = c.fine_hypotheses
+            hyp = self._band(prev, c.band, Df, (W, H), q_lo, q_hi)  # D,H,W
+            k = min(c.top_k[1], len(used))
+        D = hyp.shape[0]
+        in_range = None  # finer stages stay inside the range by construction
+        if prev is None:
+            in_range = (hyp >= q_lo * (1 - 1e-4)) & (hyp <= q_hi * (1 + 1e-4))  # D,H,W
 
-        k = min(c.top_k, len(used))
-        best = torch.full((k, D, H, W), INVALID_SCORE)  # k,D,H,W
-        per_hyp_bytes = 4 * 18 * H * W
-        chunk = max(1, int(c.chunk_mb * 2**20 // per_hyp_bytes))
+        best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
+        seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W sources that see each hypothesis
+        chunk = max(1, c.chunk_pixels // (H * W))
         for s in used:
-            src = sources[s.index]
             Ws0, Hs0 = s.size
             Ws, Hs = _level_size(Ws0, Hs0, scale)
-            grey_s = _resize(_grey(src.image, s.name), (Ws, Hs))  # Hs,Ws
-            del src
+            grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
-            a, b = source_rays(K_l, K_s, torch.from_numpy(s.T_rel), H, W)
+            a, b = grid_rays(*source_rays(K_l, K_s, torch.from_numpy(s.T_rel), H, W), Ws, Hs)
             a, b = a.float(), b.float()  # (3,H,W), (3,)
             for j0 in range(0, D, chunk):
                 j1 = min(D, j0 + chunk)
-                xy, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
-                valid = in_front & inside_image(xy, Ws, Hs)  # d,H,W
-                warped = warp_image(grey_s.unsqueeze(0), xy)[:, 0]  # d,H,W
-                del xy
-                sim = ncc(refw, warped, c.min_std)  # d,H,W
-                sim.masked_fill_(~valid, INVALID_SCORE)
+                grid, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
+                valid = in_front & inside_grid(grid)  # d,H,W
+                if in_range is not None:
+                    valid &= in_range[j0:j1]
+                warped = sample_grid(grey_s.unsqueeze(0), grid)[:, 0]  # d,H,W
+                del grid
+                sim = ncc(refw, warped, c.min_std).masked_fill_(~valid, NO_EVIDENCE)  # d,H,W
                 insert_best_k(best[:, j0:j1], sim)
+                seen[j0:j1] += valid
 
-        n_valid = (best > INVALID_SCORE).sum(0, dtype=torch.int16)  # D,H,W
         score = best.mean(0)  # D,H,W
         del best
-        stage = self._winner(score, n_valid, hyp)
-        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "window": 2 * r + 1,
-                      "median_step": float(stage.step.median()), "chunk": chunk}
+        if prev is None and c.aggregate_radius > 0:
+            score = box_mean(score, c.aggregate_radius)  # D,H,W
+        if prev is not None and c.shift_radius > 0:
+            r = c.shift_radius
+            score = F.max_pool2d(score.unsqueeze(0), 2 * r + 1, stride=1, padding=r)[0]  # D,H,W
+
+        families = [self._winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df])
+                    for i in range(0, D, Df)]
+        stage = families[0] if len(families) == 1 else _pick_family(families)
+        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": len(families),
+                      "sources": len(used), "top_k": k, "chunk": chunk}
         return stage
 
     @staticmethod
-    def _band_hypotheses(prev: _Stage, band: float, radius: int, D: int, size: tuple[int, int],
-                         q_lo: float, q_hi: float, edge_bands: bool = True) -> torch.Tensor:
-        """Per-pixel inverse-depth hypotheses of a finer stage: (D,H,W), ascending.
-
-        The band spans ``band`` previous steps either side of the upsampled estimate. Near a
-        depth edge the previous stage's window straddled both surfaces, so its estimate may
-        belong to either: where an estimate within the previous window lies outside the band,
-        half of the hypotheses go to a second band of the same width around that estimate
-        (the one farthest from this pixel's), and this stage picks between them. Both bands keep
-        the step of the single band (each spans half its width).
-        """
+    def _band(prev: _Stage, band: float, D: int, size: tuple[int, int], q_lo: float, q_hi: float
+              ) -> torch.Tensor:
+        """Per-pixel inverse-depth hypotheses of a finer stage: (D,H,W), ``band`` previous steps
+        either side of the upsampled previous estimate (shifted to stay inside the range)."""
         W, H = size
 
         def up(x: torch.Tensor) -> torch.Tensor:
             return F.interpolate(x[None, None], size=(H, W), mode="bilinear", align_corners=False)[0, 0]
 
-        k = 2 * radius + 1
-        q_max = up(F.max_pool2d(prev.q[None, None], k, stride=1, padding=radius)[0, 0])  # H,W
-        q_min = up(-F.max_pool2d(-prev.q[None, None], k, stride=1, padding=radius)[0, 0])  # H,W
         q = up(prev.q)  # H,W
-        half = band * up(prev.step)  # H,W
-        other = torch.where(q - q_min > q_max - q, q_min, q_max)  # H,W
-        split = (other - q).abs() > 2 * half  # H,W: a second surface outside the band
-        if not edge_bands:
-            split.zero_()
-
-        step = 2 * half / (D - 1)  # H,W
-
-        def spread(centre: torch.Tensor, n: int) -> torch.Tensor:  # -> n,H,W
-            h = torch.minimum(0.5 * (n - 1) * step, torch.full_like(step, 0.5 * (q_hi - q_lo)))
-            c = torch.maximum(torch.minimum(centre, q_hi - h), q_lo + h)
-            t = torch.arange(n, dtype=step.dtype).reshape(n, 1, 1) - 0.5 * (n - 1)
-            return c + t * step
-
-        single = spread(q, D)  # D,H,W
-        n1 = D // 2
-        double = torch.cat([spread(q, n1), spread(other, D - n1)])  # D,H,W
-        hyp = torch.where(split.unsqueeze(0), double, single)
-        return hyp.sort(dim=0).values
+        half = (band * up(prev.step)).clamp(min=1e-9, max=0.5 * (q_hi - q_lo))  # H,W
+        centre = torch.maximum(torch.minimum(q, q_hi - half), q_lo + half)  # H,W
+        t = torch.linspace(-1.0, 1.0, D).reshape(D, 1, 1)  # D,1,1
+        return centre + t * half  # D,H,W
 
     def _winner(self, score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor) -> _Stage:
-        """Winner-take-all with parabola refinement: score (D,H,W), hyp (D,H,W) -> a _Stage."""
+        """Winner-take-all with parabola refinement: score (D,H,W), n_valid (D,H,W), hyp (D,H,W)
+        inverse depths with a per-pixel uniform step -> a _Stage."""
         D = score.shape[0]
         idx = score.argmax(0, keepdim=True)  # 1,H,W
         im, ip = (idx - 1).clamp(min=0), (idx + 1).clamp(max=D - 1)  # 1,H,W
         s0, sm, sp = score.gather(0, idx)[0], score.gather(0, im)[0], score.gather(0, ip)[0]  # H,W
-        q0, qm, qp = hyp.gather(0, idx)[0], hyp.gather(0, im)[0], hyp.gather(0, ip)[0]  # H,W
-        dm, dp = q0 - qm, qp - q0  # H,W steps to the neighbours (0 at the ends)
-        has_m, has_p = idx[0] > 0, idx[0] < D - 1
-        big = torch.full_like(dm, float("inf"))
-        step = torch.minimum(torch.where(has_m, dm, big), torch.where(has_p, dp, big))  # H,W
-        step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
-        # a parabola through three equally spaced scores; skipped at the ends and between bands
+        q0 = hyp.gather(0, idx)[0]  # H,W
+        step = (hyp[1] - hyp[0]).abs() if D > 1 else torch.zeros_like(q0)  # H,W
+        has_m, has_p = idx[0] > 0, idx[0] < D - 1  # H,W
         curv = sm - 2.0 * s0 + sp  # H,W, < 0 at a strict maximum
-        even = (dm - dp).abs() <= 0.05 * torch.maximum(dm, dp)
-        inner = has_m & has_p & even & (curv < -1e-6)
+        inner = has_m & has_p & (curv < -1e-6)
         offset = torch.where(inner, 0.5 * (sm - sp) / curv.clamp(max=-1e-6), torch.zeros_like(s0))
         q = q0 + offset.clamp(-0.5, 0.5) * step  # H,W
 
@@ -414,12 +510,12 @@ class PlaneSweepEstimator:
         mass = prob.gather(0, idx)[0]
         mass = mass + torch.where(has_m, prob.gather(0, im)[0], torch.zeros_like(mass))
         mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
-        nv = n_valid.gather(0, idx)[0]  # H,W
+        nv = n_valid.gather(0, idx)[0].float()  # H,W
         return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
 
     def _finish(self, stages: list[_Stage], grey_ref: torch.Tensor, K_ref: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Depth, confidence and normals at the reference's resolution."""
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, torch.Tensor]:
+        """Depth, confidence, normals (numpy, reference resolution) and the (F,H,W) cues."""
         H, W = grey_ref.shape
         last, first = stages[-1], stages[0]
 
@@ -430,42 +526,28 @@ class PlaneSweepEstimator:
                                  align_corners=False)[0, 0]
 
         q = up(last.q)
-        score = up(last.score)
-        coarse_mass = up(first.mass)
         disagreement = (q - up(first.q)).abs() / up(first.step).clamp(min=1e-12)
-        conf = calibrated_confidence(score, coarse_mass, disagreement)
+        features = confidence_features(up(last.score), up(first.score), up(first.mass),
+                                       up(last.mass), disagreement, up(last.n_valid))  # F,H,W
+        features = torch.nan_to_num(features, nan=0.0, posinf=0.0, neginf=0.0)
+        conf = calibrated_confidence(features)
 
-        r = self.conf.window_radius[-1]
-        texture = reference_windows(grey_ref, r, self.conf.min_std).inv_std > 0
-        valid = texture & (up(last.n_valid) >= 0.5) & (q > 0) & torch.isfinite(q) & torch.isfinite(conf)
+        texture = reference_windows(grey_ref, self.conf.window_radius, self.conf.min_std).inv_std > 0
+        valid = texture & (up(last.n_valid) >= 0.5) & (q > 0) & torch.isfinite(q)
         depth = torch.where(valid, 1.0 / q.clamp(min=1e-12), torch.zeros_like(q))
-        valid &= torch.isfinite(depth)
+        valid &= torch.isfinite(depth) & torch.isfinite(conf)
         depth = torch.where(valid, depth, torch.zeros_like(depth))
         conf = torch.where(valid, conf, torch.zeros_like(conf)).clamp(0, 1)
         normal = normals_from_depth(depth, torch.from_numpy(K_ref).float())
         return (depth.numpy().astype(np.float32), conf.numpy().astype(np.float32),
-                normal.numpy().astype(np.float32))
+                normal.numpy().astype(np.float32), features)
 
 
-def _overlap_and_parallax(K_ref: np.ndarray, K_src: np.ndarray, T_rel: np.ndarray,
-                          ref_size: tuple[int, int], src_size: tuple[int, int],
-                          q_lo: float, q_hi: float, n: int = 24, m: int = 9) -> tuple[float, float]:
-    """Fraction of sampled (pixel, depth) pairs of the reference frustum that land inside the
-    source, and the largest shift (pixels) of a sampled pixel's projection over the range."""
-    W, H = ref_size
-    Ws, Hs = src_size
-    K_r = torch.from_numpy(K_ref)
-    a, b = source_rays(K_r, torch.from_numpy(K_src), torch.from_numpy(T_rel), H, W)
-    ys = torch.linspace(0, H - 1, n).round().long()
-    xs = torch.linspace(0, W - 1, n).round().long()
-    a = a[:, ys][:, :, xs]  # 3,n,n
-    q = torch.linspace(q_lo, q_hi, m, dtype=a.dtype).reshape(m, 1, 1)  # m,1,1
-    xy, front = project_inverse_depths(a, b, q, eps=1e-9)  # (m,n,n,2), (m,n,n)
-    inside = front & inside_image(xy, Ws, Hs)
-    overlap = float(inside.double().mean())
-    if not inside.any():
-        return overlap, 0.0
-    both = front[0] & front[-1]
-    shift = (xy[-1] - xy[0]).norm(dim=-1)
-    parallax = float(shift[both].max()) if both.any() else float("inf")
-    return overlap, parallax
+def _pick_family(families: list[_Stage]) -> _Stage:
+    """Per pixel, the plane family whose winner scores best."""
+    pick = torch.stack([f.score for f in families]).argmax(0, keepdim=True)  # 1,H,W
+
+    def sel(name: str) -> torch.Tensor:
+        return torch.stack([getattr(f, name) for f in families]).gather(0, pick)[0]  # H,W
+
+    return _Stage(q=sel("q"), score=sel("score"), mass=sel("mass"), n_valid=sel("n_valid"), step=sel("step"))

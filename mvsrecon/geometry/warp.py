@@ -97,6 +97,36 @@ def project_inverse_depths(a: torch.Tensor, b: torch.Tensor, q: torch.Tensor,
     return torch.stack([x, y], dim=-1), in_front  # (D,H,W,2), (D,H,W)
 
 
+def grid_rays(a: torch.Tensor, b: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rewrite :func:`source_rays` terms so that projecting with them yields ``grid_sample``
+    coordinates in a ``width`` x ``height`` source directly (saves a pass per hypothesis).
+
+    a (3,H,W), b (3,) -> (a', b') of the same shapes: :func:`project_inverse_depths` with them
+    gives the coordinates that :func:`pixels_to_grid` would make of the pixel coordinates
+    (``x_grid = x * 2/(W-1) - 1``, and as a fraction of the third row: ``(c a_x - a_z) / a_z``).
+    """
+    cx = 2.0 / max(width - 1, 1)
+    cy = 2.0 / max(height - 1, 1)
+    a2 = torch.stack([a[0] * cx - a[2], a[1] * cy - a[2], a[2]])  # 3,H,W
+    b2 = torch.stack([b[0] * cx - b[2], b[1] * cy - b[2], b[2]])  # 3
+    return a2, b2
+
+
+def inside_grid(grid: torch.Tensor) -> torch.Tensor:
+    """(...,2) ``grid_sample`` coordinates -> (...) bool: inside the image (both within [-1,1])."""
+    return (grid.abs() <= 1.0).all(dim=-1)
+
+
+def sample_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinearly sample ``image`` (C,Hs,Ws) at ``grid`` (D,H,W,2) (``align_corners=True``
+    coordinates) -> (D,C,H,W); outside the image the border repeats."""
+    C = image.shape[0]
+    D, H, W, _ = grid.shape
+    out = F.grid_sample(image.unsqueeze(0), grid.reshape(1, D * H, W, 2), mode="bilinear",
+                        padding_mode="border", align_corners=True)  # 1,C,DH,W
+    return out.reshape(C, D, H, W).transpose(0, 1)  # D,C,H,W
+
+
 def pixels_to_grid(xy: torch.Tensor, width: int, height: int) -> torch.Tensor:
     """Pixel coordinates (...,2) in an image of ``width`` x ``height`` -> (...,2) sampling grid
     in [-1,1] for ``F.grid_sample(..., align_corners=True)`` (pixel centre 0 -> -1, W-1 -> +1)."""
@@ -116,9 +146,5 @@ def warp_image(image: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     image (C,Hs,Ws), xy (D,H,W,2) source pixel coordinates -> (D,C,H,W). Samples outside the
     image repeat the border (mask them with :func:`inside_image`).
     """
-    C, Hs, Ws = image.shape
-    D, H, W, _ = xy.shape
-    grid = pixels_to_grid(xy, Ws, Hs).reshape(1, D * H, W, 2)  # 1,DH,W,2
-    out = F.grid_sample(image.unsqueeze(0), grid, mode="bilinear", padding_mode="border",
-                        align_corners=True)  # 1,C,DH,W
-    return out.reshape(C, D, H, W).transpose(0, 1)  # D,C,H,W
+    _, Hs, Ws = image.shape
+    return sample_grid(image, pixels_to_grid(xy, Ws, Hs))  # D,C,H,W
