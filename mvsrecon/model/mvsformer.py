@@ -242,7 +242,7 @@ class MVSFormer(nn.Module):
         if not bool(torch.all((dmin > 0) & (dmax > dmin))):
             raise EstimationError(f"invalid depth range ({float(dmin[0])}, {float(dmax[0])}): need 0 < min < max")
         H, W = ref_image.shape[-2:]
-        n = self.config.num_hypotheses.__len__()
+        n = len(self.config.num_hypotheses)
 
         projs: dict[int, torch.Tensor] = {0: ref_proj}
 
@@ -326,6 +326,10 @@ class MVSFormer(nn.Module):
             del acc
             stage_out["photometric_confidence"] = upsample_nearest(stage_out["photometric_confidence"], (Hp, Wp))
             conf_sum += stage_out["photometric_confidence"]  # B,Hp,Wp
+            if not keep_volumes:  # the next stage needs only depth and depth_values
+                del stage_out["prob_volume"], stage_out["prob_volume_pre"]
+                if si > 0:
+                    del outputs[f"stage{s - 1}"]["depth_values"]
             outputs[f"stage{s}"] = stage_out
             ref_feats[si] = None  # type: ignore[call-overload]
         outputs.update(stage_out)
