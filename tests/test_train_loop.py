@@ -95,9 +95,7 @@ def test_train_resume_export_and_infer(scene, tmp_path):
     assert np.mean(errors) < before["mae"], (errors, before)
 
 
-def test_resumed_run_reproduces_the_uninterrupted_losses(scene, tmp_path):
-    conf = load_config("synthetic", {"data.root": str(scene), "scales.batch_size": 1,
-                                     "scales.sub_batch": {"64": 1}, "max_steps": 4, "checkpoint_every": 2})
+def _check_exact_resume(conf, tmp_path):
     whole = train(conf, tmp_path / "whole", options=OPTS)
     part = train(conf, tmp_path / "part", options=dataclasses.replace(OPTS, stop_at_step=2))
     rest = train(conf, tmp_path / "part", resume=True, options=OPTS)
@@ -106,8 +104,30 @@ def test_resumed_run_reproduces_the_uninterrupted_losses(scene, tmp_path):
     a = torch.load(tmp_path / "whole" / "model.pth", weights_only=True)["state_dict"]
     b = torch.load(tmp_path / "part" / "model.pth", weights_only=True)["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    kept = sorted(p.name for p in (tmp_path / "whole" / "checkpoints").glob("*.pt"))
-    assert kept == ["last.pt", "step_0000002.pt", "step_0000004.pt"]
+    return whole
+
+
+def test_resumed_run_reproduces_the_uninterrupted_losses(scene, tmp_path):
+    conf = load_config("synthetic", {"data.root": str(scene), "scales.batch_size": 1,
+                                     "scales.sub_batch": {"64": 1}, "max_steps": 4, "checkpoint_every": 4})
+    _check_exact_resume(conf, tmp_path)
+    kept = sorted(p.name for p in (tmp_path / "part" / "checkpoints").glob("*.pt"))
+    assert kept == ["last.pt", "step_0000002.pt", "step_0000004.pt"]  # the stop writes one too
+
+
+@pytest.mark.slow
+def test_twins_variant_trains_resumes_exactly_and_exports(scene, tmp_path):
+    """MVSFormer (trainable Twins, stochastic depth): resume restores the RNG, so losses match exactly."""
+    conf = load_config("synthetic", {"data.root": str(scene), "variant": "mvsformer", "scales.batch_size": 1,
+                                     "scales.sub_batch": {"64": 1}, "max_steps": 4, "checkpoint_every": 4})
+    whole = _check_exact_resume(conf, tmp_path)
+    assert all(math.isfinite(x) for x in whole.losses)
+    assert whole.lrs[2]["vit"] == pytest.approx(3e-5 * 2 / 3) and whole.lrs[2]["cnn"] == pytest.approx(5e-3 * 2 / 3)
+    installed = import_weights(tmp_path / "whole" / "model.pth", "mvsformer", home=tmp_path / "home")
+    assert installed.is_file()
+    longer = train(dataclasses.replace(conf, max_steps=30, checkpoint_every=30, scales=dataclasses.replace(
+        conf.scales, batch_size=2, sub_batch={"64": 2})), tmp_path / "longer", options=OPTS)
+    assert np.mean(longer.losses[-6:]) < np.mean(longer.losses[:6]) - 0.5, longer.losses
 
 
 def test_run_folder_rules(scene, tmp_path):

@@ -48,11 +48,13 @@ def test_presets_follow_the_official_configs():
 
 def test_config_files_and_overrides_are_strict(tmp_path):
     toml = tmp_path / "run.toml"
-    toml.write_text('variant = "dino"\nepochs = 2\n[data]\nkind = "blended"\nroot = "/b"\n[optim]\nlr = 5e-4\n')
+    toml.write_text('variant = "dino"\nepochs = 2\n[data]\nkind = "blended"\nroot = "/b"\n[optim]\nlr = 5e-4\n'
+                    '[scales]\nbatch_size = 2\n[scales.sub_batch]\n"64" = 2\n')
     conf = load_config(toml, ["optim.warmup_steps=10", "scales.sizes=[[64,128]]", "data.scans=a.txt"])
     assert (conf.variant, conf.epochs, conf.data.kind, conf.optim.lr, conf.optim.warmup_steps) == \
         ("mvsformer-p", 2, "blended", 5e-4, 10)
     assert conf.scales.sizes == [[64, 128]] and conf.data.scans == "a.txt" and conf.data.num_src == 4
+    assert conf.scales.sub_batch == {"64": 2}  # a table value replaces the default table whole
     js = tmp_path / "run.json"
     js.write_text(json.dumps({"data": {"root": "/x", "num_src": 6}}))
     assert load_config(js).data.num_src == 6

@@ -335,8 +335,11 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def _merge(base: dict[str, Any], new: Mapping[str, Any]) -> None:
+    """Merge ``new`` into the config dict ``base``: sections merge key by key, every other value
+    (``scales.sub_batch`` too) is replaced whole."""
+    sections = {name for (_, name) in _SECTIONS}
     for k, v in new.items():
-        if isinstance(v, Mapping) and isinstance(base.get(k), dict):
-            _merge(base[k], v)
+        if k in sections and isinstance(v, Mapping) and isinstance(base.get(k), dict):
+            base[k].update(copy.deepcopy(dict(v)))
         else:
-            base[k] = v
+            base[k] = copy.deepcopy(v)
