@@ -140,6 +140,19 @@ def test_wrong_layouts_name_what_was_expected(tmp_path):
         open_training_set("dtu", dtu)
 
 
+def test_dtu_depth_maps_must_align_with_the_images(tmp_path):
+    """Full-resolution (4:3) images with only the cropped 640x512-style (5:4) depth maps: refused, not misused."""
+    from mvsrecon.errors import FormatError
+
+    dtu = make_dtu(tmp_path / "dtu")
+    for f in (dtu / "Depths" / "scan1_train").glob("depth_map_*.pfm"):
+        write_pfm(f, np.ones((15, 20), np.float32))
+    with pytest.raises(FormatError, match="no depth maps of scan 'scan1' match its 80x64 images"):
+        open_training_set("dtu", dtu)
+    write_pfm(dtu / "Depths_raw" / "scan1" / "depth_map_0000.pfm", np.ones((64, 80), np.float32))
+    assert open_training_set("dtu", dtu).depth_dirs["scan1"] == dtu / "Depths_raw" / "scan1"
+
+
 def test_train_on_a_wrong_layout_fails_before_creating_the_run(tmp_path):
     conf = load_config("synthetic", {"data.root": str(tmp_path), "data.kind": "blended"})
     with pytest.raises(WorkspaceError, match="not a BlendedMVS training folder"):

@@ -181,6 +181,11 @@ def test_batches_are_a_pure_function_of_the_step(scene):
     assert plan_a == plan_b and all(torch.equal(a[k], b[k]) for k in a)
     assert not torch.equal(a["imgs"], c["imgs"])
     assert a["imgs"].shape == (2, 3, 3, 64, 64) and a["depth"].shape == (2, 64, 64)
+    from mvsrecon.train.loop import _batches
+
+    loaded = list(_batches(source, 7, 9, workers=1))  # worker processes give the same batches
+    assert [p for p, _ in loaded] == [plan_a, source.sampler.plan(8)]
+    assert torch.equal(loaded[0][1]["imgs"], a["imgs"]) and torch.equal(loaded[1][1]["depth"], c["depth"])
 
 
 def test_sample_geometry_matches_the_ground_truth(scene):

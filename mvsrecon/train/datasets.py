@@ -133,6 +133,16 @@ def camera_scale(K: np.ndarray, width: int) -> float:
     return s
 
 
+def pfm_size(path: Path) -> tuple[int, int]:
+    """(width, height) from a PFM header (reads the first bytes only)."""
+    with open(path, "rb") as f:
+        words = f.read(64).split()
+    try:
+        return int(words[1]), int(words[2])
+    except (IndexError, ValueError):
+        raise FormatError("not a PFM file (bad header)", path) from None
+
+
 def _read_depth(path: Path) -> np.ndarray:
     depth = read_pfm(path)
     if depth.ndim != 2:
@@ -221,12 +231,25 @@ class DTUTrainingSet(TrainingSet):
         return []
 
     def _depth_dir(self, scan: str, img_dir: Path) -> Path:
+        """The first depth folder of the scan whose maps have the images' aspect ratio (so that they align)."""
         cands = [d for d in (self.root / "Depths_raw" / scan, self.root / "Depths" / f"{scan}_train",
                              self.root / "Depths" / scan) if d.is_dir() and any(d.glob("depth_map_*.pfm"))]
         if not cands:
             raise _layout_error("DTU", self.root, _DTU_LAYOUT, f"no depth maps for scan {scan!r} "
                                 f"(Depths/{scan}_train/depth_map_XXXX.pfm)")
-        return cands[0]
+        image = next(img_dir.glob("rect_*.png"), None)
+        if image is None:
+            raise _layout_error("DTU", self.root, _DTU_LAYOUT, f"no rect_*.png images in {img_dir}")
+        w, h = image_size(image)
+        sizes = []
+        for d in cands:
+            dw, dh = pfm_size(next(d.glob("depth_map_*.pfm")))
+            sizes.append(f"{d.relative_to(self.root)} {dw}x{dh}")
+            if abs(dw / dh - w / h) < 0.01 * w / h:
+                return d
+        raise FormatError(f"no depth maps of scan {scan!r} match its {w}x{h} images: {', '.join(sizes)}", img_dir,
+                          "use Depths_raw/ with the full-resolution images and Depths/<scan>_train/ with the "
+                          "640x512 Rectified/<scan>_train/ ones")
 
     def _pick_cameras(self, cam_dirs: list[Path], width: int) -> tuple[Path, float]:
         errors = []

@@ -27,7 +27,7 @@ def evaluate_depth(model: torch.nn.Module, ds: TrainingSet, *, num_src: int = 2,
         for ref in ds.samples[:max_samples]:
             views = [ref.ref] + [ref.sources[i % len(ref.sources)] for i in range(num_src)]
             data = [ds.read_view(ref, v, with_depth=i == 0) for i, v in enumerate(views)]
-            inputs = [(normalize_image(d.image, device), make_proj(d.K, d.T, device)) for d in data]
+            inputs = [(normalize_image(np.array(d.image), device), make_proj(d.K, d.T, device)) for d in data]
             near, far = ds.depth_range(ref)
             out = model.infer(inputs[0][0], inputs[0][1], inputs[1:], near, far)
             pred = out["refined_depth"][0].float().cpu().numpy()

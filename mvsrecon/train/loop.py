@@ -297,66 +297,35 @@ def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options
             t_prev = time.perf_counter()
             for plan, batch in _batches(source, start, end, options.workers):
                 lrs = group_lrs(optimizer)
-                optimizer.zero_grad(set_to_none=True)
-                n_sub = max(1, batch["imgs"].shape[0] // plan.sub_batch)
-                loss_sum, parts_sum, finite = 0.0, {f"stage{s}": 0.0 for s in range(1, 5)}, True
-                for sub in _sub_batches(batch, plan.sub_batch, device):
-                    outputs = training_forward(model, sub["imgs"], sub["stages"], sub["depth_range"][:, 0],
-                                               sub["depth_range"][:, 1], autocast_dtype=amp_dtype)
-                    loss, parts = cascade_loss(outputs, sub["depth"], sub["mask"], config.stage_weights)
-                    value = float(loss.detach())
-                    if not math.isfinite(value):
-                        finite = False
-                        if scaler is None:
-                            _log_failure(log, plan, value, lrs, parts)
-                            raise TrainingError(
-                                f"the loss became {value} at step {plan.step + 1} (size {plan.size[0]}x"
-                                f"{plan.size[1]}): training diverged; stopped before updating the weights",
-                                last_ckpt, "the last good checkpoint is kept as it was"
-                                + (f" ({last_ckpt})" if last_ckpt else " (none was written yet)")
-                                + "; lower optim.lr or try --amp bf16, and start a new run with "
-                                  "init_weights set to that checkpoint")
-                    loss = loss / n_sub
-                    (scaler.scale(loss) if scaler is not None else loss).backward()
-                    loss_sum += value / n_sub
-                    for k in parts_sum:
-                        parts_sum[k] += parts[k] / n_sub
+                loss, parts, bad = _forward_backward(model, optimizer, batch, plan, config, device, amp_dtype,
+                                                     scaler)
+                if bad is not None and scaler is None:
+                    _log_failure(log, plan, bad, lrs)
+                    raise _diverged(plan, bad["loss"], last_ckpt)
                 if scaler is not None:
-                    overflows = 0 if finite else overflows + 1
+                    overflows = 0 if bad is None else overflows + 1
                     if overflows >= FP16_OVERFLOW_LIMIT:
                         raise TrainingError(f"the fp16 loss was not finite for {overflows} steps in a row "
                                             f"(step {plan.step + 1})", last_ckpt,
                                             "use --amp bf16 or no --amp; the last good checkpoint is kept")
-                if config.optim.grad_clip:
-                    if scaler is not None:
-                        scaler.unscale_(optimizer)
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
-                if scaler is not None:
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    optimizer.step()
-                scheduler.step()
+                _optimizer_step(model, optimizer, scheduler, scaler, config.optim.grad_clip)
                 step = plan.step + 1
                 now = time.perf_counter()
                 seconds, t_prev = now - t_prev, now
                 speed = batch["imgs"].shape[0] / max(seconds, 1e-9)
-                row = {"step": step, "epoch": plan.epoch + 1, "loss": f"{loss_sum:.6f}",
-                       **{k: f"{v:.6f}" for k, v in parts_sum.items()}, "lr_cnn": f"{lrs.get('cnn', 0.0):.6e}",
-                       "lr_vit": f"{lrs.get('vit', 0.0):.6e}", "height": plan.size[0], "width": plan.size[1],
-                       "sub_batch": plan.sub_batch, "seconds": f"{seconds:.3f}", "samples_per_s": f"{speed:.3f}"}
+                row = _log_row(plan, loss, parts, lrs, seconds, speed)
                 log.write(row)
                 if tb is not None:
-                    tb.add_scalar("train/loss", loss_sum, step)
-                    for k, v in parts_sum.items():
+                    tb.add_scalar("train/loss", loss, step)
+                    for k, v in parts.items():
                         tb.add_scalar(f"train/loss_{k}", v, step)
                     for k, v in lrs.items():
                         tb.add_scalar(f"train/lr_{k}", v, step)
-                result.losses.append(loss_sum)
+                result.losses.append(loss)
                 result.lrs.append(lrs)
                 result.step_seconds.append(seconds)
                 result.step = step
-                bar.update(loss_sum, lrs.get("cnn", 0.0), speed, plan.size)
+                bar.update(loss, lrs.get("cnn", 0.0), speed, plan.size)
                 if step % config.checkpoint_every == 0 or step == end:
                     checkpoint(step, plan.epoch + 1)
     finally:
@@ -381,9 +350,66 @@ def _link_or_copy(src: Path, dst: Path) -> Path:
     return dst
 
 
-def _log_failure(log: CsvLog, plan: BatchPlan, value: float, lrs: dict[str, float], parts: dict[str, float]) -> None:
-    log.write({"step": plan.step + 1, "epoch": plan.epoch + 1, "loss": str(value),
-               **{k: parts.get(k, "") for k in ("stage1", "stage2", "stage3", "stage4")},
+def _forward_backward(model: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict, plan: BatchPlan,
+                      config: TrainConfig, device: torch.device, amp_dtype: torch.dtype | None, scaler
+                      ) -> tuple[float, dict[str, float], dict[str, float] | None]:
+    """Gradients of one step, accumulated over its sub-batches (each loss divided by their number).
+
+    Returns (loss, {"stage1".."stage4": loss}, None or the parts of the first non-finite sub-batch
+    loss). Without a gradient scaler it stops at a non-finite loss, before any backward.
+    """
+    optimizer.zero_grad(set_to_none=True)
+    n_sub = max(1, batch["imgs"].shape[0] // plan.sub_batch)
+    total, parts_sum, bad = 0.0, {f"stage{s}": 0.0 for s in range(1, 5)}, None
+    for sub in _sub_batches(batch, plan.sub_batch, device):
+        outputs = training_forward(model, sub["imgs"], sub["stages"], sub["depth_range"][:, 0],
+                                   sub["depth_range"][:, 1], autocast_dtype=amp_dtype)  # stage -> B,D,h,w maps
+        loss, parts = cascade_loss(outputs, sub["depth"], sub["mask"], config.stage_weights)
+        value = float(loss.detach())
+        if not math.isfinite(value) and bad is None:
+            bad = {"loss": value, **parts}
+            if scaler is None:
+                break
+        (scaler.scale(loss / n_sub) if scaler is not None else loss / n_sub).backward()
+        total += value / n_sub
+        for k in parts_sum:
+            parts_sum[k] += parts[k] / n_sub
+    return total, parts_sum, bad
+
+
+def _optimizer_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, scaler,
+                    grad_clip: float | None) -> None:
+    if grad_clip:
+        if scaler is not None:
+            scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    if scaler is not None:
+        scaler.step(optimizer)  # skips the update when the gradients overflowed
+        scaler.update()
+    else:
+        optimizer.step()
+    scheduler.step()
+
+
+def _diverged(plan: BatchPlan, value: float, last_ckpt: Path | None) -> TrainingError:
+    kept = f" ({last_ckpt})" if last_ckpt else " (none was written yet)"
+    return TrainingError(f"the loss became {value} at step {plan.step + 1} (size {plan.size[0]}x{plan.size[1]}): "
+                         "training diverged; stopped before updating the weights", last_ckpt,
+                         f"the last good checkpoint is kept as it was{kept}; lower optim.lr or try --amp bf16, "
+                         "and start a new run with init_weights set to that checkpoint")
+
+
+def _log_row(plan: BatchPlan, loss: float, parts: dict[str, float], lrs: dict[str, float], seconds: float,
+             speed: float) -> dict[str, Any]:
+    return {"step": plan.step + 1, "epoch": plan.epoch + 1, "loss": f"{loss:.6f}",
+            **{k: f"{parts[k]:.6f}" for k in ("stage1", "stage2", "stage3", "stage4")},
+            "lr_cnn": f"{lrs.get('cnn', 0.0):.6e}", "lr_vit": f"{lrs.get('vit', 0.0):.6e}", "height": plan.size[0],
+            "width": plan.size[1], "sub_batch": plan.sub_batch, "seconds": f"{seconds:.3f}",
+            "samples_per_s": f"{speed:.3f}"}
+
+
+def _log_failure(log: CsvLog, plan: BatchPlan, bad: dict[str, float], lrs: dict[str, float]) -> None:
+    log.write({"step": plan.step + 1, "epoch": plan.epoch + 1, "loss": str(bad["loss"]),
+               **{k: bad.get(k, "") for k in ("stage1", "stage2", "stage3", "stage4")},
                "lr_cnn": lrs.get("cnn", ""), "lr_vit": lrs.get("vit", ""), "height": plan.size[0],
                "width": plan.size[1], "sub_batch": plan.sub_batch})
-
