@@ -332,6 +332,7 @@ def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: De
     # the marker vouches for the whole stage, so it is written only when every view is settled
     usable = [v for v in scaled.views if not _unusable(v)]
     if all(view_is_done(out, v.name, stage_hash) for v in usable) and usable:
+        write_colmap_workspace(out, scaled, [v.name for v in usable], cache)
         write_marker(out, STAGE, conf, inputs={"scene": scene.root or ""}, summary={
             "views": len(scaled.views), "depth_maps": len(usable),
             "skipped": {v.name: _unusable(v) for v in scaled.views if _unusable(v)},
@@ -340,6 +341,30 @@ def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: De
     if progress:
         progress("end", summary=summary)
     return out
+
+
+def write_colmap_workspace(out: Path, scene: Scene, names: list[str], cache: ImageCache) -> None:
+    """Make ``out`` a COLMAP dense workspace that COLMAP's ``stereo_fusion`` accepts.
+
+    Writes ``stereo/fusion.cfg`` (the views with depth maps) and ``stereo/patch-match.cfg``
+    (each view's sources); when ``out`` has no ``sparse/`` or ``images/`` of its own (``--out``
+    outside the workspace, or ``--max-size``), also the COLMAP model of the depth maps' cameras
+    and the images at the depth maps' size.
+    """
+    from ..io.atomic import write_text_atomic
+    from ..io.colmap_model import write_colmap_model
+    from ..io.images import write_image
+
+    write_text_atomic(out / "stereo" / "fusion.cfg", "".join(f"{n}\n" for n in names))
+    write_text_atomic(out / "stereo" / "patch-match.cfg", "".join(
+        f"{v.name}\n{', '.join(scene.views[s].name for s, _ in v.sources)}\n" for v in scene.views if v.name in names))
+    images = out / "images"
+    if not (out / "sparse").is_dir():
+        write_colmap_model(scene, out / "sparse")
+    for k, v in enumerate(scene.views):
+        target = images / v.name
+        if v.image_path.resolve() != target.resolve() and not target.is_file():
+            write_image(target, cache.image(k))
 
 
 def _unusable(view: View) -> str | None:

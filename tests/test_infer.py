@@ -1,0 +1,180 @@
+"""The depth stage over a whole synthetic workspace: both output formats, resume, kill -9, bad inputs."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mvsrecon.depth.planesweep import PlaneSweepEstimator
+from mvsrecon.errors import StageConfigError, WorkspaceError
+from mvsrecon.io.colmap_dense import read_colmap_array
+from mvsrecon.io.pfm import read_pfm, write_pfm
+from mvsrecon.pipeline.depth_stage import DepthConfig, output_paths, record_path, run_depth
+from mvsrecon.pipeline.infer import load_scene_for_depth
+from mvsrecon.pipeline.stage import read_marker
+from mvsrecon.synthetic import render_synthetic
+
+SIZE = (160, 120)
+
+
+def fast_estimator():
+    return PlaneSweepEstimator()
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=2, views=6, size=SIZE, progress=False)
+
+
+@pytest.fixture(scope="module")
+def depth_run(scene_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("depth") / "out"
+    scene, report = load_scene_for_depth(scene_dir, 4)
+    assert report is not None  # the synthetic workspace has points but no ranges: prepared on the fly
+    run_depth(DepthConfig(num_src=4), scene, out, estimator=fast_estimator())
+    return scene, out
+
+
+def test_every_view_gets_outputs_in_both_formats(depth_run, scene_dir):
+    scene, out = depth_run
+    assert read_marker(out)["complete"]
+    errors = []
+    for v in scene.views:
+        paths = output_paths(out, v.name)
+        assert all(p.is_file() for p in paths.values()), v.name
+        depth = read_pfm(paths["depth"])
+        conf = read_pfm(paths["confidence"])
+        assert depth.shape == (v.height, v.width) and np.isfinite(depth).all()
+        assert ((conf >= 0) & (conf <= 1)).all()
+        assert np.array_equal(read_colmap_array(paths["colmap_depth"]), depth)
+        normal = read_colmap_array(paths["colmap_normal"])
+        assert normal.shape == (v.height, v.width, 3)
+        ok = depth > 0
+        assert np.allclose(np.linalg.norm(normal[ok], axis=-1)[np.linalg.norm(normal[ok], axis=-1) > 0], 1, atol=1e-4)
+        rec = json.loads(record_path(out, v.name).read_text())
+        assert rec["estimator"] == "planesweep" and len(rec["sources"]) == 4
+        gt = read_pfm(scene_dir / "gt" / "depth" / f"{v.name}.pfm")
+        both = ok & (gt > 0) & (conf >= 0.5)
+        errors.append(np.median(np.abs(depth[both] - gt[both]) / gt[both]))
+    assert np.median(errors) < 0.02  # real depth, not noise (the quality bar is tested in test_planesweep)
+
+
+def test_colmap_bins_read_by_pycolmap_equal_our_depth(depth_run):
+    import pycolmap
+
+    scene, out = depth_run
+    v = scene.views[0]
+    dm = pycolmap.DepthMap()
+    dm.read(str(output_paths(out, v.name)["colmap_depth"]))
+    ours = read_pfm(output_paths(out, v.name)["depth"])
+    assert (dm.width, dm.height) == (v.width, v.height)
+    assert np.array_equal(dm.to_array(), ours)
+
+
+def test_pycolmap_stereo_fusion_runs_on_our_maps(depth_run, scene_dir, tmp_path):
+    import pycolmap
+
+    from mvsrecon.eval.ground_truth import mesh_distances
+    from mvsrecon.io.ply import read_ply
+
+    scene, out = depth_run
+    ply = tmp_path / "colmap_fused.ply"
+    opts = pycolmap.StereoFusionOptions()
+    opts.min_num_pixels = 2
+    pycolmap.stereo_fusion(str(ply), str(out), input_type="photometric", output_type="PLY", options=opts)
+    pts = read_ply(ply)["xyz"]
+    assert len(pts) > 500
+    gt = json.loads((scene_dir / "gt" / "scene.json").read_text())
+    # near the ground truth: the median distance to the GT mesh is a small fraction of the extent
+    mesh = read_ply(scene_dir / "gt" / "mesh.ply")
+    d = mesh_distances(pts, mesh["xyz"], mesh["faces"])
+    assert np.median(d) < 0.01 * gt["extent"]
+
+
+def test_rerun_skips_and_changed_config_is_refused(depth_run):
+    scene, out = depth_run
+    before = {p: p.stat().st_mtime_ns for p in (out / "depth").iterdir()}
+    run_depth(DepthConfig(num_src=4), scene, out, estimator=fast_estimator())
+    assert before == {p: p.stat().st_mtime_ns for p in (out / "depth").iterdir()}
+    with pytest.raises(StageConfigError, match="num_src"):
+        run_depth(DepthConfig(num_src=3), scene, out, estimator=fast_estimator())
+
+
+def test_corrupt_file_from_a_crash_is_detected_and_redone(depth_run, tmp_path):
+    scene, out = depth_run
+    work = tmp_path / "copy"
+    shutil.copytree(out, work)
+    (work / "stage.json").unlink()  # as if the crash came before the marker
+    name = scene.views[1].name
+    target = output_paths(work, name)["depth"]
+    target.write_bytes(target.read_bytes()[:100])  # a half-written file
+    untouched = output_paths(work, scene.views[2].name)["depth"].stat().st_mtime_ns
+    run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator())
+    assert np.array_equal(read_pfm(target), read_pfm(output_paths(out, name)["depth"]))
+    assert output_paths(work, scene.views[2].name)["depth"].stat().st_mtime_ns == untouched
+    assert read_marker(work)["complete"]
+
+
+def test_shards_merge_without_an_extra_step(depth_run, tmp_path):
+    scene, out = depth_run
+    work = tmp_path / "sharded"
+    run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), shard=(0, 2))
+    assert read_marker(work) is None  # half the views: the stage is not complete yet
+    run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), shard=(1, 2))
+    assert read_marker(work)["complete"]
+    for v in scene.views:
+        assert np.array_equal(read_pfm(output_paths(work, v.name)["depth"]), read_pfm(output_paths(out, v.name)["depth"]))
+
+
+def _infer_cmd(scene_dir, out):
+    return [sys.executable, "-m", "cli.main", "infer", str(scene_dir), "--out", str(out), "--num-src", "3",
+            "--estimator", "planesweep", "--threads", "1"]
+
+
+@pytest.mark.slow
+def test_kill_9_mid_stage_then_rerun_equals_an_uninterrupted_run(scene_dir, tmp_path):
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    subprocess.run(_infer_cmd(scene_dir, ref), check=True, capture_output=True, env=env)
+    proc = subprocess.Popen(_infer_cmd(scene_dir, killed), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=env)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((killed / "views").glob("*.json"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert read_marker(killed) is None  # killed before the end
+    subprocess.run(_infer_cmd(scene_dir, killed), check=True, capture_output=True, env=env)
+    for p in sorted((ref / "depth").iterdir()):
+        assert np.array_equal(read_pfm(p), read_pfm(killed / "depth" / p.name)), p.name
+        assert np.array_equal(read_pfm(ref / "confidence" / p.name), read_pfm(killed / "confidence" / p.name))
+
+
+def test_bad_workspaces_give_clear_errors(scene_dir, tmp_path):
+    from mvsrecon.errors import MvsreconError
+
+    broken = tmp_path / "broken"
+    shutil.copytree(scene_dir, broken)
+    first = sorted((broken / "images").iterdir())[0]
+    first.unlink()
+    with pytest.raises(MvsreconError, match=first.name):
+        load_scene_for_depth(broken, 4)
+    resized = tmp_path / "resized"
+    shutil.copytree(scene_dir, resized)
+    from mvsrecon.io.images import read_image, write_image
+
+    img = sorted((resized / "images").iterdir())[0]
+    write_image(img, read_image(img)[:, :100])
+    with pytest.raises(WorkspaceError, match="size"):
+        load_scene_for_depth(resized, 4)
+    (tmp_path / "nothing_here").mkdir()
+    with pytest.raises(WorkspaceError, match="images"):
+        load_scene_for_depth(tmp_path / "nothing_here", 4)
