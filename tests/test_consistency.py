@@ -48,19 +48,22 @@ def test_sample_depth_is_exact_on_a_tilted_plane():
                       torch.rand(50, generator=g, dtype=torch.float64) * (H - 1)]).unsqueeze(0)
     exact = c / (n @ (torch.linalg.inv(_K()) @ torch.cat([xy[0], torch.ones(1, 50, dtype=torch.float64)])))
     got, at = sample_depth(depth, xy)
-    assert torch.equal(at, xy)
+    assert torch.allclose(at, xy, rtol=0, atol=1e-12)
     assert torch.allclose(got[0], exact, rtol=1e-12)
-    # next to an invalid pixel or across a depth edge: the nearest pixel's depth, never a mix
+    # next to an invalid pixel or an outlier: interpolated over the corners that agree with the
+    # nearest pixel, never mixed with the hole or the outlier
     depth[0, 5, 5] = 0
     depth[0, 10, 10] *= 1.5
     pts = torch.tensor([[[5.4, 5.6, 7.0, 9.7, 9.2], [5.4, 5.6, 7.0, 9.7, 9.4]]], dtype=torch.float64)
     got, at = sample_depth(depth, pts)
     got, at = got[0], at[0]
-    assert got[0] == 0  # nearest pixel (5, 5) is invalid
-    assert got[1] == depth[0, 6, 6] and at[:, 1].tolist() == [6, 6]  # the nearest pixel, not a mix
-    assert torch.equal(at[:, 2], pts[0, :, 2])  # far from both: bilinear at the point itself
-    assert got[3] == depth[0, 10, 10]  # the outlier is the nearest pixel
-    assert got[4] == depth[0, 9, 9]  # the outlier is a corner but not the nearest pixel
+    # the depth read belongs to the plane at the position returned
+    on_plane = c / (n @ (torch.linalg.inv(_K()) @ torch.cat([at, torch.ones(1, 5, dtype=torch.float64)])))
+    assert got[0] == 0  # the nearest pixel (5, 5) is invalid
+    assert torch.isclose(got[1], on_plane[1], rtol=1e-12) and not torch.equal(at[:, 1], pts[0, :, 1])
+    assert torch.equal(at[:, 2], pts[0, :, 2]) and torch.isclose(got[2], on_plane[2], rtol=1e-12)  # plain bilinear
+    assert got[3] == depth[0, 10, 10] and at[:, 3].tolist() == [10, 10]  # the outlier is the nearest pixel
+    assert torch.isclose(got[4], on_plane[4], rtol=1e-12)  # the outlier is a far corner: left out
 
 
 def _fronto_plane_case(src_scale: float = 1.0):

@@ -120,3 +120,18 @@ def test_evaluate_depth_folders_matched_by_name(tmp_path):
     write_pfm(tmp_path / "pred" / "b.png.pfm", np.ones((3, 5), np.float32))
     with pytest.raises(InputError, match="same size|5x3"):
         evaluate_depth(tmp_path / "pred", tmp_path / "gt")
+
+
+def test_visible_mask_uses_gt_depth():
+    from mvsrecon.eval.ground_truth import visible_mask
+
+    # a camera 2 above the plane z = 0 looking down (x right, y down in the image = -y world)
+    K = np.array([[10.0, 0, 4.5], [0, 10.0, 4.5], [0, 0, 1]])
+    T = np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 2], [0, 0, 0, 1]])
+    cam = {"name": "a", "K": K, "T": T, "width": 10, "height": 10}
+    depth = np.full((10, 10), 2.0)
+    pts = np.array([[0.1, 0.1, 0.0],    # on the plane, in view: seen
+                    [0.1, 0.1, -0.5],   # behind the plane: hidden
+                    [5.0, 0.0, 0.0],    # outside the image
+                    [0.1, 0.1, 3.0]])   # behind the camera
+    assert visible_mask(pts, [cam], lambda n: depth).tolist() == [True, False, False, False]

@@ -132,3 +132,19 @@ def test_chunking_does_not_change_the_result(tmp_path):
     a, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
     b, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", chunk=3000, cache_size=2)
     assert len(a) == len(b) and np.allclose(a.xyz, b.xyz) and (a.vis_indices == b.vis_indices).all()
+
+
+def test_vis_file_layout_is_colmaps(tmp_path):
+    import struct
+
+    from mvsrecon.fusion import read_vis, write_vis
+    from mvsrecon.fusion.output import vis_bytes
+
+    data = vis_bytes(np.array([2, 1]), np.array([3, 4, 7]))
+    # uint64 point count, then per point uint32 count and that many uint32 image indices
+    assert data == struct.pack("<Q", 2) + struct.pack("<5I", 2, 3, 4, 1, 7)
+    write_vis(tmp_path / "f.ply.vis", np.array([2, 0, 1]), np.array([3, 4, 7]))
+    assert [v.tolist() for v in read_vis(tmp_path / "f.ply.vis")] == [[3, 4], [], [7]]
+    (tmp_path / "bad.vis").write_bytes(data[:-4])
+    with pytest.raises(FormatError, match="truncated"):
+        read_vis(tmp_path / "bad.vis")

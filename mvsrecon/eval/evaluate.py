@@ -9,7 +9,11 @@ Ground truth for ``evaluate_points``:
   samples as the cloud has points, and one per ``spacing^2`` of area where ``spacing`` is the
   cloud's median nearest-neighbour distance);
 * a synthetic scene's ``gt/`` folder (or the scene folder holding it): ``gt/mesh.ply`` as
-  above, and ``tau`` defaults to 1 % of ``gt/scene.json``'s ``extent``.
+  above, completeness measured on the part of the surface that some camera sees (by the GT
+  depth maps), and ``tau`` defaults to 1 % of ``gt/scene.json``'s ``extent``.
+
+Distances above ``2 tau`` are found with an approximate nearest-neighbour search (within 10 %):
+they change means a little, never precision or recall.
 
 Without a given ``tau`` or a synthetic extent, ``tau`` is 1 % of the ground truth's bounding-box
 diagonal (reported in the result).
@@ -25,7 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import DependencyError, FormatError, InputError
-from .ground_truth import mesh_distances, sample_mesh, triangle_areas
+from .ground_truth import mesh_distances, sample_mesh, triangle_areas, visible_mask
 from .metrics import (REL_THRESHOLDS, add_sums, depth_error_sums, distance_metrics, finish_depth_metrics,
                       in_bbox, nearest_distances, point_spacing)
 
@@ -149,6 +153,11 @@ class GroundTruth:
     path: Path
     kind: str
     """'mesh', 'points' or 'synthetic'."""
+    cameras: list[dict] | None = None
+    """Synthetic scenes: the cameras (name, K, T, width, height) whose GT depth maps tell which
+    part of the surface is seen; completeness is measured on that part only."""
+    depth_dir: Path | None = None
+    """Synthetic scenes: the folder of the GT depth maps (``<name>.pfm``)."""
 
 
 def load_ground_truth(path: str | Path) -> GroundTruth:
@@ -160,6 +169,7 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
         raise InputError("ground truth not found", path)
     extent = None
     kind = None
+    cameras, depth_dir = None, None
     if path.is_dir():
         gt_dir = path if (path / "mesh.ply").is_file() else path / "gt"
         if not (gt_dir / "mesh.ply").is_file():
@@ -168,9 +178,12 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
         scene_json = gt_dir / "scene.json"
         if scene_json.is_file():
             try:
-                extent = float(json.loads(scene_json.read_text()).get("extent"))
+                doc = json.loads(scene_json.read_text())
+                extent = float(doc.get("extent"))
             except (ValueError, TypeError) as e:
                 raise FormatError("gt/scene.json has no numeric 'extent'", scene_json) from e
+            if doc.get("cameras") and (gt_dir / "depth").is_dir():
+                cameras, depth_dir = doc["cameras"], gt_dir / "depth"
         path = gt_dir / "mesh.ply"
         kind = "synthetic"
     data = read_ply(path)
@@ -182,7 +195,66 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
     if extent is None:
         extent = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     return GroundTruth(points=pts, faces=faces, extent=extent, path=path,
-                       kind=kind or ("mesh" if faces is not None else "points"))
+                       kind=kind or ("mesh" if faces is not None else "points"), cameras=cameras, depth_dir=depth_dir)
+
+
+def point_distances(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth, *,
+                    bbox: Sequence[float] | None = None, seed: int = 0, max_samples: int = 5_000_000,
+                    exact_within: float | None = None) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
+    """Accuracy distances (cloud -> GT, (N,)) and completeness distances (GT -> cloud, (M,)), the
+    ground truth, and facts about how they were measured (see :func:`evaluate_points`). Distances
+    above ``exact_within`` (None: all exact) are approximate within 10 %."""
+    if isinstance(cloud, (str, Path)):
+        from ..io.ply import read_ply
+
+        pred = np.asarray(read_ply(cloud)["xyz"], np.float64)
+    else:
+        pred = np.asarray(cloud, np.float64).reshape(-1, 3)
+    truth = gt if isinstance(gt, GroundTruth) else load_ground_truth(gt)
+    if bbox is not None and len(bbox) != 6:
+        raise InputError(f"--bbox needs 6 numbers (xmin,ymin,zmin,xmax,ymax,zmax), got {len(bbox)}")
+    pred = pred[in_bbox(pred, bbox)]
+    info: dict[str, Any] = {"gt": str(truth.path), "gt_kind": truth.kind,
+                            "bbox": list(bbox) if bbox is not None else None, "seed": seed}
+    if truth.faces is None:
+        gt_pts = truth.points[in_bbox(truth.points, bbox)]
+        if len(gt_pts) == 0:
+            raise InputError("the ground truth has no point inside the bounding box", truth.path, "check --bbox")
+        acc = nearest_distances(pred, gt_pts, exact_within=exact_within)
+        info["accuracy_to"] = "GT points"
+    else:
+        area = float(triangle_areas(truth.points, truth.faces).sum())
+        spacing = point_spacing(pred, seed=seed) if len(pred) > 1 else 0.0
+        n = max(len(pred), math.ceil(area / spacing ** 2) if spacing > 0 else 0, 10000)
+        info["gt_samples_wanted"] = int(n)
+        n = min(n, max_samples)
+        gt_pts = sample_mesh(truth.points, truth.faces, n, seed=seed)
+        gt_pts = gt_pts[in_bbox(gt_pts, bbox)]
+        if truth.cameras:
+            from ..io.pfm import read_pfm
+
+            tol = 0.002
+            gt_pts = gt_pts[visible_mask(gt_pts, truth.cameras, lambda n: read_pfm(truth.depth_dir / f"{n}.pfm"),
+                                         rel_tol=tol)]
+            info["gt_surface"] = f"seen by a camera (GT depth within {tol:.1%})"
+        if len(gt_pts) == 0:
+            raise InputError("the ground-truth mesh has no (seen) surface inside the bounding box", truth.path,
+                             "check --bbox")
+        try:
+            acc = mesh_distances(pred, truth.points, truth.faces)
+            info["accuracy_to"] = "GT mesh surface (exact)"
+        except DependencyError:  # no usable open3d: fall back to the samples
+            acc = nearest_distances(pred, gt_pts, exact_within=exact_within)
+            info["accuracy_to"] = "GT surface samples"
+        info["gt_area"] = area
+    comp = nearest_distances(gt_pts, pred, exact_within=exact_within)
+    return acc, comp, truth, info
+
+
+def default_tau(truth: GroundTruth) -> tuple[float, str]:
+    """1 % of the synthetic extent, else 1 % of the GT bounding-box diagonal, and which it was."""
+    return 0.01 * truth.extent, ("1% of the synthetic extent" if truth.kind == "synthetic"
+                                 else "1% of the GT bbox diagonal")
 
 
 def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth, *, tau: float | None = None,
@@ -195,47 +267,14 @@ def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
     ``max_dist`` leaves larger distances out of the means (DTU). Returns the metrics with the
     settings used (tau and how it was chosen, GT kind, GT sample count, seed).
     """
-    if isinstance(cloud, (str, Path)):
-        from ..io.ply import read_ply
-
-        pred = np.asarray(read_ply(cloud)["xyz"], np.float64)
-    else:
-        pred = np.asarray(cloud, np.float64).reshape(-1, 3)
     truth = gt if isinstance(gt, GroundTruth) else load_ground_truth(gt)
-    if bbox is not None and len(bbox) != 6:
-        raise InputError(f"--bbox needs 6 numbers (xmin,ymin,zmin,xmax,ymax,zmax), got {len(bbox)}")
     tau_source = "given"
     if tau is None:
-        tau = 0.01 * truth.extent
-        tau_source = "1% of the synthetic extent" if truth.kind == "synthetic" else "1% of the GT bbox diagonal"
-    pred = pred[in_bbox(pred, bbox)]
-    info: dict[str, Any] = {"gt": str(truth.path), "gt_kind": truth.kind, "tau_source": tau_source,
-                            "bbox": list(bbox) if bbox is not None else None, "seed": seed}
-    if truth.faces is None:
-        gt_pts = truth.points[in_bbox(truth.points, bbox)]
-        if len(gt_pts) == 0:
-            raise InputError("the ground truth has no point inside the bounding box", truth.path, "check --bbox")
-        acc = nearest_distances(pred, gt_pts)
-        info["accuracy_to"] = "GT points"
-    else:
-        area = float(triangle_areas(truth.points, truth.faces).sum())
-        spacing = point_spacing(pred, seed=seed) if len(pred) > 1 else 0.0
-        n = max(len(pred), math.ceil(area / spacing ** 2) if spacing > 0 else 0, 10000)
-        info["gt_samples_wanted"] = int(n)
-        n = min(n, max_samples)
-        gt_pts = sample_mesh(truth.points, truth.faces, n, seed=seed)
-        gt_pts = gt_pts[in_bbox(gt_pts, bbox)]
-        if len(gt_pts) == 0:
-            raise InputError("the ground-truth mesh has no surface inside the bounding box", truth.path,
-                             "check --bbox")
-        try:
-            acc = mesh_distances(pred, truth.points, truth.faces)
-            info["accuracy_to"] = "GT mesh surface (exact)"
-        except DependencyError:  # no usable open3d: fall back to the samples
-            acc = nearest_distances(pred, gt_pts)
-            info["accuracy_to"] = "GT surface samples"
-        info["gt_area"] = area
-    comp = nearest_distances(gt_pts, pred)
+        tau, tau_source = default_tau(truth)
+    near = 2 * max(tau, max_dist or 0.0)  # exact where it decides precision / recall
+    acc, comp, truth, info = point_distances(cloud, truth, bbox=bbox, seed=seed, max_samples=max_samples,
+                                             exact_within=near)
     out = distance_metrics(acc, comp, tau, max_dist=max_dist)
     out.update(info)
+    out["tau_source"] = tau_source
     return out

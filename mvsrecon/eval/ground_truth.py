@@ -51,3 +51,40 @@ def mesh_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
     scene.add_triangles(mesh)
     query = o3d.core.Tensor((points - origin).astype(np.float32))
     return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def visible_mask(points: np.ndarray, cameras: list[dict], depth_for, *, rel_tol: float = 0.002,
+                 abs_tol: float = 0.0) -> np.ndarray:
+    """(N,) bool: the points (N,3) that some camera sees, according to its ground-truth depth map.
+
+    ``cameras`` are dicts with ``K`` (3,3, top-left pixel centre at 0), ``T`` (4,4 world-to-camera),
+    ``width``, ``height`` and ``name``; ``depth_for(name)`` returns that camera's (H,W) z-depth map.
+    A point is seen when it projects inside the image in front of the camera and its depth lies
+    within the depths of the four pixels around it, widened by ``rel_tol`` (relative) and ``abs_tol``.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    seen = np.zeros(len(pts), bool)
+    for cam in cameras:
+        todo = np.nonzero(~seen)[0]
+        if todo.size == 0:
+            break
+        K, T = np.asarray(cam["K"], float), np.asarray(cam["T"], float)
+        w, h = int(cam["width"]), int(cam["height"])
+        X = pts[todo] @ T[:3, :3].T + T[:3, 3]  # M,3 camera frame
+        z = X[:, 2]
+        front = z > 0
+        uv = (X[front] @ K.T)
+        x, y = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+        idx = todo[front][inside]
+        x, y, zz = x[inside], y[inside], z[front][inside]
+        depth = np.asarray(depth_for(cam["name"]), np.float64)
+        x0 = np.clip(np.floor(x).astype(np.int64), 0, max(w - 2, 0))
+        y0 = np.clip(np.floor(y).astype(np.int64), 0, max(h - 2, 0))
+        x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+        corners = np.stack([depth[y0, x0], depth[y0, x1], depth[y1, x0], depth[y1, x1]])  # 4,M
+        valid = (corners > 0).all(axis=0)
+        lo = corners.min(axis=0) * (1 - rel_tol) - abs_tol
+        hi = corners.max(axis=0) * (1 + rel_tol) + abs_tol
+        seen[idx[valid & (zz >= lo) & (zz <= hi)]] = True
+    return seen

@@ -98,18 +98,30 @@ def _kdtree():
     return cKDTree
 
 
-def nearest_distances(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
+def nearest_distances(query: np.ndarray, reference: np.ndarray, *, exact_within: float | None = None,
+                      far_eps: float = 0.1) -> np.ndarray:
     """Distance from each query point (N,3) to its nearest reference point (M,3) -> (N,) float64.
 
-    +inf for every query point when the reference is empty."""
+    +inf for every query point when the reference is empty. With ``exact_within``, distances up
+    to it are exact and larger ones are found with an approximate search, at most ``1 + far_eps``
+    times the true distance (a k-d tree is slow for queries far from a thin surface cloud).
+    """
     query = np.asarray(query, np.float64).reshape(-1, 3)
     reference = np.asarray(reference, np.float64).reshape(-1, 3)
     if len(reference) == 0:
         return np.full(len(query), np.inf)
     if len(query) == 0:
         return np.zeros(0)
-    d, _ = _kdtree()(reference).query(query, k=1, workers=-1)
-    return np.asarray(d, np.float64)
+    tree = _kdtree()(reference)
+    if exact_within is None:
+        d, _ = tree.query(query, k=1, workers=-1)
+        return np.asarray(d, np.float64)
+    d, _ = tree.query(query, k=1, distance_upper_bound=float(exact_within), workers=-1)
+    d = np.asarray(d, np.float64)
+    far = ~np.isfinite(d)
+    if far.any():
+        d[far], _ = tree.query(query[far], k=1, eps=far_eps, workers=-1)
+    return d
 
 
 def point_spacing(points: np.ndarray, *, sample: int = 20000, seed: int = 0) -> float:
@@ -165,7 +177,8 @@ def point_metrics(pred: np.ndarray, gt: np.ndarray, tau: float, *, bbox: Sequenc
                   max_dist: float | None = None) -> dict[str, float | int | None]:
     """Accuracy / completeness / precision / recall / F-score of a cloud pred (N,3) against GT points (M,3).
 
-    Both are cropped to ``bbox`` first. See :func:`distance_metrics` for the keys.
+    Both are cropped to ``bbox`` first. Distances above ``2 tau`` (and ``2 max_dist``) are
+    approximate within 10 %. See :func:`distance_metrics` for the keys.
     """
     pred = np.asarray(pred, np.float64).reshape(-1, 3)
     gt = np.asarray(gt, np.float64).reshape(-1, 3)
@@ -173,4 +186,6 @@ def point_metrics(pred: np.ndarray, gt: np.ndarray, tau: float, *, bbox: Sequenc
     if len(gt) == 0:
         raise InputError("the ground truth has no point (inside the bounding box)",
                          fix="check the ground-truth file and --bbox")
-    return distance_metrics(nearest_distances(pred, gt), nearest_distances(gt, pred), tau, max_dist=max_dist)
+    near = 2 * max(tau, max_dist or 0.0)  # exact where it decides precision / recall
+    return distance_metrics(nearest_distances(pred, gt, exact_within=near), nearest_distances(gt, pred, exact_within=near),
+                            tau, max_dist=max_dist)

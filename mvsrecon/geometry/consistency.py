@@ -2,8 +2,9 @@
 
 The round trip behind every depth-map fusion: a reference pixel ``p`` with depth ``d`` is lifted
 to 3D, projected into a source view at ``q``; the source's depth is read at ``q`` (bilinear in
-*inverse* depth, which is exact on planes, where the four neighbours agree; the nearest pixel
-across depth edges), lifted back to 3D and projected into the reference.
+*inverse* depth, which is exact on planes, over the neighbours that agree with the nearest
+pixel, so that depth edges and outlier pixels do not mix in), lifted back to 3D and projected
+into the reference.
 The source *agrees* when that point lands close to ``p`` (reprojection error, pixels) at nearly
 the same depth (relative depth difference).
 
@@ -79,56 +80,49 @@ def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
     return out, ok
 
 
-def _gather(maps: torch.Tensor, xi: torch.Tensor, yi: torch.Tensor) -> torch.Tensor:
-    """maps (S,H,W), integer positions xi, yi (S,N) inside the maps -> (S,N) values."""
-    S, H, W = maps.shape
-    return torch.gather(maps.reshape(S, H * W), 1, yi * W + xi)
-
-
-def smooth_blocks(inv: torch.Tensor, max_spread: float) -> torch.Tensor:
-    """inv (S,H,W) inverse depth (0 = invalid) -> (S,H-1,W-1) bool: the 2x2 block with top-left
-    pixel (y, x) is valid and its inverse depths agree within ``max_spread`` (relative)."""
-    a, b, c, d = inv[:, :-1, :-1], inv[:, :-1, 1:], inv[:, 1:, :-1], inv[:, 1:, 1:]
-    hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
-    lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
-    return (lo > 0) & (hi <= lo * (1.0 + max_spread))
-
-
 def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
                  max_spread: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
-    """Depth of S depth maps at S sets of points, and the pixel position it belongs to.
+    """Depth of S depth maps at S sets of points, robust to depth edges and outliers.
 
     depth (S,H,W) z-depth (0 = invalid), xy (S,2,N) -> (z-depth (S,N), 0 where none can be read;
-    position (S,2,N)). Where the four surrounding pixels are valid and their depths agree within
-    ``max_spread`` (relative), the depth is interpolated bilinearly in *inverse* depth (affine in
-    pixel coordinates on a plane, so samples of an exact depth map of a plane are exact) and the
-    position is ``xy``. Elsewhere (across a depth edge, next to invalid pixels or an outlier) it is
-    the nearest pixel's depth and that pixel's centre, so that no sample mixes two surfaces.
+    position (S,2,N) the depth belongs to). The inverse depth is the weighted mean, with bilinear
+    weights, over those of the four surrounding pixels that are valid and agree within
+    ``max_spread`` (relative) with the nearest one, and the position the same weighted mean of
+    their pixel centres: plain bilinear interpolation at ``xy`` when all four agree, and never a
+    mix of two surfaces across a depth edge, nor of a surface with an outlier pixel. Inverse
+    depth is affine in pixel coordinates on a plane, so the samples of an exact depth map of a
+    plane are exact points of the plane. Depth is 0 where the nearest pixel is outside the image
+    or invalid.
     """
     S, H, W = depth.shape
     valid = depth > 0
     tiny = torch.finfo(depth.dtype).tiny
-    inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))
-    x, y = xy[:, 0], xy[:, 1]
-    if H > 1 and W > 1:
-        # bilinear where the point is inside the pixel-centre rectangle and its 2x2 block is smooth
-        # (all four valid, so the weights of grid_sample's zero padding never enter)
-        inside_b = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)  # S,N
-        x0 = torch.floor(x).clamp(0, W - 2).long()
-        y0 = torch.floor(y).clamp(0, H - 2).long()
-        ok_b = inside_b & _gather(smooth_blocks(inv, max_spread), x0, y0)  # S,N
-        inv_b = F.grid_sample(inv.unsqueeze(1), _grid(xy.to(inv.dtype), H, W), mode="bilinear",
-                              padding_mode="zeros", align_corners=True)[:, 0, 0]  # S,N
-    else:
-        ok_b = torch.zeros_like(x, dtype=torch.bool)
-        inv_b = torch.zeros_like(x)
-    xn, yn = torch.round(x), torch.round(y)
-    inside = (xn >= 0) & (xn <= W - 1) & (yn >= 0) & (yn <= H - 1)  # S,N
-    inv_n = _gather(inv, xn.clamp(0, W - 1).long(), yn.clamp(0, H - 1).long())  # S,N
-    inv_n = torch.where(inside, inv_n, torch.zeros_like(inv_n))
-    inv_s = torch.where(ok_b, inv_b, inv_n)  # S,N
-    at = torch.where(ok_b.unsqueeze(1), xy, torch.stack([xn, yn], dim=1))  # S,2,N
-    return torch.where(inv_s > 0, 1.0 / inv_s.clamp(min=tiny), torch.zeros_like(inv_s)), at
+    inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth)).reshape(S, H * W)
+    x, y = xy[:, 0].to(depth.dtype), xy[:, 1].to(depth.dtype)
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    vals, weights, cxs, cys = [], [], [], []
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        cx, cy = x0 + dx, y0 + dy
+        inside = (cx >= 0) & (cx <= W - 1) & (cy >= 0) & (cy <= H - 1)  # S,N
+        idx = cy.clamp(0, H - 1).long() * W + cx.clamp(0, W - 1).long()
+        vals.append(torch.where(inside, torch.gather(inv, 1, idx), torch.zeros_like(x)))  # S,N
+        weights.append(w)
+        cxs.append(cx)
+        cys.append(cy)
+    v = torch.stack(vals)  # 4,S,N   inverse depth of the corners (0 = none)
+    w = torch.stack(weights)  # 4,S,N
+    anchor = torch.gather(v, 0, w.argmax(dim=0, keepdim=True))[0]  # S,N   the nearest pixel
+    use = (v > 0) & ((v - anchor).abs() <= max_spread * anchor) & (w > 0)  # 4,S,N
+    wu = torch.where(use, w, torch.zeros_like(w))
+    total = wu.sum(dim=0)  # S,N
+    ok = (anchor > 0) & (total > 0)
+    inv_s = (wu * v).sum(dim=0) / total.clamp(min=tiny)  # S,N
+    # the weighted mean of the corners used: xy itself when all four are; on a plane the mean
+    # inverse depth belongs exactly to the mean position (inverse depth is affine there)
+    at = torch.stack([(wu * torch.stack(cxs)).sum(dim=0), (wu * torch.stack(cys)).sum(dim=0)], dim=1)  # S,2,N
+    at = torch.where(ok.unsqueeze(1), at / total.clamp(min=tiny).unsqueeze(1), xy.to(at.dtype))
+    return torch.where(ok, 1.0 / inv_s.clamp(min=tiny), torch.zeros_like(inv_s)), at
 
 
 def _apply(R: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,169 @@
+"""Fusion benchmark: our dynamic and static fusion against pycolmap.stereo_fusion on the same depth maps.
+
+The depth maps are a synthetic scene's exact GT depth plus relative Gaussian noise and a fraction
+of gross outliers (``mvsrecon.fusion.gt_workspace``); the same maps are written in COLMAP's
+dense layout for pycolmap. Every method runs in its own subprocess (``--repeat`` times; the
+fastest run is reported) so that peak memory (max RSS) is its own. Each cloud is scored against
+the GT mesh: accuracy / completeness (mean, median) and precision / recall / F-score at each
+``tau`` (fractions of the scene extent). Our methods run with ``--conf 0`` by default, because
+pycolmap has no confidence input: the comparison is of the geometric checks alone.
+
+    python bench/fusion.py [--views 10] [--size 320x240] [--noise 5e-4] [--outliers 0.05] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _status_mb(key: str) -> float:
+    """VmRSS (now) or VmHWM (peak since exec) of this process, in MB."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def child(args) -> None:
+    """Run one method once; print one JSON line with time and memory."""
+    ws, out = Path(args.ws), Path(args.out)
+    if args.child == "pycolmap":
+        import pycolmap
+
+        base = _status_mb("VmRSS")
+        opts = pycolmap.StereoFusionOptions()
+        opts.num_threads = args.threads
+        t0, c0 = time.perf_counter(), time.process_time()
+        pycolmap.stereo_fusion(str(out), str(ws), input_type="geometric", output_type="PLY", options=opts)
+    else:
+        import torch
+
+        from mvsrecon.fusion import FusionConfig, run_fusion
+
+        torch.set_num_threads(args.threads)
+        base = _status_mb("VmRSS")
+        conf = FusionConfig(method=args.child, conf=args.conf)
+        (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
+        t0, c0 = time.perf_counter(), time.process_time()
+        run_fusion(conf, ws, out, overwrite=True, device=args.device)
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    peak = _status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
+    print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base}))
+
+
+def machine() -> str:
+    cpu = platform.processor() or "?"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import pycolmap
+    import torch
+
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (f"{cpu}, {os.cpu_count()} cores, load {load:.1f}; {gpu}; python {platform.python_version()}, "
+            f"torch {torch.__version__}, pycolmap {pycolmap.__version__}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--views", type=int, default=10)
+    p.add_argument("--size", default="320x240")
+    p.add_argument("--kind", default="objects")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=5e-4, help="relative Gaussian depth noise (sigma)")
+    p.add_argument("--outliers", type=float, default=0.05, help="fraction of pixels with gross depth errors")
+    p.add_argument("--conf", type=float, default=0.0, help="--conf of our fusion")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads of every method")
+    p.add_argument("--device", default="cpu", help="torch device of our fusion (cpu, cuda)")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--taus", default="0.001,0.0025,0.01", help="F-score thresholds as fractions of the scene extent")
+    p.add_argument("--methods", default="dynamic,static,pycolmap")
+    p.add_argument("--work", default=None, help="work folder (default: a temporary folder)")
+    p.add_argument("--json", default=None, help="also write the results here")
+    # child mode
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--ws", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        child(args)
+        return
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from mvsrecon.eval import distance_metrics, load_ground_truth, point_distances
+    from mvsrecon.fusion.gt_workspace import gt_depth_workspace
+    from mvsrecon.synthetic import render_synthetic
+
+    console = Console(width=170)
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-fusion-"))
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    scene_dir = work / f"scene-{args.kind}-{args.seed}-{args.views}-{w}x{h}"
+    render_synthetic(scene_dir, seed=args.seed, views=args.views, size=(w, h), kind=args.kind, progress=False)
+    ws = work / f"ws-{args.noise:g}-{args.outliers:g}"
+    gt_depth_workspace(scene_dir, ws, noise=args.noise, outliers=args.outliers, seed=args.seed + 1, colmap=True)
+    gt = load_ground_truth(scene_dir / "gt")
+    taus = [float(t) for t in args.taus.split(",")]
+
+    rows = []
+    for method in args.methods.split(","):
+        out = work / "clouds" / method / "fused.ply"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        runs = []
+        for _ in range(args.repeat):
+            cmd = [sys.executable, __file__, "--child", method, "--ws", str(ws), "--out", str(out),
+                   "--threads", str(args.threads), "--conf", str(args.conf), "--device", args.device]
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                console.print(f"[red]{method} failed[/]\n{r.stderr[-2000:]}")
+                break
+            runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+        if not runs:
+            continue
+        best = min(runs, key=lambda x: x["seconds"])
+        acc, comp, _, _ = point_distances(out, gt, exact_within=2 * max(taus) * gt.extent)
+        scores = [distance_metrics(acc, comp, t * gt.extent) for t in taus]
+        rows.append({"method": method, "runs": runs, "seconds": best["seconds"], "cpu_seconds": best["cpu_seconds"],
+                     "peak_rss_mb": max(x["peak_rss_mb"] for x in runs),
+                     "base_rss_mb": min(x["base_rss_mb"] for x in runs), "scores": scores})
+
+    table = Table(title=f"fusion: {args.kind} scene, {args.views} views {w}x{h}, depth noise {args.noise:g}, "
+                        f"outliers {args.outliers:.0%}, {args.threads} thread(s)")
+    for col in ("method", "time s", "CPU s", "peak RSS MB", "points", "acc mean", "acc med", "comp mean"):
+        table.add_column(col, justify="right")
+    for t in taus:
+        table.add_column(f"P/R/F @{t * 100:g}%", justify="right")
+    for row in rows:
+        s0 = row["scores"][0]
+        table.add_row(row["method"] if row["method"] == "pycolmap" else f"ours {row['method']}",
+                      f"{row['seconds']:.2f}", f"{row['cpu_seconds']:.2f}",
+                      f"{row['peak_rss_mb']:.0f} (+{row['peak_rss_mb'] - row['base_rss_mb']:.0f})",
+                      f"{s0['points']:,}", f"{s0['accuracy_mean']:.2e}", f"{s0['accuracy_median']:.2e}",
+                      f"{s0['completeness_mean']:.2e}",
+                      *[f"{100 * s['precision']:.1f}/{100 * s['recall']:.1f}/{100 * s['fscore']:.1f}"
+                        for s in row["scores"]])
+    console.print(table)
+    info = machine()
+    console.print(f"extent {gt.extent:.3f} (tau = fraction of it); machine: {info}")
+    console.print("peak RSS: max resident memory of the method's process (+ above its state after imports)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "machine": info, "extent": gt.extent,
+                                               "rows": rows}, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
