@@ -117,15 +117,16 @@ def child(args) -> None:
                 torch.cuda.synchronize()
             return out
 
-    times = []
+    times, cpu = [], []
     for r in range(args.warmup + args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = forward()
         if r >= args.warmup:
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         del out
     res = dict(variant=args.variant, H=H, W=W, sources=S, policy=args.policy, threads=args.threads,
-               device=args.device, seconds=min(times), seconds_all=times, peak_mb=_vm_hwm_mb(),
+               device=args.device, seconds=min(times), seconds_all=times, cpu_seconds=min(cpu), peak_mb=_vm_hwm_mb(),
                baseline_mb=base_mb)
     if dev.type == "cuda":
         res["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
@@ -147,10 +148,10 @@ def run_config(args, variant, H, W, S, policy) -> dict:
 
 def _row(r: dict) -> str:
     if "error" in r:
-        return f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | error: {r['error']} | | |"
+        return f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | error: {r['error']} | | | |"
     extra = f" (GPU {r['cuda_peak_mb']:.0f})" if "cuda_peak_mb" in r else ""
     return (f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | {r['seconds']:.2f} | "
-            f"{r['peak_mb']:.0f}{extra} | {r['baseline_mb']:.0f} |")
+            f"{r['cpu_seconds']:.2f} | {r['peak_mb']:.0f}{extra} | {r['baseline_mb']:.0f} |")
 
 
 def machine_line(args) -> str:
@@ -192,7 +193,7 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["mvsformer", "mvsformer-p"])
     ap.add_argument("--sizes", nargs="+", default=["512x640"], help="HxW, e.g. 512x640 1200x1600")
     ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20])
-    ap.add_argument("--policies", nargs="+", default=["hybrid"],
+    ap.add_argument("--policies", nargs="+", default=["recompute"],
                     help="source-feature policies: hybrid, cache, recompute, official-call")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
@@ -215,9 +216,10 @@ def main() -> None:
         child(args)
         return
     print(machine_line(args))
-    print("peak = VmHWM of a fresh process per row (baseline: after building the model, before the first forward)")
-    print("| variant | size | sources | policy | s / forward | peak MB | baseline MB |")
-    print("|---|---|---|---|---|---|---|")
+    print("peak = VmHWM of a fresh process per row (baseline: after building the model, before the first forward); "
+          f"load average at start: {os.getloadavg()[0]:.1f}")
+    print("| variant | size | sources | policy | s / forward | CPU s | peak MB | baseline MB |")
+    print("|---|---|---|---|---|---|---|---|")
     if args.fit_memory:
         for v in args.variants:
             fit_memory(args, v, args.policies[0], args.sources[0])

@@ -222,7 +222,7 @@ class MVSFormer(nn.Module):
     def infer(self, ref_image: torch.Tensor, ref_proj: torch.Tensor,
               sources: Sequence[tuple[torch.Tensor, torch.Tensor]], depth_min: float | torch.Tensor,
               depth_max: float | torch.Tensor, tmp: float | Sequence[float] | None = None, *,
-              source_features: str = "hybrid", keep_volumes: bool = False,
+              source_features: str = "recompute", keep_volumes: bool = False,
               autocast_dtype: torch.dtype | None = None, debug: DebugRecord | None = None) -> dict[str, Any]:
         """Depth of the reference from any number of source views, streamed one at a time.
 

@@ -13,7 +13,12 @@ policy         kept per source between stages               extra work per sourc
 =============  ===========================================  =====================================
 
 At 512x640 the stage features are 1.3 (stage 1), 2.6, 5.2 and 10.5 MB per source (float32)
-and the ViT map 1.3 MB; see ``bench/model_forward.py`` for the measured times and peaks.
+and the ViT map 1.3 MB. Measured with ``bench/model_forward.py`` (MVSFormer-P, 512x640, AMD
+EPYC, shared machine): CPU seconds per added source (1 thread) 0.74 cache, 0.83 hybrid,
+1.19 recompute; peak RSS with 4 -> 20 sources (2 threads) 724 -> 1090 MB cache (x1.51),
+711 -> 850 MB hybrid (x1.20), 773 -> 781 MB recompute (x1.01). ``recompute`` is the default
+of ``MVSFormer.infer``: memory stays flat for any number of sources, and even so a forward
+costs about a quarter of the official code's time.
 """
 from __future__ import annotations
 
@@ -40,7 +45,7 @@ class SourceFeatureStore:
     Stages must be requested in increasing order; each kept feature is released once used.
     """
 
-    def __init__(self, net: FeatureNet, load_image: Callable[[int], torch.Tensor], policy: str = "hybrid",
+    def __init__(self, net: FeatureNet, load_image: Callable[[int], torch.Tensor], policy: str = "recompute",
                  amp: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext):
         if policy not in POLICIES:
             raise ValueError(f"unknown source-feature policy {policy!r}; choose one of {sorted(POLICIES)}")
