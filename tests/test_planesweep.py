@@ -194,13 +194,13 @@ def test_occluded_source_does_not_spoil_the_surface():
     hidden = gts[1][yi, xi] < 0.95 * z
     assert 0.3 < hidden.mean() < 0.7 and gt.min() > 4.0  # the slab is not in the reference
     rng = S.loose_range(gt)
-    best_k = PlaneSweepEstimator().estimate(views[0], views[1:], rng)
-    mean_all = PlaneSweepEstimator(top_k=(4, 4)).estimate(views[0], views[1:], rng)
+    best_k = PlaneSweepEstimator(**FAST).estimate(views[0], views[1:], rng)
+    mean_all = PlaneSweepEstimator(**FAST, top_k=(4, 4)).estimate(views[0], views[1:], rng)
     ok_k = (rel_error(best_k.depth, gt)[hidden] < 0.01).mean()
     ok_all = (rel_error(mean_all.depth, gt)[hidden] < 0.01).mean()
     assert ok_k > 0.98  # measured 1.000
-    assert np.median(rel_error(best_k.depth, gt)[hidden]) < 0.001  # measured 0.056 %
-    assert ok_k > ok_all + 0.01  # averaging every source does worse there (measured 0.965)
+    assert np.median(rel_error(best_k.depth, gt)[hidden]) < 0.001  # measured 0.059 %
+    assert ok_k > ok_all + 0.01  # averaging every source does worse there (measured 0.975)
 
 
 def test_bad_depth_ranges_are_estimation_errors(planes):
@@ -296,16 +296,16 @@ def _synthetic_case(tmp_path_factory, seed: int):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_accuracy_on_rendered_objects(tmp_path_factory, seed):
-    """conf >= 0.5 keeps >= 70 % of the ground-truth pixels at a median error below 0.5 %.
-
-    Measured (seed 0 / 1): coverage 0.78 / 0.83, median error 0.23 % / 0.22 % (all pixels:
-    0.38 % / 0.28 %). Learned peers reach 0.15-0.37 % on such scenes before filtering.
-    """
+    """conf >= 0.5 keeps >= 70 % of the ground-truth pixels at a median error below 0.5 % (the
+    bar); asserted a little below what was measured (seed 0 / 1): coverage 0.78 / 0.90, median
+    error of the kept pixels 0.157 % / 0.159 % (of all pixels: 0.24 % / 0.19 %; learned peers
+    reach 0.15-0.37 % on such scenes before filtering)."""
     ref, sources, depth_range, gt = _synthetic_case(tmp_path_factory, seed)
     res = PlaneSweepEstimator().estimate(ref, sources, depth_range)
     valid = gt > 0
     keep = valid & (res.confidence >= 0.5)
     rel = rel_error(res.depth, gt)
-    assert keep.sum() / valid.sum() >= 0.70
-    assert np.median(rel[keep]) < 0.005
+    assert keep.sum() / valid.sum() >= 0.74
+    assert np.median(rel[keep]) < 0.0025
+    assert (rel[keep] < 0.01).mean() > 0.85  # the kept pixels are mostly right to 1 %
     assert np.isfinite(res.depth).all() and np.isfinite(res.confidence).all()

@@ -129,9 +129,10 @@ CONFIDENCE_FEATURES = ("score", "coarse_score", "coarse_mass", "fine_mass", "dis
 
 CONFIDENCE_MODEL = {
     "target": "P(|depth - true depth| / true depth < 0.01)",
-    "weights": [8.0, 2.0, 2.0, 0.0, -1.0, 0.5],
-    "bias": -8.0,
-    "fitted_on": "placeholder",
+    "weights": [5.8871, 10.8102, 2.5419, 0.137, -1.886, -2.1759],
+    "bias": -13.1618,
+    "fitted_on": "bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 320x240 and "
+                 "objects seed 12 640x480, 10 sources, 20 views",
 }
 """Logistic-regression weights of :func:`calibrated_confidence`. Refit with
 ``python bench/depth_planesweep.py --calibrate`` (rendered scenes, seeds other than the tests')."""
