@@ -48,12 +48,11 @@ def child(args) -> None:
 
         from mvsrecon.fusion import FusionConfig, run_fusion
 
-        torch.set_num_threads(args.threads)
         base = _status_mb("VmRSS")
         conf = FusionConfig(method=args.child, conf=args.conf)
         (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
         t0, c0 = time.perf_counter(), time.process_time()
-        run_fusion(conf, ws, out, overwrite=True, device=args.device)
+        run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = _status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
     print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base}))

@@ -52,6 +52,8 @@ def fuse_cmd(
     no_mark: bool = typer.Option(False, "--no-mark",
                                  help="Do not mark fused source pixels (emits a surface point once per view)."),
     device: str = typer.Option("auto", "--device", help="torch device: auto, cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (default: torch's; 1 is often "
+                                                                  "fastest on a busy machine)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo a fusion made with other options."),
 ) -> None:
     """Check every depth map against its source views and fuse the consistent pixels into a PLY."""
@@ -79,7 +81,8 @@ def fuse_cmd(
             elif event == "skipped":
                 skipped["marker"] = info.get("marker")
 
-        path = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=progress)
+        path = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=progress,
+                          threads=threads)
     marker = read_marker(path.parent) or {}
     if skipped:
         console.print(f"[yellow]already fused with these options[/] → {path} (pass --overwrite to redo)")

@@ -200,10 +200,7 @@ def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: Fusi
         if conf.method == "static":  # the MVSNet/Gipuma filter drops unconfident source depths
             d = torch.where(m.confidence >= conf.conf, d, torch.zeros_like(d))
         depth[j, :h, :w] = d
-        attr[j, :h, :w, :3] = m.image.permute(1, 2, 0)
-        attr[j, :h, :w, 3] = m.confidence
-        if want_normals:
-            attr[j, :h, :w, 4:] = m.normal.permute(1, 2, 0)
+        attr[j, :h, :w] = m.attr
     K = torch.tensor(np.stack([scene.views[s].K for s in sources]), dtype=dtype, device=device)
     T = torch.tensor(np.stack([scene.views[s].T for s in sources]), dtype=dtype, device=device)
     return depth, attr, K, T
@@ -212,10 +209,12 @@ def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: Fusi
 def _nearest(attr: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     """attr (S,H,W,C), positions xy (S,2,K) inside the maps -> (S,C,K) values at the nearest pixels."""
     S, H, W, C = attr.shape
+    K = xy.shape[-1]
     x = torch.round(xy[:, 0]).clamp(0, W - 1).long()  # S,K
     y = torch.round(xy[:, 1]).clamp(0, H - 1).long()  # S,K
-    rows = torch.arange(S, device=attr.device).unsqueeze(1)  # S,1
-    return attr.reshape(S, H * W, C)[rows, y * W + x].transpose(1, 2)  # S,C,K
+    rows = torch.arange(S, device=attr.device).unsqueeze(1) * (H * W)  # S,1
+    picked = attr.reshape(S * H * W, C).index_select(0, (rows + y * W + x).reshape(-1))  # S*K,C
+    return picked.reshape(S, K, C).transpose(1, 2)  # S,C,K
 
 
 def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -226,18 +225,29 @@ def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, coun
 
 def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: str | torch.device | None = "auto",
                chunk: int = 1 << 20, cache_size: int | None = None, dtype: torch.dtype = torch.float32,
-               progress: Callable[..., Any] | None = None) -> tuple[FusedPoints, FusionSummary]:
+               progress: Callable[..., Any] | None = None,
+               threads: int | None = None) -> tuple[FusedPoints, FusionSummary]:
     """Fuse the depth maps of ``scene`` stored under ``root`` into one cloud.
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
     number of views held in memory (default: a reference and its sources). ``progress`` is an
     optional callback ``progress(event, **info)`` with events "start" (total), "view" (name,
-    kept, seconds) and "end" (summary). Returns the points and a :class:`FusionSummary`.
+    kept, seconds) and "end" (summary). ``threads`` sets torch's CPU threads for the run (None:
+    torch's default; on a busy machine 1 is often fastest, as the ops are small). Returns the
+    points and a :class:`FusionSummary`.
     """
     conf.validate()
     root = Path(root)
     t0 = time.perf_counter()
     dev = resolve_device(device)
+    if threads is not None and dev.type == "cpu":
+        previous = torch.get_num_threads()
+        torch.set_num_threads(max(1, int(threads)))
+        try:
+            return fuse_scene(conf, scene, root, device=dev, chunk=chunk, cache_size=cache_size, dtype=dtype,
+                              progress=progress)
+        finally:
+            torch.set_num_threads(previous)
     have = views_with_depth(scene, root)
     have_set = set(have)
     want_normals = all(normal_path(root, scene.views[i].name).is_file() for i in have)
@@ -303,9 +313,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
     alive = [marks.alive(s) for s in sources]
     sizes = [(scene.views[s].height, scene.views[s].width) for s in sources]
     flat_depth = ref.depth.reshape(-1)
-    flat_conf = ref.confidence.reshape(-1)
-    flat_img = ref.image.reshape(3, -1)
-    flat_nrm = ref.normal.reshape(3, -1) if want_normals else None
+    flat_attr = ref.attr.reshape(H * W, -1)  # HW,C
     idx_all = torch.nonzero(candidates.reshape(-1)).squeeze(1)
     step = max(1024, chunk // S)
     out: list[FusedPoints] = []
@@ -330,11 +338,12 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
         X = _masked_mean(X_ref, rep.src_points[:, :, k], A, count) if conf.average else X_ref  # 3,K
         xyz = (R_ref_t @ (X - t_ref.unsqueeze(1))).T  # K,3   world
         at = _nearest(src_attr, xy)  # S,C,K   colour, confidence, normal of the source pixels read
-        rgb = _masked_mean(flat_img[:, idx[k]].to(dtype), at[:, :3], A, count)  # 3,K
-        cpt = _masked_mean(flat_conf[idx[k]].unsqueeze(0), at[:, 3:4], A, count)[0]  # K
+        ref_at = flat_attr[idx[k]].T  # C,K
+        rgb = _masked_mean(ref_at[:3], at[:, :3], A, count)  # 3,K
+        cpt = _masked_mean(ref_at[3:4], at[:, 3:4], A, count)[0]  # K
         normals = None
         if want_normals:
-            n_ref = R_ref_t @ flat_nrm[:, idx[k]]  # 3,K   world
+            n_ref = R_ref_t @ ref_at[4:7]  # 3,K   world
             n_src = R_src_t @ at[:, 4:7]  # S,3,K   world
             n = _masked_mean(n_ref, n_src, A, count)  # 3,K
             norm = torch.sqrt((n * n).sum(dim=0, keepdim=True))  # 1,K

@@ -32,7 +32,8 @@ def stage_config(conf: FusionConfig, workspace: Path, out: Path) -> dict[str, An
 
 def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None = None, *,
                overwrite: bool = False, device: str | None = "auto", chunk: int = 1 << 20,
-               cache_size: int | None = None, progress: Callable[..., Any] | None = None) -> Path:
+               cache_size: int | None = None, progress: Callable[..., Any] | None = None,
+               threads: int | None = None) -> Path:
     """Fuse the depth maps of ``workspace`` into the binary PLY ``out`` (and ``out.vis``).
 
     Returns the path of the cloud. The run's summary is in ``out.parent/stage.json``
@@ -56,7 +57,7 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
             progress("skipped", marker=state.previous)
         return out
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
-                                 progress=progress)
+                                 progress=progress, threads=threads)
     write_fused(out, points)
     info = to_dict(summary)
     info.pop("per_view", None)

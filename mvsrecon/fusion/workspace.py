@@ -66,15 +66,17 @@ class ViewMaps:
     """(H,W) z-depth, 0 = invalid."""
     confidence: torch.Tensor
     """(H,W) in [0,1] (all ones when the workspace has no confidence map for the view)."""
-    normal: torch.Tensor | None
-    """(3,H,W) unit normals in the camera frame, or None."""
-    image: torch.Tensor
-    """(3,H,W) uint8 RGB."""
+    attr: torch.Tensor
+    """(H,W,C) float, channels last: rgb (0..255), confidence, and with normals the unit normal
+    in the camera frame (C = 7, else 4): what a fused point averages, in one row per pixel."""
+
+    @property
+    def has_normals(self) -> bool:
+        return self.attr.shape[-1] == 7
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.depth, self.confidence, self.normal, self.image)
-                   if t is not None)
+        return sum(t.numel() * t.element_size() for t in (self.depth, self.confidence, self.attr))
 
 
 def _resolve_image(view: View, root: Path) -> Path:
@@ -114,15 +116,16 @@ def _read_view(view: View, root: Path, *, want_normals: bool, device, dtype) -> 
         if normal.shape != (*shape, 3):
             raise FormatError(f"normal map has shape {normal.shape}, expected ({view.height}, {view.width}, 3) "
                               f"for view {view.name}", npath, fix)
-        normal = np.nan_to_num(normal, nan=0.0).transpose(2, 0, 1)
+        normal = np.nan_to_num(normal, nan=0.0)
     img = read_image(_resolve_image(view, root))
     if img.shape[:2] != shape:
         import cv2
 
         img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    channels = [img.astype(np.float32), conf[..., None]] + ([normal] if normal is not None else [])
+    attr = np.concatenate(channels, axis=2)  # H,W,C
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)  # noqa: E731
-    return ViewMaps(depth=t(depth), confidence=t(conf), normal=None if normal is None else t(normal),
-                    image=torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).to(device))
+    return ViewMaps(depth=t(depth), confidence=t(conf), attr=t(attr))
 
 
 class MapCache:

@@ -80,6 +80,15 @@ def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
     return out, ok
 
 
+def smooth_blocks(inv: torch.Tensor, max_spread: float) -> torch.Tensor:
+    """inv (S,H,W) inverse depth (0 = invalid) -> (S,H-1,W-1) bool: the 2x2 block with top-left
+    pixel (y, x) is valid and its inverse depths agree within ``max_spread`` (relative)."""
+    a, b, c, d = inv[:, :-1, :-1], inv[:, :-1, 1:], inv[:, 1:, :-1], inv[:, 1:, 1:]
+    hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
+    lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
+    return (lo > 0) & (hi <= lo * (1.0 + max_spread))
+
+
 def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
                  max_spread: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth of S depth maps at S sets of points, robust to depth edges and outliers.
@@ -95,39 +104,61 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
     or invalid.
     """
     S, H, W = depth.shape
+    N = xy.shape[-1]
     valid = depth > 0
     tiny = torch.finfo(depth.dtype).tiny
-    inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth)).reshape(S, H * W)
-    x, y = xy[:, 0].to(depth.dtype), xy[:, 1].to(depth.dtype)
-    x0, y0 = torch.floor(x), torch.floor(y)
-    fx, fy = x - x0, y - y0
-    vals, weights, cxs, cys = [], [], [], []
-    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        cx, cy = x0 + dx, y0 + dy
-        inside = (cx >= 0) & (cx <= W - 1) & (cy >= 0) & (cy <= H - 1)  # S,N
-        idx = cy.clamp(0, H - 1).long() * W + cx.clamp(0, W - 1).long()
-        vals.append(torch.where(inside, torch.gather(inv, 1, idx), torch.zeros_like(x)))  # S,N
-        weights.append(w)
-        cxs.append(cx)
-        cys.append(cy)
-    v = torch.stack(vals)  # 4,S,N   inverse depth of the corners (0 = none)
-    w = torch.stack(weights)  # 4,S,N
-    anchor = torch.gather(v, 0, w.argmax(dim=0, keepdim=True))[0]  # S,N   the nearest pixel
-    use = (v > 0) & ((v - anchor).abs() <= max_spread * anchor) & (w > 0)  # 4,S,N
-    wu = torch.where(use, w, torch.zeros_like(w))
-    total = wu.sum(dim=0)  # S,N
-    ok = (anchor > 0) & (total > 0)
-    inv_s = (wu * v).sum(dim=0) / total.clamp(min=tiny)  # S,N
-    # the weighted mean of the corners used: xy itself when all four are; on a plane the mean
-    # inverse depth belongs exactly to the mean position (inverse depth is affine there)
-    at = torch.stack([(wu * torch.stack(cxs)).sum(dim=0), (wu * torch.stack(cys)).sum(dim=0)], dim=1)  # S,2,N
-    at = torch.where(ok.unsqueeze(1), at / total.clamp(min=tiny).unsqueeze(1), xy.to(at.dtype))
-    return torch.where(ok, 1.0 / inv_s.clamp(min=tiny), torch.zeros_like(inv_s)), at
+    inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))  # S,H,W
+    x, y = xy[:, 0].to(depth.dtype), xy[:, 1].to(depth.dtype)  # S,N
+    out = torch.zeros(S, N, dtype=depth.dtype, device=depth.device)
+    at = xy.to(depth.dtype).clone()
+    # common case, in one pass: inside the pixel-centre rectangle, four valid corners that agree
+    fast = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)  # S,N
+    if H > 1 and W > 1:
+        x0 = torch.floor(x).clamp(0, W - 2).long()
+        y0 = torch.floor(y).clamp(0, H - 2).long()
+        smooth = smooth_blocks(inv, max_spread).reshape(S, -1)  # S,(H-1)(W-1)
+        fast &= torch.gather(smooth, 1, y0 * (W - 1) + x0)
+        inv_b = F.grid_sample(inv.unsqueeze(1), _grid(at, H, W), mode="bilinear", padding_mode="zeros",
+                              align_corners=True)[:, 0, 0]  # S,N
+        out = torch.where(fast, inv_b, out)
+    else:
+        fast &= False
+    # the rest, one by one corner: edges, holes, outliers, image borders
+    near_inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5)  # the nearest pixel exists
+    s_idx, n_idx = torch.nonzero(near_inside & ~fast, as_tuple=True)  # M ; M
+    if s_idx.numel():
+        xs, ys = x[s_idx, n_idx], y[s_idx, n_idx]  # M
+        flat = inv.reshape(-1)
+        base = s_idx * (H * W)
 
+        def read(cx, cy):
+            inside = (cx >= 0) & (cx <= W - 1) & (cy >= 0) & (cy <= H - 1)
+            idx = base + cy.clamp(0, H - 1).long() * W + cx.clamp(0, W - 1).long()
+            return torch.where(inside, flat[idx], torch.zeros_like(cx))
 
-def _apply(R: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
-    """R (S,3,3), t (S,3), X (S,3,N) or (3,N) -> (S,3,N) = R X + t."""
-    return R @ X + t.unsqueeze(-1)
+        anchor = read(torch.round(xs), torch.round(ys))  # M   the nearest pixel
+        x0, y0 = torch.floor(xs), torch.floor(ys)
+        fx, fy = xs - x0, ys - y0
+        num = torch.zeros_like(xs)
+        total = torch.zeros_like(xs)
+        ax = torch.zeros_like(xs)
+        ay = torch.zeros_like(xs)
+        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+            cx, cy = x0 + dx, y0 + dy
+            v = read(cx, cy)
+            wu = torch.where((v > 0) & ((v - anchor).abs() <= max_spread * anchor), w, torch.zeros_like(w))
+            num += wu * v
+            total += wu
+            ax += wu * cx
+            ay += wu * cy
+        ok = (anchor > 0) & (total > 0)
+        t = total.clamp(min=tiny)
+        out[s_idx, n_idx] = torch.where(ok, num / t, torch.zeros_like(num))
+        # the weighted mean of the corners used; on a plane the mean inverse depth belongs exactly
+        # to the mean position (inverse depth is affine there)
+        at[s_idx, 0, n_idx] = torch.where(ok, ax / t, xs)
+        at[s_idx, 1, n_idx] = torch.where(ok, ay / t, ys)
+    return torch.where(out > 0, 1.0 / out.clamp(min=tiny), torch.zeros_like(out)), at
 
 
 def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tensor, T_ref: torch.Tensor,
@@ -139,25 +170,26 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     K_src (S,3,3), T_src (S,4,4). Returns a :class:`Reprojection`.
     """
     S = src_depth.shape[0]
-    dtype, device = depth_ref.dtype, depth_ref.device
+    dtype = depth_ref.dtype
     K_ref, T_ref = K_ref.to(dtype), T_ref.to(dtype)
     K_src, T_src = K_src.to(dtype), T_src.to(dtype)
-    ones = torch.ones_like(depth_ref)
-    pix_h = torch.stack([pix_ref[0], pix_ref[1], ones])  # 3,N
-    X_ref = (torch.linalg.inv(K_ref) @ pix_h) * depth_ref  # 3,N   reference camera frame
     rel = T_src @ torch.linalg.inv(T_ref)  # S,4,4  reference camera -> source camera
-    R, t = rel[:, :3, :3], rel[:, :3, 3]  # S,3,3 ; S,3
-    X_src = _apply(R, t, X_ref)  # S,3,N
-    z_src = X_src[:, 2]  # S,N
-    p = K_src @ X_src  # S,3,N
+    R, t = rel[:, :3, :3], rel[:, :3, 3:]  # S,3,3 ; S,3,1
+    K_ref_inv, K_src_inv = torch.linalg.inv(K_ref), torch.linalg.inv(K_src)
+    # pixel * depth -> homogeneous pixel in the other camera, composed into one affine map each way
+    fwd = K_src @ R @ K_ref_inv  # S,3,3
+    back = K_ref @ R.transpose(1, 2) @ K_src_inv  # S,3,3
+    back_t = -(K_ref @ R.transpose(1, 2) @ t)  # S,3,1
+    ref_h = torch.stack([pix_ref[0] * depth_ref, pix_ref[1] * depth_ref, depth_ref])  # 3,N
+    p = fwd @ ref_h + K_src @ t  # S,3,N
+    z_src = p[:, 2]  # S,N   depth in the source
     src_xy = p[:, :2] / z_src.clamp(min=1e-12).unsqueeze(1)  # S,2,N
     d_src, at = sample_depth(src_depth, src_xy)  # S,N ; S,2,N
-    src_h = torch.cat([at, torch.ones_like(z_src).unsqueeze(1)], dim=1)  # S,3,N
-    Xs_src = (torch.linalg.inv(K_src) @ src_h) * d_src.unsqueeze(1)  # S,3,N   source camera frame
-    Xs_ref = R.transpose(1, 2) @ (Xs_src - t.unsqueeze(-1))  # S,3,N   reference camera frame
-    z_back = Xs_ref[:, 2]  # S,N
-    q = K_ref.expand(S, 3, 3) @ Xs_ref  # S,3,N
+    src_h = torch.cat([at * d_src.unsqueeze(1), d_src.unsqueeze(1)], dim=1)  # S,3,N
+    q = back @ src_h + back_t  # S,3,N   the source's point as a homogeneous reference pixel
+    z_back = q[:, 2]  # S,N
     back_xy = q[:, :2] / z_back.clamp(min=1e-12).unsqueeze(1)  # S,2,N
+    Xs_ref = K_ref_inv @ q  # S,3,N   reference camera frame
     valid = (z_src > 0) & (d_src > 0) & (z_back > 0)  # S,N
     inf = torch.full_like(z_back, float("inf"))
     delta = back_xy - pix_ref.to(dtype).unsqueeze(0)  # S,2,N
