@@ -112,6 +112,14 @@ def test_no_depth_maps_is_a_clear_error(tmp_path):
         fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
 
 
+def test_no_source_views_is_a_clear_error(tmp_path):
+    scene, _ = make_workspace(tmp_path, n=3)
+    for v in scene.views:
+        v.sources = []
+    with pytest.raises(WorkspaceError, match="source view"):
+        fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
+
+
 def test_wrong_size_depth_map_is_a_clear_error(tmp_path):
     scene, _ = make_workspace(tmp_path, n=3)
     write_pfm(tmp_path / "depth" / "0001.png.pfm", np.ones((10, 12), np.float32))

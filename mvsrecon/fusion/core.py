@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..errors import InputError, WorkspaceError
 from ..geometry.consistency import dynamic_agreement, reproject, static_agreement
 from ..scene.model import Scene
 from .workspace import MapCache, normal_path, views_with_depth
@@ -250,6 +250,10 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
             torch.set_num_threads(previous)
     have = views_with_depth(scene, root)
     have_set = set(have)
+    if not any(int(s) in have_set and int(s) != i for i in have for s, _ in scene.views[i].sources):
+        raise WorkspaceError("no view lists a source view with a depth map, so nothing can be checked for "
+                             "consistency", root / "scene.json",
+                             "the scene needs source views (`mvsrecon prepare` computes them)")
     want_normals = all(normal_path(root, scene.views[i].name).is_file() for i in have)
     capacity = cache_size if cache_size else conf.num_sources + 2
     cache = MapCache(scene, root, capacity=capacity, want_normals=want_normals, device=dev, dtype=dtype)
