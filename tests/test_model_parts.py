@@ -100,3 +100,17 @@ def test_unets_keep_the_volume_shape():
             finally:
                 layers.FAST_PATH = True
             torch.testing.assert_close(out, slow, rtol=1e-4, atol=1e-4)  # the oneDNN path agrees
+
+
+def test_attention_in_query_chunks_equals_one_pass(monkeypatch):
+    import mvsrecon.model.transformer as tr
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 3, 50, 8, generator=g) for _ in range(3))
+    bias = torch.randn(1, 3, 50, 50, generator=g)
+    whole, first = tr.attend(q, k, v, 0.3, bias, first_row=True)
+    monkeypatch.setattr(tr, "ATTENTION_CHUNK_ELEMENTS", 2 * 3 * 7 * 50)  # 7 query rows per chunk
+    chunked, first_c = tr.attend(q, k, v, 0.3, bias, first_row=True)
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-6)
+    torch.testing.assert_close(first_c, torch.softmax(q[..., :1, :] @ k.transpose(-2, -1) * 0.3 + bias[..., :1, :], -1)[..., 0, :])
+    torch.testing.assert_close(first_c, first)

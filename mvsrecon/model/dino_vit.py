@@ -17,7 +17,7 @@ from .transformer import PreNormBlock, attend
 
 
 class MultiHeadSelfAttention(nn.Module):
-    """Global self-attention that also returns its softmax weights (B,heads,N,N)."""
+    """Global self-attention that also returns the softmax weights of its first query, the [CLS] token (B,heads,N)."""
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
@@ -29,7 +29,7 @@ class MultiHeadSelfAttention(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, N, C = x.shape
         qkv = self.qkv(x).reshape(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # 3,B,h,N,d
-        out, weights = attend(qkv[0], qkv[1], qkv[2], self.scale)  # B,h,N,d ; B,h,N,N
+        out, weights = attend(qkv[0], qkv[1], qkv[2], self.scale, first_row=True)  # B,h,N,d ; B,h,N
         out = out.transpose(1, 2).reshape(B, N, C)  # B,N,C
         return self.proj(out), weights
 
@@ -75,7 +75,7 @@ class DinoViT(nn.Module):
         x = self.patch_embed(image).flatten(2).transpose(1, 2)  # B,h*w,C
         x = torch.cat([self.cls_token.expand(B, -1, -1), x], dim=1)  # B,1+h*w,C
         x = x + self.position_embedding(H, W)  # B,1+h*w,C
-        weights = None
+        cls_attention = None
         for block in self.blocks:
-            x, weights = block(x)  # B,1+h*w,C ; B,heads,1+h*w,1+h*w
-        return self.out_norm(x), weights[:, :, 0]  # B,1+h*w,C ; B,heads,1+h*w
+            x, cls_attention = block(x)  # B,1+h*w,C ; B,heads,1+h*w
+        return self.out_norm(x), cls_attention  # B,1+h*w,C ; B,heads,1+h*w

@@ -18,18 +18,33 @@ class MLP(nn.Module):
         return self.fc2(F.gelu(self.fc1(x)))  # B,N,C -> B,N,hidden -> B,N,C
 
 
+ATTENTION_CHUNK_ELEMENTS = 1 << 24
+"""Query rows are processed in chunks so that no more than this many attention logits (64 MB
+in float32) exist at once: the ViTs' global attention is quadratic in the token count."""
+
+
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float,
-           bias: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Softmax attention: q (...,Nq,d), k, v (...,Nk,d) -> (out (...,Nq,d), weights (...,Nq,Nk)).
+           bias: torch.Tensor | None = None, first_row: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Softmax attention: q (...,Nq,d), k, v (...,Nk,d) -> (out (...,Nq,d), weights of query 0 (...,Nk) or None).
 
     ``(q @ k^T) * scale (+ bias)``, softmax over keys, times v, in that order (as the
-    official code, so that results agree to float rounding).
+    official code, so that results agree to float rounding), a chunk of query rows at a time.
+    ``bias`` broadcasts against the (...,Nq,Nk) logits; with ``first_row`` the softmax weights
+    of the first query are returned too.
     """
-    logits = (q @ k.transpose(-2, -1)) * scale  # ...,Nq,Nk
-    if bias is not None:
-        logits = logits + bias  # ...,Nq,Nk
-    weights = logits.softmax(dim=-1)  # ...,Nq,Nk
-    return weights @ v, weights  # ...,Nq,d ; ...,Nq,Nk
+    nq, nk = q.shape[-2], k.shape[-2]
+    rows = max(1, ATTENTION_CHUNK_ELEMENTS // max(1, q[..., :1, :1].numel() * nk))
+    outs, first = [], None
+    for r0 in range(0, nq, rows):
+        logits = (q[..., r0:r0 + rows, :] @ k.transpose(-2, -1)) * scale  # ...,n,Nk
+        if bias is not None:
+            logits = logits + (bias if bias.shape[-2] == 1 else bias[..., r0:r0 + rows, :])  # ...,n,Nk
+        weights = logits.softmax(dim=-1)  # ...,n,Nk
+        if first_row and r0 == 0:
+            first = weights[..., 0, :]  # ...,Nk
+        outs.append(weights @ v)  # ...,n,d
+        del logits, weights
+    return (outs[0] if len(outs) == 1 else torch.cat(outs, dim=-2)), first  # ...,Nq,d
 
 
 class PreNormBlock(nn.Module):
