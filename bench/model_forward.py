@@ -8,7 +8,7 @@ a synthetic ring of cameras around the reference.
     python bench/model_forward.py                                   # both variants, 512x640, 4/10/20 sources
     python bench/model_forward.py --variants mvsformer-p --sources 4 20 --policies hybrid cache
     python bench/model_forward.py --sizes 1024x1280 --sources 10 --device cuda
-    python bench/model_forward.py --fit-memory 24 --variants mvsformer   # largest size under 24 GiB
+    python bench/model_forward.py --fit-memory 24 --sources 10 --fit-verify   # largest size under 24 GiB
 
 ``--policies`` picks how source features are kept between cascade stages (see
 ``mvsrecon/model/sources.py``); ``official-call`` runs the official call signature (all views in
@@ -166,19 +166,23 @@ def machine_line(args) -> str:
 def fit_memory(args, variant: str, policy: str, S: int) -> None:
     """Largest 4:5 size (multiples of 64) whose peak stays under ``--fit-memory`` GiB.
 
-    Peak memory is affine in the pixel count at fixed views, so two measured sizes give the
-    line; the predicted size is then measured to confirm (and stepped down if it is over).
+    Peak memory is affine in the pixel count at a fixed number of views (every buffer is
+    per-pixel or bounded: attention and correlation run in chunks), so two measured sizes
+    give the line. With ``--fit-verify`` the predicted size is then run (stepping down until
+    it fits); that needs a machine with that much memory and, on CPU, a long time.
     """
     budget = args.fit_memory * 1024.0
-    probes = [(512, 640), (768, 960)]
-    pts = [run_config(args, variant, h, w, S, policy) for h, w in probes]
+    pts = [run_config(args, variant, h, w, S, policy) for h, w in ((512, 640), (768, 960))]
     for r in pts:
         print(_row(r), flush=True)
+    if any("error" in r for r in pts):
+        return
     (p0, m0), (p1, m1) = [(r["H"] * r["W"], r["peak_mb"]) for r in pts]
     slope = (m1 - m0) / (p1 - p0)
-    pixels = p0 + (budget - m0) / slope
-    k = int(math.sqrt(pixels / (64 * 80)))  # H = 64k, W = 80k
-    while k > 0:
+    k = int(math.sqrt((p0 + (budget - m0) / slope) / (64 * 80)))  # H = 64k, W = 80k
+    print(f"fit: peak ~ {m0 - slope * p0:.0f} MB + {slope * 2 ** 20:.0f} B/pixel -> predicted largest 4:5 size "
+          f"under {args.fit_memory} GiB: {64 * k}x{80 * k} ({m0 + slope * (5120 * k * k - p0):.0f} MB)", flush=True)
+    while args.fit_verify and k > 0:
         h, w = 64 * k, 80 * k
         r = run_config(args, variant, h, w, S, policy)
         print(_row(r) + f"  predicted {m0 + slope * (h * w - p0):.0f} MB", flush=True)
@@ -190,18 +194,19 @@ def fit_memory(args, variant: str, policy: str, S: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--variants", nargs="+", default=["mvsformer", "mvsformer-p"])
+    ap.add_argument("--variants", nargs="+", default=["mvsformer", "mvsformer-p"], help="network variants")
     ap.add_argument("--sizes", nargs="+", default=["512x640"], help="HxW, e.g. 512x640 1200x1600")
-    ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20])
+    ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20], help="numbers of source views")
     ap.add_argument("--policies", nargs="+", default=["recompute"],
                     help="source-feature policies: hybrid, cache, recompute, official-call")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--amp", default=None, choices=[None, "bfloat16", "float16"])
-    ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads in each run")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (TF32 is switched off)")
+    ap.add_argument("--amp", default=None, choices=["bfloat16", "float16"], help="autocast dtype (default float32)")
+    ap.add_argument("--repeats", type=int, default=1, help="timed forwards per run (the fastest is shown)")
+    ap.add_argument("--warmup", type=int, default=1, help="untimed forwards first (oneDNN primitive creation)")
     ap.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
                     help="find the largest 4:5 size whose peak fits in GIB (uses the first --sources and --policies)")
+    ap.add_argument("--fit-verify", action="store_true", help="with --fit-memory: also run the predicted size")
     # child-only
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--variant", help=argparse.SUPPRESS)
