@@ -117,7 +117,7 @@ def table(args) -> None:
                   f"{r['peak_rss_mb']:.0f}", " / ".join(f"{s['scale']}x:{s['hypotheses']}" for s in r["stages"]),
                   f"{r['coverage_at_0.5']:.3f}", f"{100 * r['median_rel_err_kept']:.3f} %",
                   f"{100 * r['median_rel_err_all']:.3f} %", f"{r['within_1pct_all']:.3f}")
-    Console().print(t)
+    Console(width=200).print(t)
     print(json.dumps(rows))
 
 

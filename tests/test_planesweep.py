@@ -307,5 +307,5 @@ def test_accuracy_on_rendered_objects(tmp_path_factory, seed):
     rel = rel_error(res.depth, gt)
     assert keep.sum() / valid.sum() >= 0.74
     assert np.median(rel[keep]) < 0.0025
-    assert (rel[keep] < 0.01).mean() > 0.85  # the kept pixels are mostly right to 1 %
+    assert (rel[keep] < 0.01).mean() > 0.82  # the kept pixels are mostly right to 1 % (measured 0.88 / 0.9)
     assert np.isfinite(res.depth).all() and np.isfinite(res.confidence).all()

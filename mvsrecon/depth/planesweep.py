@@ -1,11 +1,14 @@
 """A weights-free multi-view plane-sweep depth estimator (torch, CPU).
 
-How it works, coarse to fine (scales 4x, 2x, 1x by default; fewer for small images):
+How it works, coarse to fine (scales 8x, 4x, 2x, 1x for a 1600 x 1200 view; the first stage is
+the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
 
 1. **Hypotheses.** The first stage sweeps planes over the view's whole ``(near, far)`` range,
-   uniform in inverse depth: fronto-parallel ones, plus a family tilted about the camera's x
-   axis (``tilts_deg``; ground-like surfaces seen at a grazing angle, which fronto-parallel
-   windows match badly, as in Gallup et al.'s multi-direction plane sweep). Each finer stage
+   uniform in inverse depth and as many as it takes for a close source's projection to move
+   about half a pixel per plane (``coarse_step_px``, ``coarse_hypotheses``): fronto-parallel
+   ones, plus a family tilted about the camera's x axis (``tilts_deg``: ground-like surfaces
+   seen at a grazing angle, which fronto-parallel windows match badly; Gallup et al.'s
+   multi-direction plane sweep). Each finer stage
    searches a per-pixel band of ``band`` previous steps either side of the upsampled estimate,
    like the cascade of the MVSFormer network. Because every hypothesis of a band is the
    previous surface shifted in inverse depth, a window compares the reference with the source
@@ -93,7 +96,7 @@ class PlaneSweepConfig:
     """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence."""
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
-    chunk_pixels: int = 1 << 20
+    chunk_pixels: int = 1 << 18
     """Hypotheses x pixels per chunk of work (speed and memory only, not the output)."""
 
     def validate(self) -> None:
@@ -249,10 +252,14 @@ def overlap_and_parallax(K_ref: np.ndarray, K_src: np.ndarray, T_rel: np.ndarray
     """
     W, H = ref_size
     Ws, Hs = src_size
-    a, b = source_rays(torch.from_numpy(K_ref), torch.from_numpy(K_src), torch.from_numpy(T_rel), H, W)
-    ys = torch.linspace(0, H - 1, n).round().long()
-    xs = torch.linspace(0, W - 1, n).round().long()
-    a = a[:, ys][:, :, xs]  # 3,n,n
+    ys = torch.linspace(0, H - 1, n, dtype=torch.float64).round()
+    xs = torch.linspace(0, W - 1, n, dtype=torch.float64).round()
+    y, x = torch.meshgrid(ys, xs, indexing="ij")
+    pix = torch.stack([x, y, torch.ones_like(x)]).reshape(3, -1)  # 3,nn
+    R, t = torch.from_numpy(T_rel[:3, :3]), torch.from_numpy(T_rel[:3, 3])
+    Ks = torch.from_numpy(K_src)
+    a = (Ks @ R @ torch.linalg.inv(torch.from_numpy(K_ref)) @ pix).reshape(3, n, n)  # 3,n,n
+    b = Ks @ t  # 3
     q = torch.linspace(q_lo, q_hi, m, dtype=a.dtype).reshape(m, 1, 1)  # m,1,1
     xy, front = project_inverse_depths(a, b, q, eps=1e-9)  # (m,n,n,2), (m,n,n)
     inside = front & inside_image(xy, Ws, Hs)  # m,n,n
@@ -330,6 +337,7 @@ class PlaneSweepEstimator:
             conf = PlaneSweepConfig(**{**to_dict(conf), **overrides})
         conf.tilts_deg = tuple(float(t) for t in conf.tilts_deg)
         conf.top_k = tuple(int(k) for k in conf.top_k)
+        conf.coarse_hypotheses = tuple(int(d) for d in conf.coarse_hypotheses)
         conf.validate()
         self.conf = conf
 
