@@ -104,3 +104,28 @@ def test_run_fusion_stage(synthetic, tmp_path):
 def test_not_a_workspace(tmp_path):
     with pytest.raises(WorkspaceError, match="no scene.json"):
         run_fusion(FusionConfig(), tmp_path, device="cpu")
+
+
+def test_colmap_vis_files_read_back_with_view_indices(synthetic, tmp_path):
+    """COLMAP's own fusion output: our .vis reader parses it, and its image indices are view indices."""
+    pycolmap = pytest.importorskip("pycolmap")
+    root, _, _ = synthetic
+    ws = tmp_path / "colmap_ws"
+    scene = gt_depth_workspace(root / "scene", ws, colmap=True)
+    pycolmap.stereo_fusion(str(ws / "fused.ply"), str(ws), input_type="geometric", output_type="PLY")
+    cloud = read_ply(ws / "fused.ply")
+    vis = read_vis(ws / "fused.ply.vis")
+    assert len(vis) == len(cloud["xyz"]) > 100
+    # each point is seen, at its depth, by the views its visibility list names (indices = positions
+    # in scene.views, i.e. the image order of the sparse model the workspace holds)
+    depth = [read_pfm(ws / "depth" / f"{v.name}.pfm") for v in scene.views]
+    seen = total = 0
+    for X, views in zip(cloud["xyz"][::20].astype(float), vis[::20]):
+        for j in views:
+            v = scene.views[int(j)]
+            c = v.R @ X + v.t
+            x, y = np.round((v.K @ c)[:2] / c[2]).astype(int)
+            total += 1
+            if c[2] > 0 and 0 <= x < v.width and 0 <= y < v.height:
+                seen += abs(depth[int(j)][y, x] - c[2]) < 0.02 * c[2]
+    assert seen >= 0.9 * total
