@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from mvsrecon.io.images import write_image
 from mvsrecon.io.pfm import write_pfm
@@ -104,3 +105,15 @@ def make_workspace(root: Path, n: int = 8, *, noise: float = 0.0, outliers: floa
         facts["outlier_masks"].append(out)
         facts["rel_err"].append(rel)
     return Scene(views=views, root=root), facts
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Fusion's tensor ops are small: on a shared CPU one thread is faster than several (and
+    steadier); restored afterwards. Import this fixture into a test module to apply it there."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusion_scene import colour, make_workspace
+from fusion_scene import colour, make_workspace, one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.errors import FormatError, InputError, WorkspaceError
 from mvsrecon.fusion import FusionConfig, fuse_scene, voxel_merge
 from mvsrecon.io.pfm import write_pfm

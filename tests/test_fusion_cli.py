@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from fusion_scene import make_workspace
+from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.io.ply import read_ply, write_mesh_ply
 from mvsrecon.scene.io import save_scene_json
 

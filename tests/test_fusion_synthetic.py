@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from fusion_scene import one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.errors import StageConfigError, WorkspaceError
 from mvsrecon.eval import load_ground_truth, mesh_distances
 from mvsrecon.fusion import FusionConfig, fuse_scene, read_vis, run_fusion
