@@ -137,9 +137,12 @@ def test_bad_options_are_input_errors():
 
 def test_chunking_does_not_change_the_result(tmp_path):
     scene, _ = make_workspace(tmp_path, n=4, noise=1e-3, seed=3)
-    a, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
-    b, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", chunk=3000, cache_size=2)
+    a, sa = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
+    b, sb = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", chunk=3000, cache_size=2)
     assert len(a) == len(b) and np.allclose(a.xyz, b.xyz) and (a.vis_indices == b.vis_indices).all()
+    # memory: the map cache holds at most cache_size views (64x48 px, depth + conf + 7 attributes)
+    per_view = 64 * 48 * 9 * 4
+    assert sb.peak_cache_bytes <= 2 * per_view < sa.peak_cache_bytes
 
 
 def test_vis_file_layout_is_colmaps(tmp_path):
