@@ -99,13 +99,16 @@ def points_cmd(
                                                                       "(DTU style)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the mesh surface sampling."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the metrics as JSON here."),
+    align: Optional[Path] = typer.Option(None, "--align", help="The `mvsrecon run` output (or COLMAP model) the "
+                                                               "cloud came from: align its SfM frame to the GT "
+                                                               "cameras first."),
 ) -> None:
     """Accuracy and completeness (mean, median; DTU) and precision / recall / F-score at tau (Tanks and Temples)."""
     from mvsrecon.eval import evaluate_points
 
     box = _floats(bbox, "--bbox") or None
     with console.status("computing distances"):
-        m = evaluate_points(cloud, gt, tau=tau, bbox=box, max_dist=max_dist, seed=seed)
+        m = evaluate_points(cloud, gt, tau=tau, bbox=box, max_dist=max_dist, seed=seed, align=align)
     table = Table(title=f"points: {cloud.name} vs {Path(m['gt']).name} ({m['gt_kind']})")
     table.add_column("metric")
     table.add_column("value", justify="right")
@@ -116,5 +119,8 @@ def points_cmd(
         table.add_row(k if k != "fscore" else "F-score", _fmt(m[k], pct=True))
     table.add_row("points / GT points", f"{m['points']:,} / {m['gt_points']:,}")
     table.add_row("accuracy measured to", m["accuracy_to"])
+    if "alignment_rms" in m:
+        table.add_row("aligned to GT cameras", f"{m['aligned_cameras']} cameras, scale {m['alignment_scale']:.4g}, "
+                                               f"centre RMS {m['alignment_rms']:.3g}")
     console.print(table)
     _write_json(json_out, m)

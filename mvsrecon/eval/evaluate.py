@@ -182,8 +182,9 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
                 extent = float(doc.get("extent"))
             except (ValueError, TypeError) as e:
                 raise FormatError("gt/scene.json has no numeric 'extent'", scene_json) from e
-            if doc.get("cameras") and (gt_dir / "depth").is_dir():
-                cameras, depth_dir = doc["cameras"], gt_dir / "depth"
+            if doc.get("cameras"):
+                cameras = doc["cameras"]
+                depth_dir = gt_dir / "depth" if (gt_dir / "depth").is_dir() else None
         path = gt_dir / "mesh.ply"
         kind = "synthetic"
     data = read_ply(path)
@@ -231,12 +232,10 @@ def point_distances(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
         gt_pts = sample_mesh(truth.points, truth.faces, n, seed=seed)
         gt_pts = gt_pts[in_bbox(gt_pts, bbox)]
         if truth.cameras:
-            from ..io.pfm import read_pfm
-
             tol = 0.002
-            gt_pts = gt_pts[visible_mask(gt_pts, truth.cameras, lambda n: read_pfm(truth.depth_dir / f"{n}.pfm"),
-                                         rel_tol=tol)]
-            info["gt_surface"] = f"seen by a camera (GT depth within {tol:.1%})"
+            gt_pts = gt_pts[visible_mask(gt_pts, truth.cameras, _gt_depth_reader(truth), rel_tol=tol)]
+            info["gt_surface"] = (f"seen by a camera (GT depth within {tol:.1%}"
+                                  + (")" if truth.depth_dir else ", depth ray-cast from the GT mesh)"))
         if len(gt_pts) == 0:
             raise InputError("the ground-truth mesh has no (seen) surface inside the bounding box", truth.path,
                              "check --bbox")
@@ -251,6 +250,24 @@ def point_distances(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
     return acc, comp, truth, info
 
 
+def _gt_depth_reader(truth: GroundTruth):
+    """name -> (H,W) GT depth: the stored gt/depth maps, else ray-cast from the GT mesh."""
+    if truth.depth_dir is not None:
+        from ..io.pfm import read_pfm
+
+        return lambda name: read_pfm(truth.depth_dir / f"{name}.pfm")
+    from .ground_truth import depth_from_mesh
+
+    cams = {c["name"]: c for c in truth.cameras or []}
+
+    def cast(name: str):
+        c = cams[name]
+        return depth_from_mesh(truth.points, truth.faces, np.asarray(c["K"]), np.asarray(c["T"]),
+                               int(c["width"]), int(c["height"]))
+
+    return cast
+
+
 def default_tau(truth: GroundTruth) -> tuple[float, str]:
     """1 % of the synthetic extent, else 1 % of the GT bounding-box diagonal, and which it was."""
     return 0.01 * truth.extent, ("1% of the synthetic extent" if truth.kind == "synthetic"
@@ -259,15 +276,24 @@ def default_tau(truth: GroundTruth) -> tuple[float, str]:
 
 def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth, *, tau: float | None = None,
                     bbox: Sequence[float] | None = None, max_dist: float | None = None, seed: int = 0,
-                    max_samples: int = 5_000_000) -> dict[str, Any]:
+                    max_samples: int = 5_000_000, align: str | Path | None = None) -> dict[str, Any]:
     """Accuracy, completeness, precision, recall and F-score of a cloud against a ground truth.
 
     ``cloud`` is a PLY path or (N,3) points; ``gt`` a path (see the module doc) or a loaded
     :class:`GroundTruth`; ``bbox`` = (xmin, ymin, zmin, xmax, ymax, zmax) crops both;
-    ``max_dist`` leaves larger distances out of the means (DTU). Returns the metrics with the
-    settings used (tau and how it was chosen, GT kind, GT sample count, seed).
+    ``max_dist`` leaves larger distances out of the means (DTU); ``align`` (an ``mvsrecon run``
+    output or COLMAP model) first moves the cloud from that SfM frame into the GT frame by the
+    similarity between its cameras and the GT cameras. Returns the metrics with the settings
+    used (tau and how it was chosen, GT kind, GT sample count, seed, alignment).
     """
     truth = gt if isinstance(gt, GroundTruth) else load_ground_truth(gt)
+    align_info: dict[str, Any] = {}
+    if align is not None:
+        from ..io.ply import read_ply
+        from .align import align_points
+
+        pts = np.asarray(read_ply(cloud)["xyz"], np.float64) if isinstance(cloud, (str, Path)) else cloud
+        cloud, align_info = align_points(pts, align, truth.cameras)
     tau_source = "given"
     if tau is None:
         tau, tau_source = default_tau(truth)
@@ -276,5 +302,6 @@ def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
                                              exact_within=near)
     out = distance_metrics(acc, comp, tau, max_dist=max_dist)
     out.update(info)
+    out.update(align_info)
     out["tau_source"] = tau_source
     return out

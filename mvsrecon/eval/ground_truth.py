@@ -88,3 +88,28 @@ def visible_mask(points: np.ndarray, cameras: list[dict], depth_for, *, rel_tol:
         hi = corners.max(axis=0) * (1 + rel_tol) + abs_tol
         seen[idx[valid & (zz >= lo) & (zz <= hi)]] = True
     return seen
+
+
+def depth_from_mesh(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, T: np.ndarray,
+                    width: int, height: int) -> np.ndarray:
+    """(height,width) float32 z-depth of a triangle mesh seen by a pinhole camera (0 = no hit).
+
+    vertices (V,3), faces (F,3), K (3,3) with the top-left pixel centre at 0, T (4,4)
+    world-to-camera; rays through pixel centres are cast with open3d's RaycastingScene.
+    """
+    from ..utils.lazy import import_open3d
+
+    o3d = import_open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])  # 3,HW
+    rays_cam = np.linalg.inv(K) @ pix  # 3,HW at z = 1
+    R, t = T[:3, :3], T[:3, 3]
+    origin = -R.T @ t
+    dirs = (R.T @ rays_cam).T  # HW,3, length = depth scale (z = 1 in the camera)
+    rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # HW: ray parameter = z-depth
+    depth = np.where(np.isfinite(hit), hit, 0.0).reshape(height, width)
+    return depth.astype(np.float32)

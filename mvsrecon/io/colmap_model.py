@@ -283,8 +283,8 @@ def reconstruction_from_scene(scene: Scene):
     """
     pycolmap = _pycolmap()
     rec = pycolmap.Reconstruction()
-    points = None if scene.points is None else np.asarray(scene.points, dtype=np.float64).reshape(-1, 3)
-    colors = (np.zeros((0 if points is None else len(points), 3), np.uint8)
+    points = np.zeros((0, 3)) if scene.points is None else np.asarray(scene.points, dtype=np.float64).reshape(-1, 3)
+    colors = (np.zeros((len(points), 3), np.uint8)
               if scene.point_colors is None else np.asarray(scene.point_colors, dtype=np.uint8))
     camera_ids = _camera_ids(scene)
     for view, cid in zip(scene.views, camera_ids):
@@ -294,8 +294,7 @@ def reconstruction_from_scene(scene: Scene):
     tracks: dict[int, list[tuple[int, int]]] = {}
     for i, (view, cid) in enumerate(zip(scene.views, camera_ids)):
         image_id = i + 1
-        ids = np.zeros(0, np.int64) if view.point_ids is None or points is None else \
-            np.asarray(view.point_ids, dtype=np.int64)
+        ids = np.zeros(0, np.int64) if view.point_ids is None else np.asarray(view.point_ids, dtype=np.int64)
         if len(ids) and (ids.min() < 0 or ids.max() >= len(points)):
             raise ValueError(f"view {view.name!r}: point_ids outside [0, {len(points)})")
         cam_pts = points[ids] @ view.R.T + view.t  # M,3

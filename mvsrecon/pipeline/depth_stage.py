@@ -360,7 +360,11 @@ def write_colmap_workspace(out: Path, scene: Scene, names: list[str], cache: Ima
         f"{v.name}\n{', '.join(scene.views[s].name for s, _ in v.sources)}\n" for v in scene.views if v.name in names))
     images = out / "images"
     if not (out / "sparse").is_dir():
-        write_colmap_model(scene, out / "sparse")
+        # COLMAP's MVS code lifts pixel (col, row) through K as is (integer pixel centres, like us),
+        # while the model writer adds the 0.5 of COLMAP's SfM convention: take it off here so that
+        # stereo_fusion reprojects our depth maps exactly
+        shift = np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+        write_colmap_model(Scene(views=[replace(v, K=v.K - shift) for v in scene.views]), out / "sparse")
     for k, v in enumerate(scene.views):
         target = images / v.name
         if v.image_path.resolve() != target.resolve() and not target.is_file():
