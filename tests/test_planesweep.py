@@ -107,9 +107,12 @@ def test_bad_settings_are_input_errors():
 def test_scales_adapt_to_the_image_size():
     conf = PlaneSweepConfig()
     assert conf.scales(320, 240) == [2, 1]
+    assert conf.scales(318, 238) == [2, 1]  # undistorted images lose a pixel or two
+    assert conf.scales(640, 480) == [4, 2, 1]
     assert conf.scales(1600, 1200) == [8, 4, 2, 1]
     assert conf.scales(1000, 1000) == [4, 2, 1]
-    assert conf.scales(100, 80) == [1]
+    assert conf.scales(4000, 3000) == [8, 4, 2, 1]
+    assert conf.scales(200, 150) == [1]
 
 
 def test_plane_scene_accuracy_and_outputs(planes):

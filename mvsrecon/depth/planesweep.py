@@ -67,7 +67,7 @@ class PlaneSweepConfig:
 
     coarsest_scale: int = 8
     """Downsampling of the first stage; each later stage halves it, down to 1."""
-    min_coarse_side: int = 160
+    min_coarse_side: int = 128
     """...but the first stage's longer side is kept at least this long (small images start finer)."""
     coarse_step_px: float = 0.5
     """First-stage planes (per family, uniform in inverse depth over the range) are spaced so
