@@ -11,8 +11,10 @@ a synthetic ring of cameras around the reference.
     python bench/model_forward.py --fit-memory 24 --sources 10 --fit-verify   # largest size under 24 GiB
 
 ``--policies`` picks how source features are kept between cascade stages (see
-``mvsrecon/model/sources.py``); ``official-call`` runs the official call signature (all views in
-one tensor, every source's features cached), i.e. our network used the way the official code is.
+``mvsrecon/model/sources.py``); ``official-call`` runs our network through the official call
+signature (all views in one tensor, every source's features cached); ``official-code`` runs the
+official implementation itself from ``--official-ref`` (its optional imports timm, torchvision and
+omegaconf are replaced by stand-ins), the baseline to compare against on the same machine.
 """
 from __future__ import annotations
 
@@ -69,6 +71,56 @@ def _scene(num_sources: int, height: int, width: int):
     return K, poses
 
 
+_TIMM_SHIM = {  # stand-ins for the official code's optional imports (only these names are used)
+    "timm/__init__.py": "",
+    "timm/models/__init__.py": "",
+    "timm/models/layers.py": (
+        "import collections.abc, torch, torch.nn as nn\nfrom itertools import repeat\n"
+        "def to_2tuple(x):\n    return x if isinstance(x, collections.abc.Iterable) else tuple(repeat(x, 2))\n"
+        "class DropPath(nn.Module):\n    def __init__(self, p=None):\n        super().__init__()\n"
+        "    def forward(self, x):\n        return x\n"
+        "def trunc_normal_(t, mean=0., std=1., a=-2., b=2.):\n    with torch.no_grad():\n"
+        "        return t.normal_(mean, std).clamp_(a, b)\n"),
+    "timm/models/vision_transformer.py": (
+        "import torch.nn as nn\n"
+        "class Mlp(nn.Module):\n    def __init__(self, d, h, act_layer=nn.GELU, drop=0.):\n        super().__init__()\n"
+        "        self.fc1, self.act, self.fc2, self.drop = nn.Linear(d, h), act_layer(), nn.Linear(h, d), nn.Dropout(drop)\n"
+        "    def forward(self, x):\n        return self.drop(self.fc2(self.drop(self.act(self.fc1(x)))))\n"
+        "class Block(nn.Module):\n"
+        "    def __init__(self, dim, num_heads, mlp_ratio=4., qkv_bias=False, qk_scale=None, drop=0., attn_drop=0.,\n"
+        "                 drop_path=0., act_layer=nn.GELU, norm_layer=nn.LayerNorm):\n"
+        "        super().__init__()\n        self.norm1, self.attn, self.drop_path = norm_layer(dim), nn.Identity(), nn.Identity()\n"
+        "        self.norm2, self.mlp = norm_layer(dim), Mlp(dim, int(dim * mlp_ratio), act_layer, drop)\n"),
+    "torchvision/__init__.py": "",
+    "torchvision/utils.py": "",
+    "omegaconf.py": "OmegaConf = None\n",
+}
+
+
+def _official_model(variant: str, ref_dir: str):
+    """The official network from a checkout of github.com/ewrfcas/MVSFormer (import shims in a temp dir)."""
+    import tempfile  # noqa: PLC0415
+    shim = tempfile.mkdtemp(prefix="mvsformer_shim_")
+    for rel, text in _TIMM_SHIM.items():
+        path = os.path.join(shim, rel)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(text)
+    sys.path[:0] = [shim, ref_dir]
+    import importlib  # noqa: PLC0415
+    mm = importlib.import_module("models.mvsformer_model")
+    from mvsrecon.model import variant_config  # noqa: PLC0415
+    cfg = variant_config(variant)
+    vit = ({"twin": True, "vit_arch": "alt_gvt_small", "vit_ch": [64, 128, 256, 512]} if cfg.vit == "twins" else
+           {"twin": False, "vit_arch": "vit_small", "vit_ch": 384})
+    args = {"fix": cfg.freeze_vit, "depth_type": "ce", "fusion_type": "cnn", "inverse_depth": True, "base_ch": 8,
+            "ndepths": [32, 16, 8, 4], "feat_chs": [8, 16, 32, 64], "depth_interals_ratio": [4.0, 2.67, 1.5, 1.0],
+            "multi_scale": False, "vit_args": dict(vit, rescale=0.5, do_vit=True, patch_size=16, qk_scale="default",
+                                                   vit_path=os.path.join(shim, "none"), out_ch=64, att_fusion=True,
+                                                   nhead=6)}
+    return (mm.TwinMVSNet if cfg.vit == "twins" else mm.DINOMVSNet)(args).eval()
+
+
 def child(args) -> None:
     """One configuration: build, (warm up), time ``--repeats`` forwards, print one JSON line."""
     import torch  # noqa: PLC0415
@@ -82,7 +134,10 @@ def child(args) -> None:
     H, W = args.height, args.width
     S = args.num_sources
     torch.manual_seed(0)
-    model = build_mvsformer(args.variant).to(dev)
+    if args.policy == "official-code":
+        model = _official_model(args.variant, args.official_ref).to(dev)
+    else:
+        model = build_mvsformer(args.variant).to(dev)
     K, poses = _scene(S, H, W)
     projs = [make_proj(K, T, device=dev) for T in poses]
     gen = torch.Generator().manual_seed(1)
@@ -100,7 +155,7 @@ def child(args) -> None:
 
     def forward():
         with torch.inference_mode():
-            if args.policy == "official-call":
+            if args.policy in ("official-call", "official-code"):
                 imgs = torch.stack([base_images[0]] + [base_images[1].roll(i * 7, dims=-1) for i in range(S)],
                                    dim=1).to(dev)  # 1,V,3,H,W
                 proj = {}
@@ -109,7 +164,8 @@ def child(args) -> None:
                     p[:, :, 1, :2, :] *= 2.0 ** (s - 4)
                     proj[f"stage{s}"] = p
                 dv = torch.linspace(1.0, 2.2, 192, device=dev).unsqueeze(0)
-                out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], autocast_dtype=args.amp_dtype)
+                kw = {} if args.policy == "official-code" else {"autocast_dtype": args.amp_dtype}
+                out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], **kw)
             else:
                 out = model.infer(base_images[0].to(dev), projs[0], LazySources(), 1.0, 2.2,
                                   source_features=args.policy, autocast_dtype=args.amp_dtype)
@@ -136,7 +192,8 @@ def child(args) -> None:
 def run_config(args, variant, H, W, S, policy) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
            "--width", str(W), "--num-sources", str(S), "--policy", policy, "--threads", str(args.threads),
-           "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup)]
+           "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup),
+           "--official-ref", args.official_ref]
     if args.amp:
         cmd += ["--amp", args.amp]
     p = subprocess.run(cmd, capture_output=True, text=True)
@@ -198,7 +255,7 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["512x640"], help="HxW, e.g. 512x640 1200x1600")
     ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20], help="numbers of source views")
     ap.add_argument("--policies", nargs="+", default=["recompute"],
-                    help="source-feature policies: hybrid, cache, recompute, official-call")
+                    help="source-feature policies: recompute, hybrid, cache, official-call, official-code")
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads in each run")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (TF32 is switched off)")
     ap.add_argument("--amp", default=None, choices=["bfloat16", "float16"], help="autocast dtype (default float32)")
@@ -207,6 +264,8 @@ def main() -> None:
     ap.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
                     help="find the largest 4:5 size whose peak fits in GIB (uses the first --sources and --policies)")
     ap.add_argument("--fit-verify", action="store_true", help="with --fit-memory: also run the predicted size")
+    ap.add_argument("--official-ref", default="/work/ref/MVSFormer",
+                    help="checkout of the official code, for --policies official-code (the baseline)")
     # child-only
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--variant", help=argparse.SUPPRESS)
