@@ -1,0 +1,78 @@
+"""`mvsrecon run` end to end as a user runs it: subprocesses on a rendered scene, scored against its GT."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mvsrecon.io.ply import read_ply
+from mvsrecon.synthetic import render_synthetic
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def mvsrecon(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], capture_output=True, text=True, env=ENV)
+    if check:
+        assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=4, views=8, size=(320, 240),
+                            progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 8 bar not reached yet: measured F = 0.66 (precision ~1, recall "
+                                       "limited) with the plane-sweep default on this 8-view scene")
+def test_run_then_eval_reaches_the_f_score_bar(scene, tmp_path):
+    out = tmp_path / "out"
+    r = mvsrecon("run", scene / "images", out, "--num-src", "6", "--threads", "2")
+    assert "images registered" in r.stdout and "planesweep" in r.stdout
+    assert (out / "fused.ply").is_file() and (out / "fused.ply.vis").is_file()
+    mvsrecon("eval", "points", out / "fused.ply", scene / "gt", "--align", out, "--json", tmp_path / "m.json")
+    m = json.loads((tmp_path / "m.json").read_text())
+    print("F-score", m["fscore"], "precision", m["precision"], "recall", m["recall"])
+    assert m["fscore"] >= 0.8
+    # a second identical command does nothing new
+    before = (out / "fused.ply").stat().st_mtime_ns
+    mvsrecon("run", scene / "images", out, "--num-src", "6", "--threads", "2")
+    assert (out / "fused.ply").stat().st_mtime_ns == before
+    # the same folder with another config is refused, naming the option
+    r = mvsrecon("run", scene / "images", out, "--num-src", "5", check=False)
+    assert r.returncode == 2 and "num_src" in r.stderr and "--overwrite" in r.stderr
+
+
+@pytest.mark.slow
+def test_kill_9_in_the_depth_stage_then_resume_gives_the_same_cloud(scene, tmp_path):
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+    args = ["--num-src", "4", "--threads", "1"]
+    mvsrecon("run", scene / "images", ref, *args)
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "run", str(scene / "images"), str(killed), *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    deadline = time.time() + 600
+    while time.time() < deadline and len(list((killed / "dense" / "views").glob("*.json"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "fused.ply").exists()
+    mvsrecon("run", scene / "images", killed, *args)
+    a, b = read_ply(ref / "fused.ply"), read_ply(killed / "fused.ply")
+    assert np.array_equal(a["xyz"], b["xyz"]) and np.array_equal(a["rgb"], b["rgb"])
+
+
+def test_bad_inputs_end_with_one_clear_message(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = mvsrecon("run", empty, tmp_path / "out", check=False)
+    assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
+    r = mvsrecon("run", tmp_path / "missing", tmp_path / "out", check=False)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
