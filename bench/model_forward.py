@@ -196,7 +196,8 @@ def run_config(args, variant, H, W, S, policy) -> dict:
            "--official-ref", args.official_ref]
     if args.amp:
         cmd += ["--amp", args.amp]
-    p = subprocess.run(cmd, capture_output=True, text=True)
+    env = dict(os.environ, OMP_WAIT_POLICY=args.omp_wait_policy) if args.omp_wait_policy else None
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     for line in p.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])
@@ -217,7 +218,9 @@ def machine_line(args) -> str:
     if dev.startswith("cuda") and torch.cuda.is_available():
         dev += f" ({torch.cuda.get_device_name(0)})"
     return (f"machine: {_cpu_model()}, {os.cpu_count()} cores visible, {args.threads} torch threads, "
-            f"torch {torch.__version__}, python {platform.python_version()}, device {dev}")
+            f"torch {torch.__version__}, python {platform.python_version()}, device {dev}, "
+            f"OMP_WAIT_POLICY={args.omp_wait_policy or os.environ.get('OMP_WAIT_POLICY', '(unset)')}, "
+            f"warmup {args.warmup}, repeats {args.repeats}")
 
 
 def fit_memory(args, variant: str, policy: str, S: int) -> None:
@@ -264,6 +267,9 @@ def main() -> None:
     ap.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
                     help="find the largest 4:5 size whose peak fits in GIB (uses the first --sources and --policies)")
     ap.add_argument("--fit-verify", action="store_true", help="with --fit-memory: also run the predicted size")
+    ap.add_argument("--omp-wait-policy", default="PASSIVE",
+                    help="OMP_WAIT_POLICY of the runs: PASSIVE keeps a shared machine's numbers stable, ACTIVE "
+                         "spins (a little faster on an idle machine); '' leaves the environment as it is")
     ap.add_argument("--official-ref", default="/work/ref/MVSFormer",
                     help="checkout of the official code, for --policies official-code (the baseline)")
     # child-only
