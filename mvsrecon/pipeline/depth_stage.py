@@ -364,7 +364,8 @@ def write_colmap_workspace(out: Path, scene: Scene, names: list[str], cache: Ima
         # while the model writer adds the 0.5 of COLMAP's SfM convention: take it off here so that
         # stereo_fusion reprojects our depth maps exactly
         shift = np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-        write_colmap_model(Scene(views=[replace(v, K=v.K - shift) for v in scene.views]), out / "sparse")
+        write_colmap_model(Scene(views=[replace(v, K=v.K - shift) for v in scene.views], points=scene.points,
+                                 point_colors=scene.point_colors), out / "sparse")
     for k, v in enumerate(scene.views):
         target = images / v.name
         if v.image_path.resolve() != target.resolve() and not target.is_file():
