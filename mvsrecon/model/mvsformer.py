@@ -136,7 +136,9 @@ def pad_image(image: torch.Tensor, multiple: int = PAD_MULTIPLE) -> torch.Tensor
 
 def normalize_image(image: np.ndarray | torch.Tensor, device=None) -> torch.Tensor:
     """(H,W,3) uint8 RGB -> (1,3,H,W) float32 ``(x/255 - mean) / std`` with the ImageNet statistics."""
-    t = torch.as_tensor(np.ascontiguousarray(image), device=device).permute(2, 0, 1).float() / 255.0  # 3,H,W
+    if isinstance(image, np.ndarray) and not (image.flags.writeable and image.flags.c_contiguous):
+        image = np.array(image, copy=True)  # torch refuses read-only arrays (e.g. memory-mapped images)
+    t = torch.as_tensor(image, device=device).permute(2, 0, 1).float() / 255.0  # 3,H,W
     mean = torch.tensor(IMAGENET_MEAN, device=t.device).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, device=t.device).view(3, 1, 1)
     return ((t - mean) / std).unsqueeze(0)  # 1,3,H,W
