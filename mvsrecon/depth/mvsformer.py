@@ -66,7 +66,7 @@ class MVSFormerEstimator:
 
     def __init__(self, model: torch.nn.Module, variant: str, *, weights_sha256: str | None = None,
                  device: str | torch.device = "cpu", temperatures: Sequence[float] = PAPER_TEMPERATURES,
-                 autocast: str | None = None, source_features: str = "hybrid"):
+                 autocast: str | None = None, source_features: str = "recompute"):
         self.model = model.eval()
         self.name = variant
         self.weights_sha256 = weights_sha256
