@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from mvsrecon.geometry.align import umeyama  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SCENES = ("temple_sparse_ring", "fox", "socketed_axe")
@@ -70,19 +71,6 @@ REFERENCE = {"temple_sparse_ring": temple_poses, "fox": fox_poses, "socketed_axe
 
 def _center(T: np.ndarray) -> np.ndarray:
     return -T[:3, :3].T @ T[:3, 3]
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising |s R src + t - dst|² over points (N,3)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    U, D, Vt = np.linalg.svd(b.T @ a / len(src))
-    E = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        E[2, 2] = -1
-    R = U @ E @ Vt
-    s = float(np.trace(np.diag(D) @ E) / (a ** 2).sum(1).mean())
-    return s, R, md - s * R @ ms
 
 
 def pose_agreement(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> dict:

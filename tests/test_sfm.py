@@ -14,21 +14,9 @@ from mvsrecon.errors import InputError, SfMError, StageConfigError
 from mvsrecon.pipeline.sfm_stage import run_prepare, run_sfm, stage_summary
 from mvsrecon.pipeline.stage import read_marker
 from mvsrecon.scene.prepare import PrepareConfig
+from mvsrecon.geometry.align import umeyama
 
 THREADS = 2
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising |s R src + t - dst|² over points (N,3)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    U, D, Vt = np.linalg.svd(b.T @ a / len(src))
-    E = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        E[2, 2] = -1
-    R = U @ E @ Vt
-    s = np.trace(np.diag(D) @ E) / (a ** 2).sum(1).mean()
-    return s, R, md - s * R @ ms
 
 
 def pose_errors(est_views, gt_views) -> tuple[float, np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import EstimationError
+from ..geometry.warp import resize_intrinsics
 from .base import DepthResult, ViewData
 
 PAPER_TEMPERATURES = (5.0, 2.5, 1.5, 1.0)
@@ -33,13 +34,9 @@ def resize_view(view: ViewData, width: int, height: int) -> tuple[np.ndarray, np
 
     if (view.width, view.height) == (width, height):
         return view.image, np.asarray(view.K, np.float64)
-    sx, sy = width / view.width, height / view.height
-    K = np.asarray(view.K, np.float64).copy()
-    K[0, 0] *= sx
-    K[0, 1] *= sx
-    K[1, 1] *= sy
-    K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
-    K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
+    sx = width / view.width
+    K = resize_intrinsics(torch.from_numpy(np.asarray(view.K, np.float64)), (view.width, view.height),
+                          (width, height)).numpy()
     interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
     return cv2.resize(view.image, (width, height), interpolation=interp), K
 

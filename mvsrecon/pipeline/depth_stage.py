@@ -27,9 +27,11 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import torch
 
 from ..config import config_hash
 from ..depth.base import DepthEstimator, DepthResult, ViewData
+from ..geometry.warp import resize_intrinsics
 from ..errors import EstimationError, InputError, MvsreconError
 from ..io.atomic import atomic_path, write_json_atomic
 from ..scene.model import Scene, View
@@ -63,18 +65,12 @@ def scaled_camera(view: View, max_size: int | None) -> tuple[int, int, np.ndarra
     ``fx, fy`` scale by ``s`` and ``c -> s (c + 0.5) - 0.5``. Sizes round to the nearest pixel and
     ``s`` is the per-axis ratio of the new to the old size.
     """
-    w, h, K = view.width, view.height, view.K.copy()
+    w, h = view.width, view.height
     if not max_size or max(w, h) <= max_size:
-        return w, h, K
+        return w, h, view.K.copy()
     s = max_size / max(w, h)
     nw, nh = max(1, round(w * s)), max(1, round(h * s))
-    sx, sy = nw / w, nh / h
-    K[0, 0] *= sx
-    K[0, 1] *= sx
-    K[1, 1] *= sy
-    K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
-    K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
-    return nw, nh, K
+    return nw, nh, resize_intrinsics(torch.from_numpy(view.K), (w, h), (nw, nh)).numpy()
 
 
 class ImageCache:
