@@ -58,20 +58,35 @@ def child(args) -> None:
         opts = pycolmap.StereoFusionOptions()
         opts.num_threads = args.threads
         t0, c0 = time.perf_counter(), time.process_time()
-        pycolmap.stereo_fusion(str(out), str(ws), input_type="geometric", output_type="PLY", options=opts)
+        pycolmap.stereo_fusion(str(out), str(ws), input_type=args.input_type, output_type="PLY", options=opts)
     else:
         import torch
 
         from mvsrecon.fusion import FusionConfig, run_fusion
 
         base = _status_mb("VmRSS")
-        conf = FusionConfig(method=args.child, conf=args.conf)
+        method, _, at = args.child.partition("@")
+        conf = FusionConfig(method=method, conf=float(at) if at else args.conf)
         (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
         t0, c0 = time.perf_counter(), time.process_time()
         run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = _status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
     print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base}))
+
+
+def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
+    """The plane-sweep depth stage run on the rendered scene (its true cameras and sparse points)."""
+    import torch
+
+    from mvsrecon.depth.planesweep import PlaneSweepEstimator
+    from mvsrecon.pipeline.depth_stage import DepthConfig, run_depth
+    from mvsrecon.pipeline.infer import load_scene_for_depth
+
+    torch.set_num_threads(threads)
+    scene, _ = load_scene_for_depth(scene_dir, 10)
+    run_depth(DepthConfig(estimator="planesweep", num_src=10), scene, ws, estimator=PlaneSweepEstimator())
+    return ws
 
 
 def machine() -> str:
@@ -100,7 +115,9 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, default=5e-4, help="relative Gaussian depth noise (sigma)")
     p.add_argument("--outliers", type=float, default=0.05, help="fraction of pixels with gross depth errors")
-    p.add_argument("--conf", type=float, default=0.0, help="--conf of our fusion")
+    p.add_argument("--conf", type=float, default=0.0, help="--conf of our fusion (a method may name its own: dynamic@0.5)")
+    p.add_argument("--depth", default="gt", choices=["gt", "planesweep"],
+                   help="fuse GT depth + noise + outliers, or the plane-sweep estimator's maps (true cameras)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads of every method")
     p.add_argument("--device", default="cpu", help="torch device of our fusion (cpu, cuda)")
     p.add_argument("--repeat", type=int, default=3)
@@ -111,6 +128,7 @@ def main() -> None:
     # child mode
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--ws", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--input-type", default="geometric", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
@@ -129,8 +147,13 @@ def main() -> None:
     w, h = (int(v) for v in args.size.lower().split("x"))
     scene_dir = work / f"scene-{args.kind}-{args.seed}-{args.views}-{w}x{h}"
     render_synthetic(scene_dir, seed=args.seed, views=args.views, size=(w, h), kind=args.kind, progress=False)
-    ws = work / f"ws-{args.noise:g}-{args.outliers:g}"
-    gt_depth_workspace(scene_dir, ws, noise=args.noise, outliers=args.outliers, seed=args.seed + 1, colmap=True)
+    if args.depth == "gt":
+        ws = work / f"ws-{args.noise:g}-{args.outliers:g}"
+        gt_depth_workspace(scene_dir, ws, noise=args.noise, outliers=args.outliers, seed=args.seed + 1, colmap=True)
+        input_type, what = "geometric", f"depth noise {args.noise:g}, outliers {args.outliers:.0%}"
+    else:
+        ws = planesweep_workspace(scene_dir, work / "ws-planesweep", args.threads)
+        input_type, what = "photometric", "plane-sweep depth (true cameras)"
     gt = load_ground_truth(scene_dir / "gt")
     taus = [float(t) for t in args.taus.split(",")]
 
@@ -141,7 +164,8 @@ def main() -> None:
         runs = []
         for _ in range(args.repeat):
             cmd = [sys.executable, __file__, "--child", method, "--ws", str(ws), "--out", str(out),
-                   "--threads", str(args.threads), "--conf", str(args.conf), "--device", args.device]
+                   "--threads", str(args.threads), "--conf", str(args.conf), "--device", args.device,
+                   "--input-type", input_type]
             r = subprocess.run(cmd, capture_output=True, text=True)
             if r.returncode != 0:
                 console.print(f"[red]{method} failed[/]\n{r.stderr[-2000:]}")
@@ -156,15 +180,15 @@ def main() -> None:
                      "peak_rss_mb": max(x["peak_rss_mb"] for x in runs),
                      "base_rss_mb": min(x["base_rss_mb"] for x in runs), "scores": scores})
 
-    table = Table(title=f"fusion: {args.kind} scene, {args.views} views {w}x{h}, depth noise {args.noise:g}, "
-                        f"outliers {args.outliers:.0%}, {args.threads} thread(s)")
+    table = Table(title=f"fusion: {args.kind} scene, {args.views} views {w}x{h}, {what}, {args.threads} thread(s)")
     for col in ("method", "time s", "CPU s", "peak RSS MB", "points", "acc mean", "acc med", "comp mean"):
         table.add_column(col, justify="right")
     for t in taus:
         table.add_column(f"P/R/F @{t * 100:g}%", justify="right")
     for row in rows:
         s0 = row["scores"][0]
-        table.add_row(row["method"] if row["method"] == "pycolmap" else f"ours {row['method']}",
+        label = row["method"].replace("@", " conf ")
+        table.add_row(label if row["method"] == "pycolmap" else f"ours {label}",
                       f"{row['seconds']:.2f}", f"{row['cpu_seconds']:.2f}",
                       f"{row['peak_rss_mb']:.0f} (+{row['peak_rss_mb'] - row['base_rss_mb']:.0f})",
                       f"{s0['points']:,}", f"{s0['accuracy_mean']:.2e}", f"{s0['accuracy_median']:.2e}",
