@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -30,13 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _status_mb(key: str) -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_line, status_mb  # noqa: E402
 
 
 def scene_case(work: Path, kind: str, seed: int, views: int, size: tuple[int, int], num_src: int):
@@ -86,7 +80,7 @@ def child(args) -> None:
     res = est.estimate(data[ref], srcs, views[ref].depth_range)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     out = {"size": args.child, "sources": len(srcs), "seconds": seconds, "cpu_seconds": cpu,
-           "peak_rss_mb": _status_mb("VmHWM"), "stages": res.info["stages"],
+           "peak_rss_mb": status_mb("VmHWM"), "stages": res.info["stages"],
            **accuracy(res.depth, res.confidence, gts[ref])}
     print(json.dumps(out))
 
@@ -105,9 +99,7 @@ def table(args) -> None:
             print(p.stderr, file=sys.stderr)
             raise SystemExit(f"child for {size} failed")
         rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.threads} threads, "
-                    f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-                    f"load {os.getloadavg()[0]:.1f}")
+    t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.threads} threads")
     for col in ("size", "MP", "sources", "s / view", "CPU s", "peak MB", "hypotheses per stage",
                 "cov@0.5", "med err kept", "med err all", "<1 % all"):
         t.add_column(col, justify="right")
@@ -118,6 +110,7 @@ def table(args) -> None:
                   f"{r['coverage_at_0.5']:.3f}", f"{100 * r['median_rel_err_kept']:.3f} %",
                   f"{100 * r['median_rel_err_all']:.3f} %", f"{r['within_1pct_all']:.3f}")
     Console(width=200).print(t)
+    print(f"machine: {machine_line(args.threads)}")
     print(json.dumps(rows))
 
 

@@ -30,22 +30,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-
-def _status_mb(key: str) -> float:
-    """VmRSS (now) or VmHWM (peak since exec) of this process, in MB."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_line, status_mb  # noqa: E402
 
 
 def child(args) -> None:
@@ -54,7 +46,7 @@ def child(args) -> None:
     if args.child == "pycolmap":
         import pycolmap
 
-        base = _status_mb("VmRSS")
+        base = status_mb("VmRSS")
         opts = pycolmap.StereoFusionOptions()
         opts.num_threads = args.threads
         t0, c0 = time.perf_counter(), time.process_time()
@@ -64,14 +56,14 @@ def child(args) -> None:
 
         from mvsrecon.fusion import FusionConfig, run_fusion
 
-        base = _status_mb("VmRSS")
+        base = status_mb("VmRSS")
         method, _, at = args.child.partition("@")
         conf = FusionConfig(method=method, conf=float(at) if at else args.conf)
         (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
         t0, c0 = time.perf_counter(), time.process_time()
         run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-    peak = _status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
+    peak = status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
     print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base}))
 
 
@@ -90,21 +82,9 @@ def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
 
 
 def machine() -> str:
-    cpu = platform.processor() or "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     import pycolmap
-    import torch
 
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return (f"{cpu}, {os.cpu_count()} cores, load {load:.1f}; {gpu}; python {platform.python_version()}, "
-            f"torch {torch.__version__}, pycolmap {pycolmap.__version__}")
+    return f"{machine_line()}, pycolmap {pycolmap.__version__}"
 
 
 def main() -> None:
