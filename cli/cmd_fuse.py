@@ -5,10 +5,10 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from .app import app, console
+from .progress import FusionProgress
 
 
 def summary_table(summary: dict, out: Path) -> Table:
@@ -64,26 +64,12 @@ def fuse_cmd(
                           depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
                           min_views=min_views, voxel=voxel, mark_fused=not no_mark)
     out = out if out is not None else default_output(workspace)
-    skipped = {}
-    with Progress(TextColumn("[bold]fuse[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[points]:>12,} points"), TimeElapsedColumn(), TimeRemainingColumn(),
-                  console=console, transient=False) as bar:
-        task = None
-        totals = {"points": 0}
-
-        def progress(event: str, **info) -> None:
-            nonlocal task
-            if event == "start":
-                task = bar.add_task("views", total=info["total"], points=0)
-            elif event == "view" and task is not None:
-                totals["points"] += info["kept"]
-                bar.update(task, advance=1, description=info["name"], points=totals["points"])
-            elif event == "skipped":
-                skipped["marker"] = info.get("marker")
-
-        path = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=progress,
-                          threads=threads)
+    bar = FusionProgress(console)
+    try:
+        path = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=bar, threads=threads)
+    finally:
+        bar.close()
     marker = read_marker(path.parent) or {}
-    if skipped:
+    if bar.skipped:
         console.print(f"[yellow]already fused with these options[/] → {path} (pass --overwrite to redo)")
     console.print(summary_table(marker.get("summary", {}), path))

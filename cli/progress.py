@@ -71,6 +71,8 @@ class FusionProgress:
         self.task = None
         self.points = 0
         self.skipped_marker = None
+        self.skipped = False
+        """True when the stage was already done with these options (nothing fused)."""
 
     def __call__(self, event: str, **info) -> None:
         if event == "start":
@@ -82,7 +84,14 @@ class FusionProgress:
         elif event == "view" and self.bar is not None:
             self.points += info["kept"]
             self.bar.update(self.task, advance=1, description=info["name"], points=self.points)
-        elif event == "end" and self.bar is not None:
-            self.bar.stop()
+        elif event == "end":
+            self.close()
         elif event == "skipped":
+            self.skipped = True
             self.skipped_marker = info.get("marker")
+
+    def close(self) -> None:
+        """Stop the bar (also when the stage failed half-way)."""
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None

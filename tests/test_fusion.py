@@ -140,8 +140,9 @@ def test_chunking_does_not_change_the_result(tmp_path):
     a, sa = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
     b, sb = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", chunk=3000, cache_size=2)
     assert len(a) == len(b) and np.allclose(a.xyz, b.xyz) and (a.vis_indices == b.vis_indices).all()
-    # memory: the map cache holds at most cache_size views (64x48 px, depth + conf + 7 attributes)
-    per_view = 64 * 48 * 9 * 4
+    # memory: the map cache holds at most cache_size views (64x48 px, depth + conf + 7 attributes
+    # in float32, and as a source its inverse depth (float32) and smooth-block mask (bool))
+    per_view = 64 * 48 * (9 * 4 + 4 + 1)
     assert sb.peak_cache_bytes <= 2 * per_view < sa.peak_cache_bytes
 
 

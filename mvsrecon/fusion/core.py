@@ -23,9 +23,10 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..errors import InputError, WorkspaceError
-from ..geometry.consistency import dynamic_agreement, reproject, static_agreement
+from ..geometry.consistency import DepthLookup, depth_lookup, dynamic_agreement, reproject, static_agreement
 from ..scene.model import Scene
 from .workspace import MapCache, normal_path, views_with_depth
 
@@ -183,38 +184,38 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
     return torch.device(device)
 
 
-def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: FusionConfig, device, dtype,
-                   want_normals: bool):
-    """Source maps padded to a common size: depth (S,H,W) and attributes (S,H,W,C) float with
-    channels rgb (3), confidence (1) and, with normals, the normal (3) in each source's camera
-    frame; K (S,3,3), T (S,4,4)."""
-    S = len(sources)
+def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: FusionConfig, device, dtype):
+    """The sources as the consistency check reads them: depth (S,H,W) and its DepthLookup, padded
+    with invalid pixels to a common size when the views differ in size; their attribute maps
+    (a list of S (H_j,W_j,C), see ViewMaps.attr); K (S,3,3), T (S,4,4)."""
     maps = [cache.get(s) for s in sources]
-    Hm = max(m.depth.shape[0] for m in maps)
-    Wm = max(m.depth.shape[1] for m in maps)
-    depth = torch.zeros(S, Hm, Wm, dtype=dtype, device=device)
-    attr = torch.zeros(S, Hm, Wm, 7 if want_normals else 4, dtype=dtype, device=device)  # channels last
-    for j, m in enumerate(maps):
-        h, w = m.depth.shape
-        d = m.depth
-        if conf.method == "static":  # the MVSNet/Gipuma filter drops unconfident source depths
-            d = torch.where(m.confidence >= conf.conf, d, torch.zeros_like(d))
-        depth[j, :h, :w] = d
-        attr[j, :h, :w] = m.attr
+    # the MVSNet/Gipuma filter (static) drops unconfident source depths
+    parts = [m.as_source(conf.conf if conf.method == "static" else None) for m in maps]
+    if all(d.shape == parts[0][0].shape for d, _ in parts):
+        depth = torch.cat([d for d, _ in parts])  # S,H,W
+        lookup = DepthLookup(torch.cat([lk.inv for _, lk in parts]), torch.cat([lk.smooth for _, lk in parts]))
+    else:
+        Hm = max(d.shape[1] for d, _ in parts)
+        Wm = max(d.shape[2] for d, _ in parts)
+        pad = lambda t: F.pad(t, (0, Wm - t.shape[2], 0, Hm - t.shape[1]))  # noqa: E731  zeros = invalid
+        depth = torch.cat([pad(d) for d, _ in parts])  # S,Hm,Wm
+        lookup = depth_lookup(depth)
     K = torch.tensor(np.stack([scene.views[s].K for s in sources]), dtype=dtype, device=device)
     T = torch.tensor(np.stack([scene.views[s].T for s in sources]), dtype=dtype, device=device)
-    return depth, attr, K, T
+    cache.note_peak()
+    return depth, lookup, [m.attr for m in maps], K, T
 
 
-def _nearest(attr: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """attr (S,H,W,C), positions xy (S,2,K) inside the maps -> (S,C,K) values at the nearest pixels."""
-    S, H, W, C = attr.shape
-    K = xy.shape[-1]
-    x = torch.round(xy[:, 0]).clamp(0, W - 1).long()  # S,K
-    y = torch.round(xy[:, 1]).clamp(0, H - 1).long()  # S,K
-    rows = torch.arange(S, device=attr.device).unsqueeze(1) * (H * W)  # S,1
-    picked = attr.reshape(S * H * W, C).index_select(0, (rows + y * W + x).reshape(-1))  # S*K,C
-    return picked.reshape(S, K, C).transpose(1, 2)  # S,C,K
+def _nearest(attrs: list[torch.Tensor], xy: torch.Tensor) -> torch.Tensor:
+    """S attribute maps (H_j,W_j,C), positions xy (S,2,K) -> (S,C,K) values at the nearest pixels
+    (clamped into each map)."""
+    picked = []
+    for j, a in enumerate(attrs):
+        H, W, C = a.shape
+        x = torch.round(xy[j, 0]).clamp(0, W - 1).long()  # K
+        y = torch.round(xy[j, 1]).clamp(0, H - 1).long()  # K
+        picked.append(a.reshape(H * W, C).index_select(0, y * W + x).T)  # C,K
+    return torch.stack(picked)  # S,C,K
 
 
 def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -306,7 +307,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
     """The points of reference view ``r`` (its candidate pixels checked against ``sources``)."""
     view = scene.views[r]
     H, W = ref.depth.shape
-    src_depth, src_attr, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype, want_normals)
+    src_depth, src_lookup, src_attr, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype)
     S = len(sources)
     K_ref = torch.tensor(view.K, dtype=dtype, device=dev)
     T_ref = torch.tensor(view.T, dtype=dtype, device=dev)
@@ -325,7 +326,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
     for idx in idx_all.split(step):
         pix = torch.stack([(idx % W), (idx // W)]).to(dtype)  # 2,N
         d = flat_depth[idx]  # N
-        rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src)
+        rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src, src_lookup=src_lookup)
         if conf.method == "dynamic":
             keep, agree = dynamic_agreement(rep, pix_base=conf.pix_base, depth_base=conf.depth_base)
         else:

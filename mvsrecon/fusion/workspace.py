@@ -8,7 +8,7 @@ from each view's ``image_path`` (resized to the view's size when they differ).
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -70,13 +70,31 @@ class ViewMaps:
     """(H,W,C) float, channels last: rgb (0..255), confidence, and with normals the unit normal
     in the camera frame (C = 7, else 4): what a fused point averages, in one row per pixel."""
 
+    _as_source: dict = field(default_factory=dict, repr=False)
+
     @property
     def has_normals(self) -> bool:
         return self.attr.shape[-1] == 7
 
+    def as_source(self, min_confidence: float | None = None):
+        """(depth (1,H,W), DepthLookup of it) as a source view reads it, computed once per view:
+        the depth itself, or with ``min_confidence`` only its pixels at or above that confidence."""
+        if min_confidence not in self._as_source:
+            from ..geometry.consistency import depth_lookup
+
+            d = self.depth
+            if min_confidence is not None:
+                d = torch.where(self.confidence >= min_confidence, d, torch.zeros_like(d))
+            d = d.unsqueeze(0)  # 1,H,W
+            self._as_source[min_confidence] = (d, depth_lookup(d))
+        return self._as_source[min_confidence]
+
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.depth, self.confidence, self.attr))
+        tensors = [self.depth, self.confidence, self.attr]
+        for d, (inv, smooth) in self._as_source.values():
+            tensors += [inv, smooth] + ([d] if d.data_ptr() != self.depth.data_ptr() else [])
+        return sum(t.numel() * t.element_size() for t in tensors)
 
 
 def _resolve_image(view: View, root: Path) -> Path:
@@ -151,5 +169,9 @@ class MapCache:
         self._cache[index] = maps
         while len(self._cache) > self.capacity:
             self._cache.popitem(last=False)
-        self.peak_bytes = max(self.peak_bytes, sum(m.nbytes for m in self._cache.values()))
+        self.note_peak()
         return maps
+
+    def note_peak(self) -> None:
+        """Update ``peak_bytes`` with what the cached views hold now."""
+        self.peak_bytes = max(self.peak_bytes, sum(m.nbytes for m in self._cache.values()))

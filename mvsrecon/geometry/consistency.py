@@ -89,8 +89,30 @@ def smooth_blocks(inv: torch.Tensor, max_spread: float) -> torch.Tensor:
     return (lo > 0) & (hi <= lo * (1.0 + max_spread))
 
 
-def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
-                 max_spread: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
+class DepthLookup(NamedTuple):
+    """What :func:`sample_depth` derives from S depth maps, computed once per map and reused for
+    every reference that reads them."""
+
+    inv: torch.Tensor
+    """(S,H,W) inverse depth, 0 where the depth is invalid."""
+    smooth: torch.Tensor
+    """(S,H-1,W-1) bool, :func:`smooth_blocks` of ``inv``."""
+
+
+def depth_lookup(depth: torch.Tensor, max_spread: float = 0.01) -> DepthLookup:
+    """depth (S,H,W) z-depth (0 = invalid) -> its :class:`DepthLookup`."""
+    tiny = torch.finfo(depth.dtype).tiny
+    inv = torch.where(depth > 0, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))  # S,H,W
+    H, W = depth.shape[-2:]
+    if H > 1 and W > 1:
+        smooth = smooth_blocks(inv, max_spread)  # S,H-1,W-1
+    else:
+        smooth = torch.zeros(depth.shape[0], max(H - 1, 0), max(W - 1, 0), dtype=torch.bool, device=depth.device)
+    return DepthLookup(inv, smooth)
+
+
+def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0.01,
+                 lookup: DepthLookup | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth of S depth maps at S sets of points, robust to depth edges and outliers.
 
     depth (S,H,W) z-depth (0 = invalid), xy (S,2,N) -> (z-depth (S,N), 0 where none can be read;
@@ -101,13 +123,13 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
     mix of two surfaces across a depth edge, nor of a surface with an outlier pixel. Inverse
     depth is affine in pixel coordinates on a plane, so the samples of an exact depth map of a
     plane are exact points of the plane. Depth is 0 where the nearest pixel is outside the image
-    or invalid.
+    or invalid. ``lookup``: ``depth_lookup(depth, max_spread)`` computed beforehand (the same
+    maps read by many references), or None to compute it here.
     """
     S, H, W = depth.shape
     N = xy.shape[-1]
-    valid = depth > 0
     tiny = torch.finfo(depth.dtype).tiny
-    inv = torch.where(valid, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))  # S,H,W
+    inv, smooth = lookup if lookup is not None else depth_lookup(depth, max_spread)  # S,H,W ; S,H-1,W-1
     x, y = xy[:, 0].to(depth.dtype), xy[:, 1].to(depth.dtype)  # S,N
     out = torch.zeros(S, N, dtype=depth.dtype, device=depth.device)
     at = xy.to(depth.dtype).clone()
@@ -116,8 +138,7 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
     if H > 1 and W > 1:
         x0 = torch.floor(x).clamp(0, W - 2).long()
         y0 = torch.floor(y).clamp(0, H - 2).long()
-        smooth = smooth_blocks(inv, max_spread).reshape(S, -1)  # S,(H-1)(W-1)
-        fast &= torch.gather(smooth, 1, y0 * (W - 1) + x0)
+        fast &= torch.gather(smooth.reshape(S, -1), 1, y0 * (W - 1) + x0)
         inv_b = F.grid_sample(inv.unsqueeze(1), _grid(at, H, W), mode="bilinear", padding_mode="zeros",
                               align_corners=True)[:, 0, 0]  # S,N
         out = torch.where(fast, inv_b, out)
@@ -128,46 +149,38 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *,
     s_idx, n_idx = torch.nonzero(near_inside & ~fast, as_tuple=True)  # M ; M
     if s_idx.numel():
         xs, ys = x[s_idx, n_idx], y[s_idx, n_idx]  # M
-        flat = inv.reshape(-1)
-        base = s_idx * (H * W)
-
-        def read(cx, cy):
-            inside = (cx >= 0) & (cx <= W - 1) & (cy >= 0) & (cy <= H - 1)
-            idx = base + cy.clamp(0, H - 1).long() * W + cx.clamp(0, W - 1).long()
-            return torch.where(inside, flat[idx], torch.zeros_like(cx))
-
-        anchor = read(torch.round(xs), torch.round(ys))  # M   the nearest pixel
-        x0, y0 = torch.floor(xs), torch.floor(ys)
-        fx, fy = xs - x0, ys - y0
-        num = torch.zeros_like(xs)
-        total = torch.zeros_like(xs)
-        ax = torch.zeros_like(xs)
-        ay = torch.zeros_like(xs)
-        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            cx, cy = x0 + dx, y0 + dy
-            v = read(cx, cy)
-            wu = torch.where((v > 0) & ((v - anchor).abs() <= max_spread * anchor), w, torch.zeros_like(w))
-            num += wu * v
-            total += wu
-            ax += wu * cx
-            ay += wu * cy
-        ok = (anchor > 0) & (total > 0)
-        t = total.clamp(min=tiny)
-        out[s_idx, n_idx] = torch.where(ok, num / t, torch.zeros_like(num))
+        x0, y0 = torch.floor(xs), torch.floor(ys)  # M
+        fx, fy = xs - x0, ys - y0  # M
+        cx = torch.stack([x0, x0 + 1, x0, x0 + 1])  # 4,M   corners (0,0) (1,0) (0,1) (1,1)
+        cy = torch.stack([y0, y0, y0 + 1, y0 + 1])  # 4,M
+        w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])  # 4,M   bilinear
+        inside = (cx >= 0) & (cx <= W - 1) & (cy >= 0) & (cy <= H - 1)  # 4,M
+        idx = s_idx * (H * W) + cy.clamp(0, H - 1).long() * W + cx.clamp(0, W - 1).long()  # 4,M
+        v = torch.where(inside, inv.reshape(-1)[idx], torch.zeros_like(w))  # 4,M
+        # the nearest pixel is one of the four corners (round(x) is x0 or x0 + 1)
+        k = (torch.round(xs) - x0).long() + 2 * (torch.round(ys) - y0).long()  # M
+        anchor = v.gather(0, k.unsqueeze(0))[0]  # M
+        wu = torch.where((v > 0) & ((v - anchor).abs() <= max_spread * anchor), w, torch.zeros_like(w))  # 4,M
+        total = wu.sum(dim=0)  # M
+        ok = (anchor > 0) & (total > 0)  # M
+        t = total.clamp(min=tiny)  # M
+        out[s_idx, n_idx] = torch.where(ok, (wu * v).sum(dim=0) / t, torch.zeros_like(t))
         # the weighted mean of the corners used; on a plane the mean inverse depth belongs exactly
         # to the mean position (inverse depth is affine there)
-        at[s_idx, 0, n_idx] = torch.where(ok, ax / t, xs)
-        at[s_idx, 1, n_idx] = torch.where(ok, ay / t, ys)
+        at[s_idx, 0, n_idx] = torch.where(ok, (wu * cx).sum(dim=0) / t, xs)
+        at[s_idx, 1, n_idx] = torch.where(ok, (wu * cy).sum(dim=0) / t, ys)
     return torch.where(out > 0, 1.0 / out.clamp(min=tiny), torch.zeros_like(out)), at
 
 
 def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tensor, T_ref: torch.Tensor,
-              src_depth: torch.Tensor, K_src: torch.Tensor, T_src: torch.Tensor) -> Reprojection:
+              src_depth: torch.Tensor, K_src: torch.Tensor, T_src: torch.Tensor, *,
+              src_lookup: DepthLookup | None = None) -> Reprojection:
     """Round trip of reference pixels through every source view.
 
     depth_ref (N,) z-depths (> 0) of the reference pixels pix_ref (2,N); K_ref (3,3), T_ref (4,4);
     src_depth (S,H,W) source depth maps (0 = invalid; different sizes: pad with zeros);
-    K_src (S,3,3), T_src (S,4,4). Returns a :class:`Reprojection`.
+    K_src (S,3,3), T_src (S,4,4); ``src_lookup``: ``depth_lookup(src_depth)`` when already
+    computed. Returns a :class:`Reprojection`.
     """
     S = src_depth.shape[0]
     dtype = depth_ref.dtype
@@ -184,7 +197,7 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     p = fwd @ ref_h + K_src @ t  # S,3,N
     z_src = p[:, 2]  # S,N   depth in the source
     src_xy = p[:, :2] / z_src.clamp(min=1e-12).unsqueeze(1)  # S,2,N
-    d_src, at = sample_depth(src_depth, src_xy)  # S,N ; S,2,N
+    d_src, at = sample_depth(src_depth, src_xy, lookup=src_lookup)  # S,N ; S,2,N
     src_h = torch.cat([at * d_src.unsqueeze(1), d_src.unsqueeze(1)], dim=1)  # S,3,N
     q = back @ src_h + back_t  # S,3,N   the source's point as a homogeneous reference pixel
     z_back = q[:, 2]  # S,N
