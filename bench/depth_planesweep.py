@@ -33,20 +33,38 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_line, status_mb  # noqa: E402
 
 
-def scene_case(work: Path, kind: str, seed: int, views: int, size: tuple[int, int], num_src: int):
-    """Render (cached) and prepare a synthetic scene -> (ViewData list, gt depths, prepared views)."""
+def scene_case(work: Path, kind: str, seed: int, views: int, size: tuple[int, int], num_src: int,
+               upsample: int = 1):
+    """Render (cached) and prepare a synthetic scene -> (ViewData list, gt depths, prepared views).
+
+    ``upsample`` > 1 renders at ``size / upsample`` and enlarges the images (bicubic) and GT depth
+    (nearest) to ``size`` with K scaled to match: a cheap stand-in for a large render, for
+    memory and time at sizes the renderer would take long to make (the texture is blurrier).
+    """
+    import cv2
+    import torch
+
     from mvsrecon.depth.base import ViewData
+    from mvsrecon.geometry.warp import resize_intrinsics
     from mvsrecon.io import read_image, read_pfm
     from mvsrecon.scene.io import load_scene
     from mvsrecon.scene.prepare import PrepareConfig, prepare_scene
     from mvsrecon.synthetic import render_synthetic
 
-    out = work / f"{kind}_s{seed}_{views}v_{size[0]}x{size[1]}"
-    render_synthetic(out, seed=seed, views=views, size=size, kind=kind, progress=False)
+    small = (size[0] // upsample, size[1] // upsample)
+    out = work / f"{kind}_s{seed}_{views}v_{small[0]}x{small[1]}"
+    render_synthetic(out, seed=seed, views=views, size=small, kind=kind, progress=False)
     scene = load_scene(out / "sparse", out / "images")
     prepare_scene(scene, PrepareConfig(num_src=num_src))
-    data = [ViewData(image=read_image(v.image_path), K=v.K, T=v.T, name=v.name) for v in scene.views]
-    gts = [read_pfm(out / "gt" / "depth" / f"{v.name}.pfm") for v in scene.views]
+    data, gts = [], []
+    for v in scene.views:
+        img, gt, K = read_image(v.image_path), read_pfm(out / "gt" / "depth" / f"{v.name}.pfm"), v.K
+        if upsample > 1:
+            img = cv2.resize(img, size, interpolation=cv2.INTER_CUBIC)
+            gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST)
+            K = resize_intrinsics(torch.from_numpy(K), small, size).numpy()
+        data.append(ViewData(image=img, K=K, T=v.T, name=v.name))
+        gts.append(gt)
     return data, gts, scene.views
 
 
@@ -72,7 +90,8 @@ def child(args) -> None:
 
     torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.child.split("x"))
-    data, gts, views = scene_case(Path(args.work), "objects", args.seed, args.views, (w, h), args.sources)
+    data, gts, views = scene_case(Path(args.work), "objects", args.seed, args.views, (w, h), args.sources,
+                                  args.upsample)
     ref = len(views) // 2
     srcs = [data[i] for i, _ in views[ref].sources]
     est = PlaneSweepEstimator()
@@ -92,14 +111,16 @@ def table(args) -> None:
     rows = []
     for size in args.sizes:
         cmd = [sys.executable, __file__, "--child", size, "--work", args.work, "--threads", str(args.threads),
-               "--sources", str(args.sources), "--views", str(args.views), "--seed", str(args.seed)]
+               "--sources", str(args.sources), "--views", str(args.views), "--seed", str(args.seed),
+               "--upsample", str(args.upsample)]
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
         p = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if p.returncode != 0:
             print(p.stderr, file=sys.stderr)
             raise SystemExit(f"child for {size} failed")
         rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.threads} threads")
+    up = f", rendered at 1/{args.upsample} and enlarged" if args.upsample > 1 else ""
+    t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.threads} threads{up}")
     for col in ("size", "MP", "sources", "s / view", "CPU s", "peak MB", "hypotheses per stage",
                 "cov@0.5", "med err kept", "med err all", "<1 % all"):
         t.add_column(col, justify="right")
@@ -191,6 +212,8 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["640x480", "1600x1200"])
     ap.add_argument("--sources", type=int, default=10)
     ap.add_argument("--views", type=int, default=11)
+    ap.add_argument("--upsample", type=int, default=1,
+                    help="render at size/N and enlarge (memory/time at sizes too slow to render, e.g. 4000x3000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="/tmp/mvsrecon_bench")

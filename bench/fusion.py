@@ -128,18 +128,18 @@ def main() -> None:
     scene_dir = work / f"scene-{args.kind}-{args.seed}-{args.views}-{w}x{h}"
     render_synthetic(scene_dir, seed=args.seed, views=args.views, size=(w, h), kind=args.kind, progress=False)
     if args.depth == "gt":
-        ws = work / f"ws-{args.noise:g}-{args.outliers:g}"
+        ws = work / f"ws-{scene_dir.name}-{args.noise:g}-{args.outliers:g}"
         gt_depth_workspace(scene_dir, ws, noise=args.noise, outliers=args.outliers, seed=args.seed + 1, colmap=True)
         input_type, what = "geometric", f"depth noise {args.noise:g}, outliers {args.outliers:.0%}"
     else:
-        ws = planesweep_workspace(scene_dir, work / "ws-planesweep", args.threads)
+        ws = planesweep_workspace(scene_dir, work / f"ws-{scene_dir.name}-planesweep", args.threads)
         input_type, what = "photometric", "plane-sweep depth (true cameras)"
     gt = load_ground_truth(scene_dir / "gt")
     taus = [float(t) for t in args.taus.split(",")]
 
     rows = []
     for method in args.methods.split(","):
-        out = work / "clouds" / method / "fused.ply"
+        out = work / "clouds" / ws.name / method / "fused.ply"
         out.parent.mkdir(parents=True, exist_ok=True)
         runs = []
         for _ in range(args.repeat):
