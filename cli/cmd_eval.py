@@ -102,13 +102,16 @@ def points_cmd(
     align: Optional[Path] = typer.Option(None, "--align", help="The `mvsrecon run` output (or COLMAP model) the "
                                                                "cloud came from: align its SfM frame to the GT "
                                                                "cameras first."),
+    min_views: int = typer.Option(1, "--min-views", help="Completeness over the GT surface seen by at least this "
+                                                         "many GT cameras (synthetic GT; MVS needs 2 or more)."),
 ) -> None:
     """Accuracy and completeness (mean, median; DTU) and precision / recall / F-score at tau (Tanks and Temples)."""
     from mvsrecon.eval import evaluate_points
 
     box = _floats(bbox, "--bbox") or None
     with console.status("computing distances"):
-        m = evaluate_points(cloud, gt, tau=tau, bbox=box, max_dist=max_dist, seed=seed, align=align)
+        m = evaluate_points(cloud, gt, tau=tau, bbox=box, max_dist=max_dist, seed=seed, align=align,
+                            min_views=min_views)
     table = Table(title=f"points: {cloud.name} vs {Path(m['gt']).name} ({m['gt_kind']})")
     table.add_column("metric")
     table.add_column("value", justify="right")
@@ -118,6 +121,8 @@ def points_cmd(
     for k in ("precision", "recall", "fscore"):
         table.add_row(k if k != "fscore" else "F-score", _fmt(m[k], pct=True))
     table.add_row("points / GT points", f"{m['points']:,} / {m['gt_points']:,}")
+    if "gt_surface" in m:
+        table.add_row("GT surface", m["gt_surface"])
     table.add_row("accuracy measured to", m["accuracy_to"])
     if "alignment_rms" in m:
         table.add_row("aligned to GT cameras", f"{m['aligned_cameras']} cameras, scale {m['alignment_scale']:.4g}, "

@@ -135,3 +135,20 @@ def test_visible_mask_uses_gt_depth():
                     [5.0, 0.0, 0.0],    # outside the image
                     [0.1, 0.1, 3.0]])   # behind the camera
     assert visible_mask(pts, [cam], lambda n: depth).tolist() == [True, False, False, False]
+
+
+def test_visible_mask_counts_cameras_for_min_views():
+    from mvsrecon.eval.ground_truth import visible_mask
+
+    # two cameras 2 above the plane z = 0 looking down, the second shifted by 0.6 in x: with
+    # f = 10 and 10 px images each sees |x - centre| <= 0.9, so x = 0.5 is seen by both and
+    # x = -0.5 by the first only
+    K = np.array([[10.0, 0, 4.5], [0, 10.0, 4.5], [0, 0, 1]])
+    T0 = np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 2], [0, 0, 0, 1]])
+    T1 = T0.copy()
+    T1[0, 3] = -0.6
+    cams = [{"name": n, "K": K, "T": T, "width": 10, "height": 10} for n, T in (("a", T0), ("b", T1))]
+    depth = np.full((10, 10), 2.0)
+    pts = np.array([[0.5, 0.1, 0.0], [-0.5, 0.1, 0.0], [0.5, 0.1, -0.5]])
+    assert visible_mask(pts, cams, lambda n: depth).tolist() == [True, True, False]
+    assert visible_mask(pts, cams, lambda n: depth, min_views=2).tolist() == [True, False, False]

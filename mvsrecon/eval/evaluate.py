@@ -201,10 +201,12 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
 
 def point_distances(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth, *,
                     bbox: Sequence[float] | None = None, seed: int = 0, max_samples: int = 5_000_000,
-                    exact_within: float | None = None) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
+                    exact_within: float | None = None,
+                    min_views: int = 1) -> tuple[np.ndarray, np.ndarray, GroundTruth, dict[str, Any]]:
     """Accuracy distances (cloud -> GT, (N,)) and completeness distances (GT -> cloud, (M,)), the
     ground truth, and facts about how they were measured (see :func:`evaluate_points`). Distances
-    above ``exact_within`` (None: all exact) are approximate within 10 %."""
+    above ``exact_within`` (None: all exact) are approximate within 10 %. With GT cameras, the
+    completeness is over the GT surface that at least ``min_views`` of them see."""
     if isinstance(cloud, (str, Path)):
         from ..io.ply import read_ply
 
@@ -233,8 +235,10 @@ def point_distances(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
         gt_pts = gt_pts[in_bbox(gt_pts, bbox)]
         if truth.cameras:
             tol = 0.002
-            gt_pts = gt_pts[visible_mask(gt_pts, truth.cameras, _gt_depth_reader(truth), rel_tol=tol)]
-            info["gt_surface"] = (f"seen by a camera (GT depth within {tol:.1%}"
+            gt_pts = gt_pts[visible_mask(gt_pts, truth.cameras, _gt_depth_reader(truth), rel_tol=tol,
+                                         min_views=min_views)]
+            seen_by = "a camera" if min_views == 1 else f"at least {min_views} cameras"
+            info["gt_surface"] = (f"seen by {seen_by} (GT depth within {tol:.1%}"
                                   + (")" if truth.depth_dir else ", depth ray-cast from the GT mesh)"))
         if len(gt_pts) == 0:
             raise InputError("the ground-truth mesh has no (seen) surface inside the bounding box", truth.path,
@@ -276,14 +280,17 @@ def default_tau(truth: GroundTruth) -> tuple[float, str]:
 
 def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth, *, tau: float | None = None,
                     bbox: Sequence[float] | None = None, max_dist: float | None = None, seed: int = 0,
-                    max_samples: int = 5_000_000, align: str | Path | None = None) -> dict[str, Any]:
+                    max_samples: int = 5_000_000, align: str | Path | None = None,
+                    min_views: int = 1) -> dict[str, Any]:
     """Accuracy, completeness, precision, recall and F-score of a cloud against a ground truth.
 
     ``cloud`` is a PLY path or (N,3) points; ``gt`` a path (see the module doc) or a loaded
     :class:`GroundTruth`; ``bbox`` = (xmin, ymin, zmin, xmax, ymax, zmax) crops both;
     ``max_dist`` leaves larger distances out of the means (DTU); ``align`` (an ``mvsrecon run``
     output or COLMAP model) first moves the cloud from that SfM frame into the GT frame by the
-    similarity between its cameras and the GT cameras. Returns the metrics with the settings
+    similarity between its cameras and the GT cameras; ``min_views`` limits the completeness to
+    the GT surface seen by at least that many GT cameras (multi-view stereo needs two or more
+    views of a surface; 1 = all the surface any camera sees). Returns the metrics with the settings
     used (tau and how it was chosen, GT kind, GT sample count, seed, alignment).
     """
     truth = gt if isinstance(gt, GroundTruth) else load_ground_truth(gt)
@@ -298,8 +305,10 @@ def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
     if tau is None:
         tau, tau_source = default_tau(truth)
     near = 2 * max(tau, max_dist or 0.0)  # exact where it decides precision / recall
+    if min_views < 1:
+        raise InputError(f"--min-views must be at least 1, got {min_views}")
     acc, comp, truth, info = point_distances(cloud, truth, bbox=bbox, seed=seed, max_samples=max_samples,
-                                             exact_within=near)
+                                             exact_within=near, min_views=min_views)
     out = distance_metrics(acc, comp, tau, max_dist=max_dist)
     out.update(info)
     out.update(align_info)

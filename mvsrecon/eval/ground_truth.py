@@ -54,8 +54,9 @@ def mesh_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
 
 
 def visible_mask(points: np.ndarray, cameras: list[dict], depth_for, *, rel_tol: float = 0.002,
-                 abs_tol: float = 0.0) -> np.ndarray:
-    """(N,) bool: the points (N,3) that some camera sees, according to its ground-truth depth map.
+                 abs_tol: float = 0.0, min_views: int = 1) -> np.ndarray:
+    """(N,) bool: the points (N,3) that at least ``min_views`` cameras see, according to their
+    ground-truth depth maps.
 
     ``cameras`` are dicts with ``K`` (3,3, top-left pixel centre at 0), ``T`` (4,4 world-to-camera),
     ``width``, ``height`` and ``name``; ``depth_for(name)`` returns that camera's (H,W) z-depth map.
@@ -63,9 +64,9 @@ def visible_mask(points: np.ndarray, cameras: list[dict], depth_for, *, rel_tol:
     within the depths of the four pixels around it, widened by ``rel_tol`` (relative) and ``abs_tol``.
     """
     pts = np.asarray(points, np.float64).reshape(-1, 3)
-    seen = np.zeros(len(pts), bool)
+    count = np.zeros(len(pts), np.int64)
     for cam in cameras:
-        todo = np.nonzero(~seen)[0]
+        todo = np.nonzero(count < min_views)[0]
         if todo.size == 0:
             break
         K, T = np.asarray(cam["K"], float), np.asarray(cam["T"], float)
@@ -86,8 +87,8 @@ def visible_mask(points: np.ndarray, cameras: list[dict], depth_for, *, rel_tol:
         valid = (corners > 0).all(axis=0)
         lo = corners.min(axis=0) * (1 - rel_tol) - abs_tol
         hi = corners.max(axis=0) * (1 + rel_tol) + abs_tol
-        seen[idx[valid & (zz >= lo) & (zz <= hi)]] = True
-    return seen
+        count[idx[valid & (zz >= lo) & (zz <= hi)]] += 1
+    return count >= min_views
 
 
 def depth_from_mesh(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, T: np.ndarray,
