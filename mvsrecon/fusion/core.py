@@ -325,7 +325,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
     kept_total = 0
     for idx in idx_all.split(step):
         pix = torch.stack([(idx % W), (idx // W)]).to(dtype)  # 2,N
-        d = flat_depth[idx]  # N
+        d = flat_depth.index_select(0, idx)  # N
         rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src, src_lookup=src_lookup)
         if conf.method == "dynamic":
             keep, agree = dynamic_agreement(rep, pix_base=conf.pix_base, depth_base=conf.depth_base)
@@ -335,28 +335,31 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
         k = torch.nonzero(keep).squeeze(1)  # K
         if k.numel() == 0:
             continue
-        A = agree[:, k]  # S,K
+        A = agree.index_select(1, k)  # S,K
         count = 1.0 + A.sum(dim=0).to(dtype)  # K
-        xy = rep.src_at[:, :, k]  # S,2,K   where each source's depth was read
-        pk = torch.cat([pix[:, k], torch.ones_like(d[k]).unsqueeze(0)])  # 3,K
-        X_ref = (K_inv @ pk) * d[k]  # 3,K   reference camera frame
-        X = _masked_mean(X_ref, rep.src_points[:, :, k], A, count) if conf.average else X_ref  # 3,K
+        xy = rep.src_at.index_select(2, k)  # S,2,K   where each source's depth was read
+        dk = d.index_select(0, k)  # K
+        pk = torch.cat([pix.index_select(1, k), torch.ones_like(dk).unsqueeze(0)])  # 3,K
+        X_ref = (K_inv @ pk) * dk  # 3,K   reference camera frame
+        X = _masked_mean(X_ref, rep.src_points.index_select(2, k), A, count) if conf.average else X_ref  # 3,K
         xyz = (R_ref_t @ (X - t_ref.unsqueeze(1))).T  # K,3   world
         at = _nearest(src_attr, xy)  # S,C,K   colour, confidence, normal of the source pixels read
-        ref_at = flat_attr[idx[k]].T  # C,K
-        rgb = _masked_mean(ref_at[:3], at[:, :3], A, count)  # 3,K
-        cpt = _masked_mean(ref_at[3:4], at[:, 3:4], A, count)[0]  # K
+        idx_k = idx.index_select(0, k)  # K   flat reference pixels kept
+        ref_at = flat_attr.index_select(0, idx_k).T  # C,K
+        if want_normals:  # normals to world, then one mean over every attribute
+            at = torch.cat([at[:, :4], R_src_t @ at[:, 4:7]], dim=1)  # S,7,K
+            ref_at = torch.cat([ref_at[:4], R_ref_t @ ref_at[4:7]])  # 7,K
+        mean = _masked_mean(ref_at, at, A, count)  # C,K   rgb, confidence (, normal)
+        rgb, cpt = mean[:3], mean[3]  # 3,K ; K
         normals = None
         if want_normals:
-            n_ref = R_ref_t @ ref_at[4:7]  # 3,K   world
-            n_src = R_src_t @ at[:, 4:7]  # S,3,K   world
-            n = _masked_mean(n_ref, n_src, A, count)  # 3,K
+            n, n_ref = mean[4:7], ref_at[4:7]  # 3,K ; 3,K
             norm = torch.sqrt((n * n).sum(dim=0, keepdim=True))  # 1,K
-            n_ref_norm = torch.sqrt((n_ref * n_ref).sum(dim=0, keepdim=True)).clamp(min=1e-12)
+            n_ref_norm = torch.sqrt((n_ref * n_ref).sum(dim=0, keepdim=True)).clamp(min=1e-12)  # 1,K
             n = torch.where(norm > 1e-6, n / norm.clamp(min=1e-12), n_ref / n_ref_norm)  # 3,K
             normals = n.T.contiguous().cpu().numpy().astype(np.float32)
         vis_mask = torch.cat([torch.ones_like(A[:1]), A])  # 1+S,K
-        vis_flat = vis_ids.unsqueeze(1).expand(-1, k.numel()).T[vis_mask.T]  # V   point after point
+        vis_flat = vis_ids[torch.nonzero(vis_mask.T)[:, 1]]  # V   point after point
         if conf.mark_fused:
             for j, s in enumerate(sources):
                 if not alive[j]:
@@ -375,7 +378,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
             confidence=cpt.cpu().numpy().astype(np.float32),
             vis_counts=(vis_mask.sum(dim=0)).cpu().numpy().astype(np.uint32),
             vis_indices=vis_flat.cpu().numpy().astype(np.uint32),
-            origin=np.stack([np.full(k.numel(), r, np.int64), idx[k].cpu().numpy().astype(np.int64)], 1),
+            origin=np.stack([np.full(k.numel(), r, np.int64), idx_k.cpu().numpy().astype(np.int64)], 1),
         ))
         kept_total += int(k.numel())
     return FusedPoints.concatenate(out, want_normals), kept_total

@@ -132,7 +132,7 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0
     inv, smooth = lookup if lookup is not None else depth_lookup(depth, max_spread)  # S,H,W ; S,H-1,W-1
     x, y = xy[:, 0].to(depth.dtype), xy[:, 1].to(depth.dtype)  # S,N
     out = torch.zeros(S, N, dtype=depth.dtype, device=depth.device)
-    at = xy.to(depth.dtype).clone()
+    at = xy.to(depth.dtype).clone(memory_format=torch.contiguous_format)  # S,2,N
     # common case, in one pass: inside the pixel-centre rectangle, four valid corners that agree
     fast = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)  # S,N
     if H > 1 and W > 1:
@@ -146,9 +146,10 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0
         fast &= False
     # the rest, one by one corner: edges, holes, outliers, image borders
     near_inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5)  # the nearest pixel exists
-    s_idx, n_idx = torch.nonzero(near_inside & ~fast, as_tuple=True)  # M ; M
-    if s_idx.numel():
-        xs, ys = x[s_idx, n_idx], y[s_idx, n_idx]  # M
+    lin = torch.nonzero((near_inside & ~fast).reshape(-1)).squeeze(1)  # M   flat (source, point) pairs
+    if lin.numel():
+        s_idx, n_idx = lin // N, lin % N  # M ; M
+        xs, ys = x.reshape(-1).index_select(0, lin), y.reshape(-1).index_select(0, lin)  # M
         x0, y0 = torch.floor(xs), torch.floor(ys)  # M
         fx, fy = xs - x0, ys - y0  # M
         cx = torch.stack([x0, x0 + 1, x0, x0 + 1])  # 4,M   corners (0,0) (1,0) (0,1) (1,1)
@@ -156,7 +157,8 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0
         w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])  # 4,M   bilinear
         inside = (cx >= 0) & (cx <= W - 1) & (cy >= 0) & (cy <= H - 1)  # 4,M
         idx = s_idx * (H * W) + cy.clamp(0, H - 1).long() * W + cx.clamp(0, W - 1).long()  # 4,M
-        v = torch.where(inside, inv.reshape(-1)[idx], torch.zeros_like(w))  # 4,M
+        v = torch.where(inside, inv.reshape(-1).index_select(0, idx.reshape(-1)).reshape(4, -1),
+                        torch.zeros_like(w))  # 4,M
         # the nearest pixel is one of the four corners (round(x) is x0 or x0 + 1)
         k = (torch.round(xs) - x0).long() + 2 * (torch.round(ys) - y0).long()  # M
         anchor = v.gather(0, k.unsqueeze(0))[0]  # M
@@ -164,11 +166,12 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0
         total = wu.sum(dim=0)  # M
         ok = (anchor > 0) & (total > 0)  # M
         t = total.clamp(min=tiny)  # M
-        out[s_idx, n_idx] = torch.where(ok, (wu * v).sum(dim=0) / t, torch.zeros_like(t))
+        out.view(-1).index_copy_(0, lin, torch.where(ok, (wu * v).sum(dim=0) / t, torch.zeros_like(t)))
         # the weighted mean of the corners used; on a plane the mean inverse depth belongs exactly
         # to the mean position (inverse depth is affine there)
-        at[s_idx, 0, n_idx] = torch.where(ok, (wu * cx).sum(dim=0) / t, xs)
-        at[s_idx, 1, n_idx] = torch.where(ok, (wu * cy).sum(dim=0) / t, ys)
+        at_x = s_idx * (2 * N) + n_idx  # M   flat index of (s, 0, n) in at (S,2,N)
+        at.view(-1).index_copy_(0, at_x, torch.where(ok, (wu * cx).sum(dim=0) / t, xs))
+        at.view(-1).index_copy_(0, at_x + N, torch.where(ok, (wu * cy).sum(dim=0) / t, ys))
     return torch.where(out > 0, 1.0 / out.clamp(min=tiny), torch.zeros_like(out)), at
 
 
