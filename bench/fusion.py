@@ -103,6 +103,8 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--taus", default="0.001,0.0025,0.01", help="F-score thresholds as fractions of the scene extent")
     p.add_argument("--methods", default="dynamic,static,pycolmap")
+    p.add_argument("--min-views", type=int, default=1,
+                   help="recall over the GT surface seen by at least this many cameras (1: by any)")
     p.add_argument("--work", default=None, help="work folder (default: a temporary folder)")
     p.add_argument("--json", default=None, help="also write the results here")
     # child mode
@@ -154,7 +156,7 @@ def main() -> None:
         if not runs:
             continue
         best = min(runs, key=lambda x: x["seconds"])
-        acc, comp, _, _ = point_distances(out, gt, exact_within=2 * max(taus) * gt.extent)
+        acc, comp, _, _ = point_distances(out, gt, exact_within=2 * max(taus) * gt.extent, min_views=args.min_views)
         scores = [distance_metrics(acc, comp, t * gt.extent) for t in taus]
         rows.append({"method": method, "runs": runs, "seconds": best["seconds"], "cpu_seconds": best["cpu_seconds"],
                      "peak_rss_mb": max(x["peak_rss_mb"] for x in runs),
@@ -177,7 +179,9 @@ def main() -> None:
                         for s in row["scores"]])
     console.print(table)
     info = machine()
-    console.print(f"extent {gt.extent:.3f} (tau = fraction of it); machine: {info}")
+    seen = "any camera" if args.min_views == 1 else f"at least {args.min_views} cameras"
+    console.print(f"extent {gt.extent:.3f} (tau = fraction of it); recall over the GT surface seen by {seen}; "
+                  f"machine: {info}")
     console.print("peak RSS: max resident memory of the method's process (+ above its state after imports)")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "machine": info, "extent": gt.extent,
