@@ -14,6 +14,7 @@ continues where it stopped and ends with the same cloud.
 """
 from __future__ import annotations
 
+import filecmp
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -104,7 +105,8 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
                        device=options.device, progress=fusion_progress)
     final = out / "fused.ply"
     for src, dst in ((cloud, final), (vis_path(cloud), vis_path(final))):
-        if src.is_file():
+        # a resumed or repeated run leaves an identical final copy alone
+        if src.is_file() and not (dst.is_file() and filecmp.cmp(src, dst, shallow=False)):
             with atomic_path(dst) as tmp:
                 shutil.copyfile(src, tmp)
     result.seconds["fusion"] = time.perf_counter() - t0
