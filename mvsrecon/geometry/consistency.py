@@ -146,9 +146,9 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0
         fast &= False
     # the rest, one by one corner: edges, holes, outliers, image borders
     near_inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5)  # the nearest pixel exists
-    lin = torch.nonzero((near_inside & ~fast).reshape(-1)).squeeze(1)  # M   flat (source, point) pairs
-    if lin.numel():
-        s_idx, n_idx = lin // N, lin % N  # M ; M
+    s_idx, n_idx = torch.nonzero(near_inside & ~fast, as_tuple=True)  # M ; M
+    if s_idx.numel():
+        lin = s_idx * N + n_idx  # M   flat (source, point) pairs
         xs, ys = x.reshape(-1).index_select(0, lin), y.reshape(-1).index_select(0, lin)  # M
         x0, y0 = torch.floor(xs), torch.floor(ys)  # M
         fx, fy = xs - x0, ys - y0  # M
