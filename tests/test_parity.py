@@ -5,6 +5,8 @@ variant, load the synthetic weights that ``make_weights.py`` regenerates (checki
 sha256 first), run the official call signature with ``tmps`` and with ``alt_tmps``, and compare
 every output and intermediate the file holds with the README's tolerances. Cases differ in
 size, view count, range, poses and weight seed; nothing here assumes the ones we have.
+
+``MVSRECON_TEST_DEVICE=cuda`` runs the same comparison on the GPU (float32, TF32 off).
 """
 from __future__ import annotations
 
@@ -21,6 +23,17 @@ from mvsrecon.model import DebugRecord, build_mvsformer, load_official_state_dic
 
 PARITY_DIR = Path(os.environ.get("MVSRECON_PARITY_DIR", Path(__file__).resolve().parents[1].parent / "shared" / "parity"))
 CASES = sorted(PARITY_DIR.glob("*_case*.npz"))
+DEVICE = os.environ.get("MVSRECON_TEST_DEVICE", "cpu")
+
+
+def _device() -> torch.device:
+    dev = torch.device(DEVICE)
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            pytest.skip("MVSRECON_TEST_DEVICE=cuda but no CUDA device")
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    return dev
 
 
 def _make_weights():
@@ -88,11 +101,12 @@ def run_case(path: Path) -> list[str]:
     variant = json.loads(str(z["meta_json"]))["variant"]
     sd = mw.make_state_dict(str(PARITY_DIR / f"mvsformer_{variant}_manifest.json"), int(z["weight_seed"]))
     assert mw.checksums(sd)["global_sha256"] == str(z["weights_global_sha256"]), "regenerated weights differ"
+    dev = _device()
     model = build_mvsformer(variant)
     load_official_state_dict(model, sd)
-    model.eval()
-    imgs, dv = torch.from_numpy(z["imgs"]), torch.from_numpy(z["depth_values"])
-    proj = {f"stage{s}": torch.from_numpy(z[f"proj_matrices/stage{s}"]) for s in range(1, 5)}
+    model.eval().to(dev)
+    imgs, dv = torch.from_numpy(z["imgs"]).to(dev), torch.from_numpy(z["depth_values"]).to(dev)
+    proj = {f"stage{s}": torch.from_numpy(z[f"proj_matrices/stage{s}"]).to(dev) for s in range(1, 5)}
     R = float(dv[0, -1] - dv[0, 0])
     failures, checked = [], set()
     for prefix, tmps in (("", z["tmps"]), ("alt/", z["alt_tmps"])):
@@ -104,13 +118,13 @@ def run_case(path: Path) -> list[str]:
             if key.startswith("alt/") != bool(prefix):
                 continue
             if k.startswith("stage") or k in ("refined_depth", "photometric_confidence"):
-                got = _lookup(out, k).numpy()
+                got = _lookup(out, k).cpu().numpy()
             elif not prefix and k.startswith("inter/"):
                 ours = intermediates(record)
                 if k not in ours:
                     failures.append(f"{key}: not recorded by our model")
                     continue
-                got = ours[k].numpy()
+                got = ours[k].cpu().numpy()
             else:
                 continue
             checked.add(key)
