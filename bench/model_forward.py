@@ -26,30 +26,11 @@ import platform
 import subprocess
 import sys
 import time
+from pathlib import Path
 
-
-def _vm_hwm_mb() -> float:
-    """Peak resident set size of this process in MB (VmHWM), or ru_maxrss where /proc is absent."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource  # noqa: PLC0415
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cpu_model as _cpu_model  # noqa: E402
+from _common import status_mb  # noqa: E402
 
 
 def _scene(num_sources: int, height: int, width: int):
@@ -142,7 +123,7 @@ def child(args) -> None:
     projs = [make_proj(K, T, device=dev) for T in poses]
     gen = torch.Generator().manual_seed(1)
     base_images = [torch.randn(1, 3, H, W, generator=gen) for _ in range(2)]
-    base_mb = _vm_hwm_mb()
+    base_mb = status_mb("VmHWM")
 
     class LazySources:
         """Sources made on access (as a loader reading from disk would), none held between accesses."""
@@ -182,7 +163,7 @@ def child(args) -> None:
             cpu.append(time.process_time() - c0)
         del out
     res = dict(variant=args.variant, H=H, W=W, sources=S, policy=args.policy, threads=args.threads,
-               device=args.device, seconds=min(times), seconds_all=times, cpu_seconds=min(cpu), peak_mb=_vm_hwm_mb(),
+               device=args.device, seconds=min(times), seconds_all=times, cpu_seconds=min(cpu), peak_mb=status_mb("VmHWM"),
                baseline_mb=base_mb)
     if dev.type == "cuda":
         res["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
