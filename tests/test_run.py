@@ -84,3 +84,18 @@ def test_bad_inputs_end_with_one_clear_message(tmp_path):
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
     r = mvsrecon("run", tmp_path / "missing", tmp_path / "out", check=False)
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_the_final_cloud_is_copied_only_when_it_changed(tmp_path):
+    from mvsrecon.pipeline.run import publish_copy
+
+    src, dst = tmp_path / "fusion.ply", tmp_path / "fused.ply"
+    src.write_bytes(b"ply one")
+    assert publish_copy(src, dst) and dst.read_bytes() == b"ply one"
+    before = dst.stat().st_mtime_ns
+    time.sleep(0.01)
+    assert not publish_copy(src, dst) and dst.stat().st_mtime_ns == before  # identical: left alone
+    src.write_bytes(b"ply two")
+    assert publish_copy(src, dst) and dst.read_bytes() == b"ply two"
+    assert not publish_copy(tmp_path / "missing.ply", dst) and dst.read_bytes() == b"ply two"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fused.ply", "fusion.ply"]  # no temp file left

@@ -57,6 +57,17 @@ class RunResult:
     warnings: list[str] = field(default_factory=list)
 
 
+def publish_copy(src: Path, dst: Path) -> bool:
+    """Copy ``src`` to ``dst`` atomically unless ``dst`` already holds the same bytes (a resumed
+    or repeated run leaves it, and its modification time, alone). Returns True when it copied;
+    a missing ``src`` copies nothing."""
+    if not src.is_file() or (dst.is_file() and filecmp.cmp(src, dst, shallow=False)):
+        return False
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+    return True
+
+
 def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until: str = "fuse",
                  overwrite: bool = False, options: InferOptions | None = None, console=None,
                  depth_progress: Callable[..., Any] | None = None,
@@ -105,10 +116,7 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
                        device=options.device, progress=fusion_progress)
     final = out / "fused.ply"
     for src, dst in ((cloud, final), (vis_path(cloud), vis_path(final))):
-        # a resumed or repeated run leaves an identical final copy alone
-        if src.is_file() and not (dst.is_file() and filecmp.cmp(src, dst, shallow=False)):
-            with atomic_path(dst) as tmp:
-                shutil.copyfile(src, tmp)
+        publish_copy(src, dst)
     result.seconds["fusion"] = time.perf_counter() - t0
     result.points = int((read_marker(cloud.parent) or {}).get("summary", {}).get("points", 0))
     result.cloud = final
