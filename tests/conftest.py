@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
 
@@ -14,3 +15,13 @@ def shared_dir() -> Path:
     if not SHARED_DIR.is_dir():
         pytest.skip(f"shared data folder not found: {SHARED_DIR}")
     return SHARED_DIR
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test: the test machine's cores are shared, and on tiny inputs
+    two threads mostly wait on each other (use with ``pytest.mark.usefixtures("one_thread")``)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

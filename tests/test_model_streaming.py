@@ -14,13 +14,7 @@ from mvsrecon.model.cost_volume import CostAccumulator, VisibilityNet, projectio
 
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These inputs are tiny: one thread avoids OpenMP barrier stalls on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _scene(num_sources: int, H: int, W: int, seed: int = 0):

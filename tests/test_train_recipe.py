@@ -19,13 +19,7 @@ from mvsrecon.train.forward import DropPath, install_drop_path, training_forward
 from mvsrecon.train.schedule import WarmupCosine, build_optimizer, build_scheduler, parameter_groups
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the test machine's cores are shared, and two threads contend badly."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ----------------------------------------------------------------------------- configs
