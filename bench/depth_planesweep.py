@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_line, status_mb  # noqa: E402
+from _common import emit, machine_line, run_child, status_mb  # noqa: E402
 
 
 def scene_case(work: Path, kind: str, seed: int, views: int, size: tuple[int, int], num_src: int,
@@ -101,7 +99,7 @@ def child(args) -> None:
     out = {"size": args.child, "sources": len(srcs), "seconds": seconds, "cpu_seconds": cpu,
            "peak_rss_mb": status_mb("VmHWM"), "stages": res.info["stages"],
            **accuracy(res.depth, res.confidence, gts[ref])}
-    print(json.dumps(out))
+    emit(out)
 
 
 def table(args) -> None:
@@ -110,15 +108,14 @@ def table(args) -> None:
 
     rows = []
     for size in args.sizes:
-        cmd = [sys.executable, __file__, "--child", size, "--work", args.work, "--threads", str(args.threads),
+        cmd = [__file__, "--child", size, "--work", args.work, "--threads", str(args.threads),
                "--sources", str(args.sources), "--views", str(args.views), "--seed", str(args.seed),
                "--upsample", str(args.upsample)]
-        env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env)
-        if p.returncode != 0:
-            print(p.stderr, file=sys.stderr)
+        r = run_child(cmd, threads=args.threads)
+        if "error" in r:
+            print(r["stderr"], file=sys.stderr)
             raise SystemExit(f"child for {size} failed")
-        rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        rows.append(r)
     up = f", rendered at 1/{args.upsample} and enlarged" if args.upsample > 1 else ""
     t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.threads} threads{up}")
     for col in ("size", "MP", "sources", "s / view", "CPU s", "peak MB", "hypotheses per stage",

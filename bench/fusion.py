@@ -30,14 +30,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_line, status_mb  # noqa: E402
+from _common import emit, machine_line, run_child, status_mb  # noqa: E402
 
 
 def child(args) -> None:
@@ -64,7 +63,7 @@ def child(args) -> None:
         run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
-    print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base}))
+    emit({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base})
 
 
 def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
@@ -145,14 +144,14 @@ def main() -> None:
         out.parent.mkdir(parents=True, exist_ok=True)
         runs = []
         for _ in range(args.repeat):
-            cmd = [sys.executable, __file__, "--child", method, "--ws", str(ws), "--out", str(out),
+            cmd = [__file__, "--child", method, "--ws", str(ws), "--out", str(out),
                    "--threads", str(args.threads), "--conf", str(args.conf), "--device", args.device,
                    "--input-type", input_type]
-            r = subprocess.run(cmd, capture_output=True, text=True)
-            if r.returncode != 0:
-                console.print(f"[red]{method} failed[/]\n{r.stderr[-2000:]}")
+            r = run_child(cmd)
+            if "error" in r:
+                console.print(f"[red]{method} failed[/]\n{r['stderr'][-2000:]}")
                 break
-            runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+            runs.append(r)
         if not runs:
             continue
         best = min(runs, key=lambda x: x["seconds"])

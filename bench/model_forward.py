@@ -19,18 +19,16 @@ omegaconf are replaced by stand-ins), the baseline to compare against on the sam
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import cpu_model as _cpu_model  # noqa: E402
-from _common import status_mb  # noqa: E402
+from _common import emit, run_child, status_mb  # noqa: E402
 
 
 def _scene(num_sources: int, height: int, width: int):
@@ -167,22 +165,18 @@ def child(args) -> None:
                baseline_mb=base_mb)
     if dev.type == "cuda":
         res["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
-    print("RESULT " + json.dumps(res), flush=True)
+    emit(res)
 
 
 def run_config(args, variant, H, W, S, policy) -> dict:
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
+    cmd = [os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
            "--width", str(W), "--num-sources", str(S), "--policy", policy, "--threads", str(args.threads),
            "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup),
            "--official-ref", args.official_ref]
     if args.amp:
         cmd += ["--amp", args.amp]
-    env = dict(os.environ, OMP_WAIT_POLICY=args.omp_wait_policy) if args.omp_wait_policy else None
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    for line in p.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[7:])
-    return dict(variant=variant, H=H, W=W, sources=S, policy=policy, error=(p.stderr.strip().splitlines() or ["?"])[-1])
+    r = run_child(cmd, env={"OMP_WAIT_POLICY": args.omp_wait_policy} if args.omp_wait_policy else None)
+    return r if "error" not in r else dict(variant=variant, H=H, W=W, sources=S, policy=policy, error=r["error"])
 
 
 def _row(r: dict) -> str:

@@ -70,7 +70,6 @@ class FusionProgress:
         self.bar: Progress | None = None
         self.task = None
         self.points = 0
-        self.skipped_marker = None
         self.skipped = False
         """True when the stage was already done with these options (nothing fused)."""
 
@@ -88,7 +87,6 @@ class FusionProgress:
             self.close()
         elif event == "skipped":
             self.skipped = True
-            self.skipped_marker = info.get("marker")
 
     def close(self) -> None:
         """Stop the bar (also when the stage failed half-way)."""
