@@ -40,11 +40,14 @@ from _common import emit, machine_line, run_child, status_mb  # noqa: E402
 
 
 def child(args) -> None:
-    """Run one method once; print one JSON line with time and memory."""
+    """Run one method once; print one JSON line with time and memory (and the start-up: the
+    imports and, for ours, numba's first-call start-up, paid once per process and timed apart)."""
     ws, out = Path(args.ws), Path(args.out)
+    t_start = time.perf_counter()
     if args.child == "pycolmap":
         import pycolmap
 
+        startup = time.perf_counter() - t_start
         base = status_mb("VmRSS")
         opts = pycolmap.StereoFusionOptions()
         opts.num_threads = args.threads
@@ -55,6 +58,11 @@ def child(args) -> None:
 
         from mvsrecon.fusion import FusionConfig, run_fusion
 
+        if args.device == "cpu":
+            from mvsrecon.fusion.kernels import warm_up
+
+            warm_up()
+        startup = time.perf_counter() - t_start
         base = status_mb("VmRSS")
         method, _, at = args.child.partition("@")
         conf = FusionConfig(method=method, conf=float(at) if at else args.conf)
@@ -63,7 +71,8 @@ def child(args) -> None:
         run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
-    emit({"seconds": seconds, "cpu_seconds": cpu, "peak_rss_mb": peak, "base_rss_mb": base})
+    emit({"seconds": seconds, "cpu_seconds": cpu, "startup_seconds": startup, "peak_rss_mb": peak,
+          "base_rss_mb": base})
 
 
 def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
@@ -158,11 +167,12 @@ def main() -> None:
         acc, comp, _, _ = point_distances(out, gt, exact_within=2 * max(taus) * gt.extent, min_views=args.min_views)
         scores = [distance_metrics(acc, comp, t * gt.extent) for t in taus]
         rows.append({"method": method, "runs": runs, "seconds": best["seconds"], "cpu_seconds": best["cpu_seconds"],
+                     "startup_seconds": min(x["startup_seconds"] for x in runs),
                      "peak_rss_mb": max(x["peak_rss_mb"] for x in runs),
                      "base_rss_mb": min(x["base_rss_mb"] for x in runs), "scores": scores})
 
     table = Table(title=f"fusion: {args.kind} scene, {args.views} views {w}x{h}, {what}, {args.threads} thread(s)")
-    for col in ("method", "time s", "CPU s", "peak RSS MB", "points", "acc mean", "acc med", "comp mean"):
+    for col in ("method", "time s", "CPU s", "start-up s", "peak RSS MB", "points", "acc mean", "acc med", "comp mean"):
         table.add_column(col, justify="right")
     for t in taus:
         table.add_column(f"P/R/F @{t * 100:g}%", justify="right")
@@ -170,7 +180,7 @@ def main() -> None:
         s0 = row["scores"][0]
         label = row["method"].replace("@", " conf ")
         table.add_row(label if row["method"] == "pycolmap" else f"ours {label}",
-                      f"{row['seconds']:.2f}", f"{row['cpu_seconds']:.2f}",
+                      f"{row['seconds']:.2f}", f"{row['cpu_seconds']:.2f}", f"{row['startup_seconds']:.2f}",
                       f"{row['peak_rss_mb']:.0f} (+{row['peak_rss_mb'] - row['base_rss_mb']:.0f})",
                       f"{s0['points']:,}", f"{s0['accuracy_mean']:.2e}", f"{s0['accuracy_median']:.2e}",
                       f"{s0['completeness_mean']:.2e}",
@@ -181,7 +191,8 @@ def main() -> None:
     seen = "any camera" if args.min_views == 1 else f"at least {args.min_views} cameras"
     console.print(f"extent {gt.extent:.3f} (tau = fraction of it); recall over the GT surface seen by {seen}; "
                   f"machine: {info}")
-    console.print("peak RSS: max resident memory of the method's process (+ above its state after imports)")
+    console.print("peak RSS: max resident memory of the method's process (+ above its state after imports); "
+                  "start-up: imports (and numba's first-call start-up for ours), once per process, not in time s")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "machine": info, "extent": gt.extent,
                                                "rows": rows}, indent=2, default=str))

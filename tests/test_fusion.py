@@ -135,15 +135,19 @@ def test_bad_options_are_input_errors():
             bad.validate()
 
 
-def test_chunking_does_not_change_the_result(tmp_path):
-    scene, _ = make_workspace(tmp_path, n=4, noise=1e-3, seed=3)
-    a, sa = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu")
-    b, sb = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", chunk=3000, cache_size=2)
+@pytest.mark.parametrize("backend", ["kernels", "torch"])
+def test_chunking_and_cache_size_do_not_change_the_result(tmp_path, backend):
+    scene, _ = make_workspace(tmp_path, n=6, noise=1e-3, seed=3)
+    conf = FusionConfig(num_sources=2)
+    a, sa = fuse_scene(conf, scene, tmp_path, device="cpu", backend=backend)
+    b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", chunk=3000, cache_size=2, backend=backend)
     assert len(a) == len(b) and np.allclose(a.xyz, b.xyz) and (a.vis_indices == b.vis_indices).all()
-    # memory: the map cache holds at most cache_size views (64x48 px, depth + conf + 7 attributes
-    # in float32, and as a source its inverse depth (float32) and smooth-block mask (bool))
-    per_view = 64 * 48 * (9 * 4 + 4 + 1)
-    assert sb.peak_cache_bytes <= 2 * per_view < sa.peak_cache_bytes
+    # memory (64x48 px views): the torch path's cache holds at most cache_size views (depth, conf
+    # and 7 attributes in float32, as a source its inverse depth and smooth-block mask); the
+    # kernels' bank a reference and its 2 sources however small cache_size is (depth, conf,
+    # signed inverse depth and 7 attributes in float32). The default holds num_sources + 2 = 4.
+    per_view, held = (64 * 48 * 10 * 4, 3) if backend == "kernels" else (64 * 48 * (9 * 4 + 4 + 1), 2)
+    assert sb.peak_cache_bytes <= held * per_view < sa.peak_cache_bytes <= 4 * per_view
 
 
 def test_vis_file_layout_is_colmaps(tmp_path):

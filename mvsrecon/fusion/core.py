@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from ..errors import InputError, WorkspaceError
 from ..geometry.consistency import DepthLookup, depth_lookup, dynamic_agreement, reproject, static_agreement
 from ..scene.model import Scene
-from .workspace import MapCache, normal_path, views_with_depth
+from .workspace import MapCache, ViewBank, normal_path, views_with_depth
 
 METHODS = ("dynamic", "static")
 
@@ -167,11 +167,25 @@ class FusedPixels:
         return np.unpackbits(self._bits[index], count=h * w).astype(bool).reshape(h, w)
 
     def mark(self, index: int, flat: np.ndarray) -> None:
+        """Set the bits of the flat pixel indices ``flat`` (M,) of view ``index``."""
         if not self.alive(index) or flat.size == 0:
             return
-        mask = self.get(index).reshape(-1)
-        mask[flat] = True
-        self._bits[index] = np.packbits(mask)
+        from .kernels import set_bits
+
+        if index not in self._bits:
+            h, w = self._shape[index]
+            self._bits[index] = np.zeros((h * w + 7) // 8, np.uint8)
+        set_bits(self._bits[index], np.ascontiguousarray(flat, dtype=np.int64))
+
+    def merge(self, index: int, mask: np.ndarray) -> None:
+        """Set the pixels where ``mask`` (H*W,) uint8 or bool is non-zero."""
+        if not self.alive(index) or not mask.any():
+            return
+        packed = np.packbits(mask.astype(bool, copy=False))
+        if index in self._bits:
+            np.bitwise_or(self._bits[index], packed, out=self._bits[index])
+        else:
+            self._bits[index] = packed
 
     def drop(self, index: int) -> None:
         self._bits.pop(index, None)
@@ -226,29 +240,41 @@ def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, coun
 
 def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: str | torch.device | None = "auto",
                chunk: int = 1 << 20, cache_size: int | None = None, dtype: torch.dtype = torch.float32,
-               progress: Callable[..., Any] | None = None,
-               threads: int | None = None) -> tuple[FusedPoints, FusionSummary]:
+               progress: Callable[..., Any] | None = None, threads: int | None = None,
+               backend: str = "auto") -> tuple[FusedPoints, FusionSummary]:
     """Fuse the depth maps of ``scene`` stored under ``root`` into one cloud.
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
     number of views held in memory (default: a reference and its sources). ``progress`` is an
     optional callback ``progress(event, **info)`` with events "start" (total), "view" (name,
-    kept, seconds) and "end" (summary). ``threads`` sets torch's CPU threads for the run (None:
-    torch's default; on a busy machine 1 is often fastest, as the ops are small). Returns the
+    kept, seconds) and "end" (summary). ``threads`` sets the CPU threads (torch's and the
+    kernels') for the run (None: the defaults, all cores). ``backend``: "kernels" (compiled CPU
+    kernels, :mod:`.kernels`), "torch" (tensor operations, any device) or "auto" (kernels on
+    the CPU, torch elsewhere); both make the same points up to float rounding. Returns the
     points and a :class:`FusionSummary`.
     """
     conf.validate()
     root = Path(root)
     t0 = time.perf_counter()
     dev = resolve_device(device)
+    if backend not in ("auto", "kernels", "torch"):
+        raise InputError(f"unknown fusion backend '{backend}'", fix="use auto, kernels or torch")
+    if backend == "auto":
+        backend = "kernels" if dev.type == "cpu" else "torch"
+    if backend == "kernels" and dev.type != "cpu":
+        raise InputError(f"the compiled fusion kernels run on the CPU, not on {dev}", fix="use --device cpu")
     if threads is not None and dev.type == "cpu":
-        previous = torch.get_num_threads()
+        import numba
+
+        previous = torch.get_num_threads(), numba.get_num_threads()
         torch.set_num_threads(max(1, int(threads)))
+        numba.set_num_threads(min(max(1, int(threads)), numba.config.NUMBA_NUM_THREADS))
         try:
             return fuse_scene(conf, scene, root, device=dev, chunk=chunk, cache_size=cache_size, dtype=dtype,
-                              progress=progress)
+                              progress=progress, backend=backend)
         finally:
-            torch.set_num_threads(previous)
+            torch.set_num_threads(previous[0])
+            numba.set_num_threads(previous[1])
     have = views_with_depth(scene, root)
     have_set = set(have)
     if not any(int(s) in have_set and int(s) != i for i in have for s, _ in scene.views[i].sources):
@@ -257,7 +283,13 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
                              "the scene needs source views (`mvsrecon prepare` computes them)")
     want_normals = all(normal_path(root, scene.views[i].name).is_file() for i in have)
     capacity = cache_size if cache_size else conf.num_sources + 2
-    cache = MapCache(scene, root, capacity=capacity, want_normals=want_normals, device=dev, dtype=dtype)
+    if backend == "kernels":
+        np_dtype = np.float64 if dtype == torch.float64 else np.float32
+        # a reference and its sources must be in the bank at once
+        store = ViewBank(scene, root, have, slots=max(capacity, conf.num_sources + 1), want_normals=want_normals,
+                         source_min_confidence=conf.conf if conf.method == "static" else None, dtype=np_dtype)
+    else:
+        store = MapCache(scene, root, capacity=capacity, want_normals=want_normals, device=dev, dtype=dtype)
     marks = FusedPixels(scene)
     summary = FusionSummary(views_without_depth=len(scene.views) - len(have), device=str(dev))
     parts: list[FusedPoints] = []
@@ -267,16 +299,13 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
         tv = time.perf_counter()
         view = scene.views[r]
         sources = [int(s) for s, _ in view.sources if int(s) in have_set and int(s) != r][:conf.num_sources]
-        ref = cache.get(r)
-        valid = ref.depth > 0
-        confident = valid & (ref.confidence >= conf.conf)
-        fused = torch.from_numpy(marks.get(r)).to(dev) if conf.mark_fused else torch.zeros_like(valid)
-        candidates = confident & ~fused
-        n_valid, n_conf, n_cand = int(valid.sum()), int(confident.sum()), int(candidates.sum())
-        kept_here = 0
-        if sources and n_cand:
-            part, kept_here = _fuse_reference(conf, scene, r, ref, sources, candidates, cache, marks, dev, dtype,
-                                              want_normals, chunk)
+        if backend == "kernels":
+            part, (n_valid, n_conf, n_cand, kept_here) = _fuse_reference_cpu(conf, scene, r, sources, store, marks,
+                                                                             chunk)
+        else:
+            part, (n_valid, n_conf, n_cand, kept_here) = _fuse_reference(conf, scene, r, sources, store, marks, dev,
+                                                                         dtype, want_normals, chunk)
+        if part is not None:
             parts.append(part)
         marks.drop(r)
         summary.views += 1
@@ -294,18 +323,27 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
     if conf.voxel:
         points = voxel_merge(points, conf.voxel)
     summary.points = len(points)
-    summary.peak_cache_bytes = cache.peak_bytes
+    summary.peak_cache_bytes = store.peak_bytes
     summary.seconds = time.perf_counter() - t0
     if progress:
         progress("end", summary=summary)
     return points, summary
 
 
-def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list[int], candidates: torch.Tensor,
-                    cache: MapCache, marks: FusedPixels, dev, dtype, want_normals: bool,
-                    chunk: int) -> tuple[FusedPoints, int]:
-    """The points of reference view ``r`` (its candidate pixels checked against ``sources``)."""
+def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int], cache: MapCache,
+                    marks: FusedPixels, dev, dtype, want_normals: bool,
+                    chunk: int) -> tuple[FusedPoints | None, tuple[int, int, int, int]]:
+    """The points of reference view ``r`` (its candidate pixels checked against ``sources``) with
+    torch operations, and the pixel counts (with depth, confident, candidates, kept)."""
     view = scene.views[r]
+    ref = cache.get(r)
+    valid = ref.depth > 0
+    confident = valid & (ref.confidence >= conf.conf)
+    fused = torch.from_numpy(marks.get(r)).to(dev) if conf.mark_fused else torch.zeros_like(valid)
+    candidates = confident & ~fused
+    counts = [int(valid.sum()), int(confident.sum()), int(candidates.sum())]
+    if not sources or not counts[2]:
+        return None, (*counts, 0)
     H, W = ref.depth.shape
     src_depth, src_lookup, src_attr, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype)
     S = len(sources)
@@ -314,7 +352,6 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
     K_inv = torch.linalg.inv(K_ref)
     R_ref_t, t_ref = T_ref[:3, :3].T, T_ref[:3, 3]
     R_src_t = T_src[:, :3, :3].transpose(1, 2)  # S,3,3
-    vis_ids = torch.tensor([r] + sources, dtype=torch.int64, device=dev)  # 1+S
     alive = [marks.alive(s) for s in sources]
     sizes = [(scene.views[s].height, scene.views[s].width) for s in sources]
     flat_depth = ref.depth.reshape(-1)
@@ -350,38 +387,120 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, ref, sources: list
             at = torch.cat([at[:, :4], R_src_t @ at[:, 4:7]], dim=1)  # S,7,K
             ref_at = torch.cat([ref_at[:4], R_ref_t @ ref_at[4:7]])  # 7,K
         mean = _masked_mean(ref_at, at, A, count)  # C,K   rgb, confidence (, normal)
-        rgb, cpt = mean[:3], mean[3]  # 3,K ; K
-        normals = None
-        if want_normals:
-            n, n_ref = mean[4:7], ref_at[4:7]  # 3,K ; 3,K
-            norm = torch.sqrt((n * n).sum(dim=0, keepdim=True))  # 1,K
-            n_ref_norm = torch.sqrt((n_ref * n_ref).sum(dim=0, keepdim=True)).clamp(min=1e-12)  # 1,K
-            n = torch.where(norm > 1e-6, n / norm.clamp(min=1e-12), n_ref / n_ref_norm)  # 3,K
-            normals = n.T.contiguous().cpu().numpy().astype(np.float32)
-        vis_mask = torch.cat([torch.ones_like(A[:1]), A])  # 1+S,K
-        vis_flat = vis_ids[torch.nonzero(vis_mask.T)[:, 1]]  # V   point after point
+        agree_np = A.cpu().numpy()  # S,K
         if conf.mark_fused:
             for j, s in enumerate(sources):
-                if not alive[j]:
-                    continue
-                sel = A[j]
-                if not bool(sel.any()):
-                    continue
-                uv = torch.round(xy[j][:, sel]).long()  # 2,M
-                h, w = sizes[j]
-                inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)
-                marks.mark(s, (uv[1, inside] * w + uv[0, inside]).cpu().numpy())
-        out.append(FusedPoints(
-            xyz=xyz.cpu().numpy().astype(np.float32),
-            rgb=rgb.T.round().clamp(0, 255).to(torch.uint8).cpu().numpy(),
-            normals=normals,
-            confidence=cpt.cpu().numpy().astype(np.float32),
-            vis_counts=(vis_mask.sum(dim=0)).cpu().numpy().astype(np.uint32),
-            vis_indices=vis_flat.cpu().numpy().astype(np.uint32),
-            origin=np.stack([np.full(k.numel(), r, np.int64), idx_k.cpu().numpy().astype(np.int64)], 1),
-        ))
+                if alive[j] and agree_np[j].any():
+                    uv = torch.round(xy[j][:, A[j]]).long()  # 2,M
+                    h, w = sizes[j]
+                    inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)
+                    marks.mark(s, (uv[1, inside] * w + uv[0, inside]).cpu().numpy())
+        out.append(_points(r, idx_k.cpu().numpy(), xyz.cpu().numpy(), mean.cpu().numpy(),
+                           ref_at[4:7].cpu().numpy() if want_normals else None, agree_np, sources))
         kept_total += int(k.numel())
-    return FusedPoints.concatenate(out, want_normals), kept_total
+    return FusedPoints.concatenate(out, want_normals), (*counts, kept_total)
+
+
+def _points(r: int, idx: np.ndarray, xyz: np.ndarray, mean: np.ndarray, ref_normal: np.ndarray | None,
+            agree: np.ndarray, sources: list[int]) -> FusedPoints:
+    """The K points kept from reference view ``r``: flat reference pixels idx (K,), world
+    positions xyz (K,3), mean attributes (C,K) (rgb, confidence, and with C = 7 the summed-up
+    world normal), the reference's own world normal (3,K) or None, agree (S,K) bool."""
+    normals = None
+    if ref_normal is not None:  # the mean normal, or the reference's where the views cancel out
+        n = mean[4:7]  # 3,K
+        norm = np.sqrt((n * n).sum(axis=0, keepdims=True))  # 1,K
+        n_ref = ref_normal / np.maximum(np.sqrt((ref_normal * ref_normal).sum(axis=0, keepdims=True)), 1e-12)
+        normals = np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), n_ref).T.astype(np.float32)  # K,3
+    vis_mask = np.concatenate([np.ones_like(agree[:1]), agree])  # 1+S,K
+    vis_ids = np.asarray([r] + list(sources), np.uint32)  # 1+S
+    K = idx.shape[0]
+    return FusedPoints(
+        xyz=np.ascontiguousarray(xyz, dtype=np.float32),
+        rgb=np.clip(np.round(mean[:3].T), 0, 255).astype(np.uint8),
+        normals=None if normals is None else np.ascontiguousarray(normals),
+        confidence=mean[3].astype(np.float32),
+        vis_counts=vis_mask.sum(axis=0).astype(np.uint32),
+        vis_indices=vis_ids[np.nonzero(vis_mask.T)[1]],  # point after point
+        origin=np.stack([np.full(K, r, np.int64), idx.astype(np.int64)], 1),
+    )
+
+
+def _relative_maps(view, src_views) -> tuple[np.ndarray, ...]:
+    """The homogeneous maps of the round trip, float64: fwd (S,3,3) and ft (S,3) take a
+    reference pixel * depth to the source's, back (S,3,3) and bt (S,3) the way back; kinv (3,3)
+    the reference's K^-1; R_src_t (S,3,3) the sources' camera-to-world rotations."""
+    K_ref, T_ref = np.asarray(view.K, np.float64), np.asarray(view.T, np.float64)
+    kinv = np.linalg.inv(K_ref)
+    K_src = np.stack([np.asarray(v.K, np.float64) for v in src_views])  # S,3,3
+    T_src = np.stack([np.asarray(v.T, np.float64) for v in src_views])  # S,4,4
+    rel = T_src @ np.linalg.inv(T_ref)  # S,4,4   reference camera -> source camera
+    R, t = rel[:, :3, :3], rel[:, :3, 3:]  # S,3,3 ; S,3,1
+    Rt = R.transpose(0, 2, 1)  # S,3,3
+    fwd = K_src @ R @ kinv  # S,3,3
+    back = K_ref @ Rt @ np.linalg.inv(K_src)  # S,3,3
+    bt = -(K_ref @ Rt @ t)[..., 0]  # S,3
+    ft = (K_src @ t)[..., 0]  # S,3
+    return fwd, ft, back, bt, kinv, T_src[:, :3, :3].transpose(0, 2, 1)
+
+
+def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[int], bank: ViewBank,
+                        marks: FusedPixels, chunk: int) -> tuple[FusedPoints | None, tuple[int, int, int, int]]:
+    """:func:`_fuse_reference` with the compiled kernel :func:`.kernels.fuse_pixels` (CPU; one
+    pass per (pixel, source) pair, the sources read in place from the bank's slots)."""
+    from . import kernels
+
+    view = scene.views[r]
+    H, W = view.height, view.width
+    slot_all = bank.load([r] + sources)
+    ref_slot, slots = int(slot_all[0]), slot_all[1:]
+    depth, confidence = bank.depth[ref_slot, :H, :W], bank.confidence[ref_slot, :H, :W]
+    valid = depth > 0
+    confident = valid & (confidence >= conf.conf)
+    candidates = confident & ~marks.get(r) if conf.mark_fused else confident
+    idx_all = np.flatnonzero(candidates)
+    counts = [int(valid.sum()), int(confident.sum()), int(idx_all.size)]
+    if not sources or not idx_all.size:
+        return None, (*counts, 0)
+    S = len(sources)
+    fwd, ft, back, bt, kinv, R_src_t = _relative_maps(view, [scene.views[s] for s in sources])
+    T_ref = np.asarray(view.T, np.float64)
+    R_ref, t_ref = T_ref[:3, :3], T_ref[:3, 3]
+    sizes = np.asarray([bank.size(s) for s in sources], np.int64)  # S,2
+    ref_attr = bank.attr[ref_slot, :H, :W]  # H,W,C
+    C = ref_attr.shape[2]
+    tiny = float(np.finfo(bank.depth.dtype).tiny)
+    dynamic = conf.method == "dynamic"
+    thr_a, thr_b = (conf.pix_base, conf.depth_base) if dynamic else (conf.max_reproj, conf.max_depth_diff)
+    alive = [conf.mark_fused and marks.alive(s) for s in sources]
+    Hm, Wm = bank.depth.shape[1:]
+    mark = np.zeros((S, Hm * Wm) if any(alive) else (0, 1), np.uint8)
+    step = max(1024, chunk // S)
+    out: list[FusedPoints] = []
+    kept_total = 0
+    for start in range(0, idx_all.size, step):
+        idx = idx_all[start:start + step]  # N
+        N = idx.size
+        keep = np.zeros(N, np.bool_)
+        agree = np.empty((N, S), np.bool_)
+        xyz = np.empty((N, 3), np.float64)
+        attr = np.empty((N, C), np.float64)
+        ref_normal = np.empty((N, 3), np.float64)
+        kernels.fuse_pixels(idx, depth, ref_attr, R_ref.T, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
+                            bank.inv, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
+                            0.01, tiny, bool(conf.average), mark, keep, agree, xyz, attr, ref_normal)
+        kept = np.flatnonzero(keep)  # K
+        if kept.size == 0:
+            continue
+        world = (xyz[kept] - t_ref) @ R_ref  # K,3   R_ref^T (X - t)
+        out.append(_points(r, idx[kept], world, attr[kept].T, ref_normal[kept].T if C == 7 else None,
+                           agree[kept].T, sources))
+        kept_total += kept.size
+    for j, s in enumerate(sources):
+        if alive[j]:
+            h, w = sizes[j]
+            marks.merge(s, mark[j, :h * w])
+    return FusedPoints.concatenate(out, C == 7), (*counts, kept_total)
 
 
 def voxel_merge(points: FusedPoints, voxel: float) -> FusedPoints:

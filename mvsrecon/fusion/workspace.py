@@ -104,7 +104,10 @@ def _resolve_image(view: View, root: Path) -> Path:
     return Path(root) / p
 
 
-def _read_view(view: View, root: Path, *, want_normals: bool, device, dtype) -> ViewMaps:
+def read_view_arrays(view: View, root: Path, *, want_normals: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The maps of one view as numpy float32 arrays: depth (H,W) (0 = invalid; NaN, inf and
+    negative values read as invalid), confidence (H,W) (ones without a confidence map) and attr
+    (H,W,C) (see :attr:`ViewMaps.attr`). FormatError when a map's size is not the view's."""
     from ..io.images import read_image
     from ..io.pfm import read_pfm
 
@@ -142,6 +145,11 @@ def _read_view(view: View, root: Path, *, want_normals: bool, device, dtype) -> 
         img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
     channels = [img.astype(np.float32), conf[..., None]] + ([normal] if normal is not None else [])
     attr = np.concatenate(channels, axis=2)  # H,W,C
+    return depth, conf, attr
+
+
+def _read_view(view: View, root: Path, *, want_normals: bool, device, dtype) -> ViewMaps:
+    depth, conf, attr = read_view_arrays(view, root, want_normals=want_normals)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)  # noqa: E731
     return ViewMaps(depth=t(depth), confidence=t(conf), attr=t(attr))
 
@@ -175,3 +183,77 @@ class MapCache:
     def note_peak(self) -> None:
         """Update ``peak_bytes`` with what the cached views hold now."""
         self.peak_bytes = max(self.peak_bytes, sum(m.nbytes for m in self._cache.values()))
+
+
+class ViewBank:
+    """The views the CPU kernels read, in a fixed number of slots of preallocated arrays.
+
+    Slot arrays are sized to the largest view: depth and confidence (B,Hm,Wm), the signed
+    inverse depth a source is read through (``DepthLookup`` in one array, see
+    :func:`.kernels.signed_inverse`; with ``source_min_confidence`` only the pixels at or above
+    that confidence) and the attributes (B,Hm,Wm,C). :meth:`load` brings a set of views into slots, reusing the least recently used
+    slots of other views, so memory is ``slots`` views however many the scene has.
+    """
+
+    def __init__(self, scene: Scene, root: Path, views: list[int], *, slots: int, want_normals: bool,
+                 source_min_confidence: float | None = None, dtype=np.float32):
+        self.scene, self.root = scene, Path(root)
+        self.want_normals = want_normals
+        self.min_conf = source_min_confidence
+        self.slots = max(1, int(slots))
+        Hm = max(scene.views[i].height for i in views)
+        Wm = max(scene.views[i].width for i in views)
+        C = 7 if want_normals else 4
+        B = self.slots
+        # np.zeros: pages are only touched as slots fill
+        self.depth = np.zeros((B, Hm, Wm), dtype)
+        self.confidence = np.zeros((B, Hm, Wm), dtype)
+        self.inv = np.zeros((B, Hm, Wm), dtype)  # signed: see kernels.signed_inverse
+        self.attr = np.zeros((B, Hm, Wm, C), dtype)
+        self._slot: OrderedDict[int, int] = OrderedDict()  # view -> slot, least recently used first
+        self.loads = 0
+        self.peak_bytes = 0
+        self._bytes_per_pixel = (3 + C) * self.depth.itemsize
+
+    def load(self, views: list[int]) -> np.ndarray:
+        """Bring ``views`` into slots (at most ``slots`` views); returns their slots (len(views),) int64."""
+        if len(set(views)) > self.slots:
+            raise ValueError(f"{len(set(views))} views do not fit in {self.slots} slots")
+        for i in views:
+            if i in self._slot:
+                self._slot.move_to_end(i)
+        out = []
+        for i in views:
+            if i not in self._slot:
+                if len(self._slot) < self.slots:
+                    slot = len(self._slot)
+                else:
+                    victim = next(v for v in self._slot if v not in views)
+                    slot = self._slot.pop(victim)
+                self._fill(slot, i)
+                self._slot[i] = slot
+            out.append(self._slot[i])
+        used = sum(self.scene.views[i].height * self.scene.views[i].width for i in self._slot)
+        self.peak_bytes = max(self.peak_bytes, used * self._bytes_per_pixel)
+        return np.asarray(out, np.int64)
+
+    def size(self, index: int) -> tuple[int, int]:
+        v = self.scene.views[index]
+        return v.height, v.width
+
+    def _fill(self, slot: int, index: int) -> None:
+        from ..geometry.consistency import depth_lookup
+        from .kernels import signed_inverse
+
+        h, w = self.size(index)
+        depth, conf, attr = read_view_arrays(self.scene.views[index], self.root, want_normals=self.want_normals)
+        if (h, w) != self.depth.shape[1:]:  # a smaller view: nothing of the slot's last view stays
+            for bank in (self.depth, self.confidence, self.inv, self.attr):
+                bank[slot] = 0
+        self.depth[slot, :h, :w] = depth
+        self.confidence[slot, :h, :w] = conf
+        self.attr[slot, :h, :w] = attr
+        src = depth if self.min_conf is None else np.where(conf >= self.min_conf, depth, 0).astype(depth.dtype)
+        inv, smooth = depth_lookup(torch.from_numpy(src).to(torch.from_numpy(self.depth[slot]).dtype)[None])
+        self.inv[slot, :h, :w] = signed_inverse(inv[0].numpy(), smooth[0].numpy())
+        self.loads += 1

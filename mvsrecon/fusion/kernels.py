@@ -1,0 +1,292 @@
+"""Compiled CPU kernels of depth-map fusion (numba).
+
+The torch path of fusion (:func:`mvsrecon.geometry.consistency.reproject`, the checks and the
+means in :mod:`mvsrecon.fusion.core`) evaluates each formula over every (pixel, source) pair of
+a chunk, one tensor operation at a time: some fifty passes over arrays of ~1M elements, each at
+memory bandwidth. :func:`fuse_pixels` does the same arithmetic (in float64 registers) in one
+pass: per reference pixel, the round trip through every source, the dynamic or static check,
+and for a kept pixel the means of position, colour, confidence and normal and the marks on the
+source pixels it consumed; parallel over blocks of reference pixels. The sources are read from
+slot banks (:class:`mvsrecon.fusion.workspace.ViewBank`), so nothing is stacked per reference.
+
+:func:`round_trip` exposes the per-pair round trip on its own (for tests against ``reproject``).
+Compiled on first use and cached on disk (``cache=True``); the first call in a process still
+pays numba's start-up (about half a second), which :func:`warm_up` lets a caller pay up front.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    # OpenMP, else numba's own pool; not TBB, whose too-old copies on many machines only warn
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+
+@njit(cache=True, inline="always")
+def _round_half_even(v):
+    """round(v) with ties to even, as torch.round."""
+    f = math.floor(v)
+    r = v - f
+    if r > 0.5:
+        return f + 1.0
+    if r < 0.5:
+        return f
+    return f + 1.0 if int(f) & 1 else f
+
+
+@njit(cache=True, inline="always")
+def _round_trip_one(xr, yr, z, fwd, ft, back, bt, j, kinv, inv, b, H, W, max_spread, tiny):
+    """One reference pixel (xr, yr) with z-depth z through source b of the banks and back.
+
+    fwd[j] (3,3), ft[j] (3,): reference homogeneous pixel * depth -> source homogeneous pixel
+    (``K_src R K_ref^-1``, ``K_src t``); back[j] (3,3), bt[j] (3,): the way back (indexed in
+    place: a slice per pair would cost an atomic reference count); kinv (3,3) the
+    reference's K^-1; inv (B,Hm,Wm) the signed inverse depths (:func:`signed_inverse`) of B
+    views, of which source b is H x W. Returns
+    (err, dd, ax, ay, X0, X1, X2): reprojection error (pixels) and relative depth difference
+    (both +inf where the round trip is invalid: behind a camera, outside the source, no depth
+    there), the source position the depth was read at, and the source's point in the reference
+    camera frame (0 where invalid). The depth is read as ``sample_depth`` reads it.
+    """
+    hx, hy = xr * z, yr * z
+    p0 = fwd[j, 0, 0] * hx + fwd[j, 0, 1] * hy + fwd[j, 0, 2] * z + ft[j, 0]
+    p1 = fwd[j, 1, 0] * hx + fwd[j, 1, 1] * hy + fwd[j, 1, 2] * z + ft[j, 1]
+    zs = fwd[j, 2, 0] * hx + fwd[j, 2, 1] * hy + fwd[j, 2, 2] * z + ft[j, 2]
+    rden = 1.0 / max(zs, 1e-12)
+    x = p0 * rden
+    y = p1 * rden
+    if not zs > 0.0:
+        return np.inf, np.inf, x, y, 0.0, 0.0, 0.0
+    iv = 0.0
+    ax, ay = x, y
+    fast = False
+    if H > 1 and W > 1 and x >= 0.0 and x <= W - 1 and y >= 0.0 and y <= H - 1:
+        x0 = min(int(math.floor(x)), W - 2)
+        y0 = min(int(math.floor(y)), H - 2)
+        v00 = np.float64(inv[b, y0, x0])
+        if v00 > 0.0:  # a smooth block: four valid corners that agree, plain bilinear
+            fx, fy = x - x0, y - y0
+            iv = ((1.0 - fx) * (1.0 - fy) * v00 + fx * (1.0 - fy) * abs(inv[b, y0, x0 + 1])
+                  + (1.0 - fx) * fy * abs(inv[b, y0 + 1, x0]) + fx * fy * abs(inv[b, y0 + 1, x0 + 1]))
+            fast = True
+    if not fast and x > -0.5 and x < W - 0.5 and y > -0.5 and y < H - 0.5:
+        # the corners that agree with the nearest pixel (edges, holes, outliers, borders)
+        x0f, y0f = math.floor(x), math.floor(y)
+        fx, fy = x - x0f, y - y0f
+        k = int(_round_half_even(x) - x0f) + 2 * int(_round_half_even(y) - y0f)
+        cxk = int(x0f) + (k & 1)
+        cyk = int(y0f) + (k >> 1)
+        anchor = 0.0
+        if cxk >= 0 and cxk <= W - 1 and cyk >= 0 and cyk <= H - 1:
+            anchor = abs(np.float64(inv[b, cyk, cxk]))
+        if anchor > 0.0:
+            tot, sv, sx, sy = 0.0, 0.0, 0.0, 0.0
+            for c in range(4):
+                cx = int(x0f) + (c & 1)
+                cy = int(y0f) + (c >> 1)
+                if cx < 0 or cx > W - 1 or cy < 0 or cy > H - 1:
+                    continue
+                v = abs(np.float64(inv[b, cy, cx]))
+                if not (v > 0.0 and abs(v - anchor) <= max_spread * anchor):
+                    continue
+                w = (fx if c & 1 else 1.0 - fx) * (fy if c >> 1 else 1.0 - fy)
+                tot += w
+                sv += w * v
+                sx += w * cx
+                sy += w * cy
+            if tot > 0.0:
+                rt = 1.0 / max(tot, tiny)
+                iv = sv * rt
+                ax, ay = sx * rt, sy * rt
+    if not iv > 0.0:
+        return np.inf, np.inf, ax, ay, 0.0, 0.0, 0.0
+    ds = 1.0 / max(iv, tiny)
+    sx_, sy_ = ax * ds, ay * ds
+    q0 = back[j, 0, 0] * sx_ + back[j, 0, 1] * sy_ + back[j, 0, 2] * ds + bt[j, 0]
+    q1 = back[j, 1, 0] * sx_ + back[j, 1, 1] * sy_ + back[j, 1, 2] * ds + bt[j, 1]
+    q2 = back[j, 2, 0] * sx_ + back[j, 2, 1] * sy_ + back[j, 2, 2] * ds + bt[j, 2]
+    if not q2 > 0.0:
+        return np.inf, np.inf, ax, ay, 0.0, 0.0, 0.0
+    X0 = kinv[0, 0] * q0 + kinv[0, 1] * q1 + kinv[0, 2] * q2
+    X1 = kinv[1, 0] * q0 + kinv[1, 1] * q1 + kinv[1, 2] * q2
+    X2 = kinv[2, 0] * q0 + kinv[2, 1] * q1 + kinv[2, 2] * q2
+    rb = 1.0 / max(q2, 1e-12)
+    ex, ey = q0 * rb - xr, q1 * rb - yr
+    return math.sqrt(ex * ex + ey * ey), abs(q2 - z) / z, ax, ay, X0, X1, X2
+
+
+@njit(cache=True, parallel=True)
+def round_trip(px, py, d, fwd, ft, back, bt, kinv, inv, smooth, max_spread, tiny, at_out, pt_out, err_out, dd_out):
+    """Reference pixels (px, py) (N,) with z-depths d (N,) through one source and back (what
+    :func:`fuse_pixels` does per pair, with the same outputs as ``geometry.consistency.reproject``).
+
+    fwd, ft, back, bt, kinv as in :func:`_round_trip_one`; inv (H,W), smooth (H-1,W-1) the
+    source's inverse depth and smooth blocks. Writes at_out (2,N), pt_out (3,N), err_out (N,),
+    dd_out (N,).
+    """
+    H, W = inv.shape
+    inv3 = np.empty((1, H, W), inv.dtype)
+    inv3[0] = inv
+    for y in range(smooth.shape[0]):
+        for x in range(smooth.shape[1]):
+            if not smooth[y, x]:
+                inv3[0, y, x] = -inv[y, x]
+    inv3[0, :, W - 1] = -inv[:, W - 1]
+    inv3[0, H - 1, :] = -inv[H - 1, :]
+    fwd3, back3 = fwd.reshape((1, 3, 3)), back.reshape((1, 3, 3))
+    ft2, bt2 = ft.reshape((1, 3)), bt.reshape((1, 3))
+    for n in prange(d.shape[0]):
+        e, q, ax, ay, X0, X1, X2 = _round_trip_one(np.float64(px[n]), np.float64(py[n]), np.float64(d[n]), fwd3, ft2,
+                                                   back3, bt2, 0, kinv, inv3, 0, H, W, max_spread, tiny)
+        err_out[n], dd_out[n] = e, q
+        at_out[0, n], at_out[1, n] = ax, ay
+        pt_out[0, n], pt_out[1, n], pt_out[2, n] = X0, X1, X2
+
+
+@njit(cache=True, parallel=True)
+def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, back, bt, rot_src,
+                inv, attr, dynamic, thr_a, thr_b, min_views, max_spread, tiny, average,
+                mark, keep, agree, xyz, attr_out, ref_normal):
+    """Check and fuse N reference pixels against S sources in one pass per (pixel, source) pair.
+
+    idx (N,) flat reference pixels (y * W + x) with depth ref_depth (H,W) and attributes
+    ref_attr (H,W,C); rot_ref (3,3) the reference's camera-to-world rotation, kinv (3,3) its
+    K^-1. Source j is slot slots[j] of the banks inv (B,Hm,Wm) (signed inverse depth, see
+    :func:`signed_inverse`) and attr (B,Hm,Wm,C), of
+    size sizes[j] = (H_j, W_j), with maps fwd, ft, back, bt (S,...) as in
+    :func:`_round_trip_one` and camera-to-world rotation rot_src[j]. The check is dynamic
+    (a source agrees at level m when ``max(err * thr_a, dd * thr_b) < m``; kept when for some m
+    in 2..S at least m sources agree at level m; ``agree``: at level S) or static (agrees when
+    ``err < thr_a`` and ``dd < thr_b``; kept when at least min_views agree).
+
+    Writes keep (N,) bool and, for the kept pixels: agree (N,S) bool; xyz (N,3) the point in
+    the reference camera frame (mean over the reference and the agreeing sources when
+    ``average``); attr_out (N,C) the mean attributes (rgb, confidence, and with C = 7 the
+    normal, in world); ref_normal (N,3) the reference's own world normal (C = 7). mark (S,Hm*Wm)
+    uint8: 1 at each agreeing source pixel (nearest to where its depth was read; mark.shape[0]
+    == 0: no marking).
+    """
+    N = idx.shape[0]
+    S = slots.shape[0]
+    C = ref_attr.shape[2]
+    W_ref = ref_depth.shape[1]
+    top = S
+    block = 512
+    for blk in prange((N + block - 1) // block):
+        lo, hi = blk * block, min(N, (blk + 1) * block)
+        level = np.empty((hi - lo, S))
+        at = np.empty((hi - lo, S, 2))
+        pt = np.empty((hi - lo, S, 3))
+        acc = np.empty(C)
+        # sources outer, pixels inner: one source's maps at a time in the cache
+        for j in range(S):
+            for n in range(lo, hi):
+                yr = idx[n] // W_ref
+                xr = idx[n] - yr * W_ref
+                e, q, ax, ay, X0, X1, X2 = _round_trip_one(np.float64(xr), np.float64(yr),
+                                                           np.float64(ref_depth[yr, xr]), fwd, ft, back, bt, j,
+                                                           kinv, inv, slots[j], sizes[j, 0], sizes[j, 1],
+                                                           max_spread, tiny)
+                i = n - lo
+                if dynamic:
+                    level[i, j] = max(e * thr_a, q * thr_b)
+                else:
+                    level[i, j] = 0.0 if (e < thr_a and q < thr_b) else np.inf
+                at[i, j, 0], at[i, j, 1] = ax, ay
+                pt[i, j, 0], pt[i, j, 1], pt[i, j, 2] = X0, X1, X2
+        for n in range(lo, hi):
+            i = n - lo
+            yr = idx[n] // W_ref
+            xr = idx[n] - yr * W_ref
+            z = np.float64(ref_depth[yr, xr])
+            ok = False
+            if dynamic:
+                for m in range(2, top + 1):
+                    count = 0
+                    for j in range(S):
+                        if level[i, j] < m:
+                            count += 1
+                    if count >= m:
+                        ok = True
+                        break
+                bar = top
+            else:
+                count = 0
+                for j in range(S):
+                    if level[i, j] < 1.0:
+                        count += 1
+                ok = count >= min_views
+                bar = 1.0
+            keep[n] = ok
+            if not ok:
+                continue
+            # the reference's own point and attributes, then every agreeing source's
+            X0 = kinv[0, 0] * xr * z + kinv[0, 1] * yr * z + kinv[0, 2] * z
+            X1 = kinv[1, 0] * xr * z + kinv[1, 1] * yr * z + kinv[1, 2] * z
+            X2 = kinv[2, 0] * xr * z + kinv[2, 1] * yr * z + kinv[2, 2] * z
+            s0, s1, s2 = X0, X1, X2
+            for c in range(4):
+                acc[c] = ref_attr[yr, xr, c]
+            if C == 7:
+                n0, n1, n2 = ref_attr[yr, xr, 4], ref_attr[yr, xr, 5], ref_attr[yr, xr, 6]
+                for c in range(3):
+                    acc[4 + c] = rot_ref[c, 0] * n0 + rot_ref[c, 1] * n1 + rot_ref[c, 2] * n2
+                    ref_normal[n, c] = acc[4 + c]
+            count_v = 1.0
+            for j in range(S):
+                a = level[i, j] < bar
+                agree[n, j] = a
+                if not a:
+                    continue
+                count_v += 1.0
+                s0 += pt[i, j, 0]
+                s1 += pt[i, j, 1]
+                s2 += pt[i, j, 2]
+                H, W, b = sizes[j, 0], sizes[j, 1], slots[j]
+                xn, yn = _round_half_even(at[i, j, 0]), _round_half_even(at[i, j, 1])
+                if mark.shape[0] and xn >= 0 and xn <= W - 1 and yn >= 0 and yn <= H - 1:
+                    mark[j, int(yn) * W + int(xn)] = 1
+                xi = int(min(max(xn, 0.0), W - 1.0))
+                yi = int(min(max(yn, 0.0), H - 1.0))
+                for c in range(4):
+                    acc[c] += attr[b, yi, xi, c]
+                if C == 7:
+                    n0, n1, n2 = attr[b, yi, xi, 4], attr[b, yi, xi, 5], attr[b, yi, xi, 6]
+                    for c in range(3):
+                        acc[4 + c] += rot_src[j, c, 0] * n0 + rot_src[j, c, 1] * n1 + rot_src[j, c, 2] * n2
+            if average:
+                xyz[n, 0], xyz[n, 1], xyz[n, 2] = s0 / count_v, s1 / count_v, s2 / count_v
+            else:
+                xyz[n, 0], xyz[n, 1], xyz[n, 2] = X0, X1, X2
+            for c in range(C):
+                attr_out[n, c] = acc[c] / count_v
+
+
+def signed_inverse(inv: np.ndarray, smooth: np.ndarray) -> np.ndarray:
+    """inv (H,W) inverse depth (0 = invalid), smooth (H-1,W-1) bool its smooth 2x2 blocks (see
+    ``DepthLookup``) -> (H,W) the inverse depth, negated where the block with that top-left pixel
+    is not smooth (or does not exist: last row and column). One array instead of two, so the
+    kernel's fast path reads one cache line less: its sign says whether plain bilinear applies."""
+    out = -inv
+    h, w = smooth.shape
+    out[:h, :w] = np.where(smooth, inv[:h, :w], -inv[:h, :w])
+    return out
+
+
+@njit(cache=True)
+def set_bits(bits, flat):
+    """Set bits ``flat`` (M,) int64 of the packed bit array ``bits`` (uint8, np.packbits order:
+    the most significant bit of byte i is bit 8 * i)."""
+    for i in range(flat.shape[0]):
+        f = flat[i]
+        bits[f >> 3] |= np.uint8(128 >> (f & 7))
+
+
+def warm_up() -> None:
+    """Load numba's machinery and the cached kernels (the first call's start-up cost)."""
+    set_bits(np.zeros(1, np.uint8), np.zeros(1, np.int64))

@@ -1,0 +1,163 @@
+"""The compiled CPU kernels of fusion against the torch path they replace on the CPU: the per-pair
+round trip against ``reproject``, whole fusions of both backends against each other, and the
+small pieces (signed inverse depth, bit marks, the view bank) by hand."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
+from mvsrecon.fusion import FusionConfig, fuse_scene
+from mvsrecon.fusion import kernels
+from mvsrecon.fusion.core import FusedPixels, _relative_maps
+from mvsrecon.fusion.workspace import ViewBank, load_scene
+from mvsrecon.geometry.consistency import depth_lookup, reproject
+from mvsrecon.scene.model import View
+
+
+def _view(cx: float, *, yaw: float = 0.0, w: int = 40, h: int = 30, name: str = "v") -> View:
+    K = np.array([[36.0, 0, (w - 1) / 2], [0, 36.0, (h - 1) / 2], [0, 0, 1]])
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.array([cx, 0.0, 0.0])
+    return View(name=name, image_path=f"{name}.png", width=w, height=h, K=K, T=T)
+
+
+def _rough_depth(h: int, w: int, seed: int) -> np.ndarray:
+    """A tilted plane with a step edge, holes and outlier pixels: every branch of the depth read."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w]
+    d = 3.0 + 0.02 * x + 0.01 * y
+    d[:, w // 2:] *= 0.8  # a depth edge
+    d[rng.random((h, w)) < 0.05] = 0.0  # holes
+    out = rng.random((h, w)) < 0.05
+    d[out] *= rng.uniform(0.5, 1.5, out.sum())  # outliers
+    return d
+
+
+def test_round_trip_matches_reproject():
+    ref, src = _view(0.0), _view(0.4, yaw=0.05, w=44, h=28)
+    d_ref = _rough_depth(ref.height, ref.width, seed=1)
+    d_src = _rough_depth(src.height, src.width, seed=2)
+    yy, xx = np.nonzero(d_ref > 0)
+    d = d_ref[yy, xx]
+    # torch, float64
+    t64 = lambda a: torch.tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
+    lookup = depth_lookup(t64(d_src)[None])
+    rep = reproject(t64(d), t64(np.stack([xx, yy])), t64(ref.K), t64(ref.T), t64(d_src)[None], t64(src.K)[None],
+                    t64(src.T)[None], src_lookup=lookup)
+    # kernel, float64
+    fwd, ft, back, bt, kinv, _ = _relative_maps(ref, [src])
+    N = d.size
+    at, pt = np.empty((2, N)), np.empty((3, N))
+    err, dd = np.empty(N), np.empty(N)
+    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, fwd[0], ft[0], back[0], bt[0], kinv,
+                       lookup.inv[0].numpy(), lookup.smooth[0].numpy(), 0.01, float(np.finfo(np.float64).tiny),
+                       at, pt, err, dd)
+    valid = rep.valid[0].numpy()
+    assert 0.3 < valid.mean() < 0.95  # both valid and invalid pairs are exercised
+    assert (np.isfinite(err) == valid).all()
+    assert np.allclose(err[valid], rep.reproj_error[0].numpy()[valid], rtol=1e-9, atol=1e-9)
+    assert np.allclose(dd[valid], rep.depth_diff[0].numpy()[valid], rtol=1e-9, atol=1e-12)
+    assert np.allclose(at[:, valid], rep.src_at[0].numpy()[:, valid], atol=1e-9)
+    assert np.allclose(pt[:, valid], rep.src_points[0].numpy()[:, valid], rtol=1e-9, atol=1e-9)
+    # the robust read moved some positions off the landing point (edges, holes, outliers)
+    moved = np.abs(at[:, valid] - rep.src_xy[0].numpy()[:, valid]).max(axis=0) > 1e-6
+    assert moved.any() and not moved.all()
+
+
+def test_signed_inverse_by_hand():
+    inv = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [2.0, 1.0, 1.0]])
+    smooth = depth_lookup(torch.tensor(1 / np.where(inv > 0, inv, np.inf))[None]).smooth[0].numpy()
+    # blocks: (0,0) smooth; (0,1) has a hole; (1,0) has 2.0 vs 1.0; (1,1) smooth
+    assert smooth.tolist() == [[True, False], [False, True]]
+    got = kernels.signed_inverse(inv, smooth)
+    assert got.tolist() == [[1.0, -1.0, -0.0], [-1.0, 1.0, -1.0], [-2.0, -1.0, -1.0]]
+
+
+def test_set_bits_matches_packbits():
+    rng = np.random.default_rng(0)
+    flat = rng.choice(1001, 300, replace=False)
+    bits = np.zeros((1001 + 7) // 8, np.uint8)
+    kernels.set_bits(bits, flat.astype(np.int64))
+    mask = np.zeros(1001, bool)
+    mask[flat] = True
+    assert (bits == np.packbits(mask)).all()
+
+
+def test_fused_pixels_mark_and_merge():
+    views = [_view(0.0, w=5, h=3, name="a"), _view(1.0, w=5, h=3, name="b")]
+    from mvsrecon.scene.model import Scene
+
+    marks = FusedPixels(Scene(views=views))
+    marks.mark(0, np.array([0, 7]))
+    m = np.zeros(15, np.uint8)
+    m[[7, 14]] = 1
+    marks.merge(0, m)
+    assert np.flatnonzero(marks.get(0)).tolist() == [0, 7, 14]
+    marks.drop(1)
+    marks.merge(1, m)  # a view already used as reference takes no marks
+    assert not marks.get(1).any()
+
+
+@pytest.mark.parametrize("method", ["dynamic", "static"])
+def test_backends_make_the_same_points(tmp_path, method):
+    scene, _ = make_workspace(tmp_path, n=6, noise=2e-3, outliers=0.1, seed=5, confidence="noise")
+    conf = FusionConfig(method=method, conf=0.3)
+    a, sa = fuse_scene(conf, scene, tmp_path, device="cpu", backend="kernels")
+    b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", backend="torch")
+    assert len(a) > 1000 and sa.pixels == sb.pixels and sa.low_confidence == sb.low_confidence
+    # the same pixels are kept, up to float rounding at a threshold (float64 kernel vs float32 torch)
+    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
+    ka, kb = key(a), key(b)
+    common, ia, ib = np.intersect1d(ka, kb, return_indices=True)
+    assert len(common) >= 0.999 * max(len(a), len(b))
+    # ... from the same views (a source at a threshold may differ), and then the same means
+    # (but for a pixel read across a rounding tie: the nearest source pixel of a position at .5)
+    same = a.vis_counts[ia] == b.vis_counts[ib]
+    assert same.mean() > 0.995
+    ia, ib = ia[same], ib[same]
+    assert np.allclose(a.xyz[ia], b.xyz[ib], atol=1e-4)
+    assert (np.abs(a.rgb[ia].astype(int) - b.rgb[ib]).max(axis=1) <= 1).mean() > 0.999
+    assert (np.abs(a.confidence[ia] - b.confidence[ib]) < 1e-5).mean() > 0.999
+    assert (np.abs(a.normals[ia] - b.normals[ib]).max(axis=1) < 1e-5).mean() > 0.999
+
+
+def test_backends_agree_on_a_rendered_scene(tmp_path):
+    """Edges, occlusions and outliers of a rendered scene (the plane workspace has none)."""
+    from mvsrecon.fusion.gt_workspace import gt_depth_workspace
+    from mvsrecon.synthetic import render_synthetic
+
+    render_synthetic(tmp_path / "scene", seed=2, views=5, size=(96, 72), progress=False)
+    gt_depth_workspace(tmp_path / "scene", tmp_path / "ws", noise=5e-4, outliers=0.05, seed=1)
+    scene = load_scene(tmp_path / "ws")
+    a, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="kernels")
+    b, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="torch")
+    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
+    common, ia, ib = np.intersect1d(key(a), key(b), return_indices=True)
+    assert len(a) > 2000 and len(common) >= 0.995 * max(len(a), len(b))
+    assert np.median(np.abs(a.xyz[ia] - b.xyz[ib])) < 1e-5
+
+
+def test_view_bank_keeps_what_is_asked_and_reuses_the_oldest_slot(tmp_path):
+    scene, _ = make_workspace(tmp_path, n=5)
+    bank = ViewBank(scene, tmp_path, list(range(5)), slots=3, want_normals=True)
+    assert bank.load([0, 1, 2]).tolist() == [0, 1, 2] and bank.loads == 3
+    assert bank.load([2, 0]).tolist() == [2, 0] and bank.loads == 3  # cached: nothing read
+    # view 3 takes the least recently used slot that is not asked for (view 1's)
+    assert bank.load([3, 0]).tolist() == [1, 0] and bank.loads == 4
+    v = scene.views[3]
+    from mvsrecon.io.pfm import read_pfm
+
+    depth = read_pfm(tmp_path / "depth" / f"{v.name}.pfm")
+    assert np.array_equal(bank.depth[1, :v.height, :v.width], depth)
+    assert np.allclose(np.abs(bank.inv[1]), 1 / depth)
+    with pytest.raises(ValueError):
+        bank.load([0, 1, 2, 3])
+    assert bank.peak_bytes == 3 * v.height * v.width * 10 * 4
+    json.dumps(bank.peak_bytes)  # a plain int for stage.json
