@@ -305,8 +305,7 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
         else:
             part, (n_valid, n_conf, n_cand, kept_here) = _fuse_reference(conf, scene, r, sources, store, marks, dev,
                                                                          dtype, want_normals, chunk)
-        if part is not None:
-            parts.append(part)
+        parts += part
         marks.drop(r)
         summary.views += 1
         summary.pixels += n_valid
@@ -332,9 +331,10 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
 
 def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int], cache: MapCache,
                     marks: FusedPixels, dev, dtype, want_normals: bool,
-                    chunk: int) -> tuple[FusedPoints | None, tuple[int, int, int, int]]:
+                    chunk: int) -> tuple[list[FusedPoints], tuple[int, int, int, int]]:
     """The points of reference view ``r`` (its candidate pixels checked against ``sources``) with
-    torch operations, and the pixel counts (with depth, confident, candidates, kept)."""
+    torch operations, one part per chunk, and the pixel counts (with depth, confident,
+    candidates, kept)."""
     view = scene.views[r]
     ref = cache.get(r)
     valid = ref.depth > 0
@@ -343,7 +343,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int]
     candidates = confident & ~fused
     counts = [int(valid.sum()), int(confident.sum()), int(candidates.sum())]
     if not sources or not counts[2]:
-        return None, (*counts, 0)
+        return [], (*counts, 0)
     H, W = ref.depth.shape
     src_depth, src_lookup, src_attr, K_src, T_src = _stack_sources(cache, scene, sources, conf, dev, dtype)
     S = len(sources)
@@ -395,33 +395,34 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int]
                     h, w = sizes[j]
                     inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)
                     marks.mark(s, (uv[1, inside] * w + uv[0, inside]).cpu().numpy())
-        out.append(_points(r, idx_k.cpu().numpy(), xyz.cpu().numpy(), mean.cpu().numpy(),
-                           ref_at[4:7].cpu().numpy() if want_normals else None, agree_np, sources))
+        out.append(_points(r, idx_k.cpu().numpy(), xyz.cpu().numpy(), mean.T.cpu().numpy(),
+                           ref_at[4:7].T.cpu().numpy() if want_normals else None, agree_np.T, sources))
         kept_total += int(k.numel())
-    return FusedPoints.concatenate(out, want_normals), (*counts, kept_total)
+    return out, (*counts, kept_total)
 
 
 def _points(r: int, idx: np.ndarray, xyz: np.ndarray, mean: np.ndarray, ref_normal: np.ndarray | None,
             agree: np.ndarray, sources: list[int]) -> FusedPoints:
     """The K points kept from reference view ``r``: flat reference pixels idx (K,), world
-    positions xyz (K,3), mean attributes (C,K) (rgb, confidence, and with C = 7 the summed-up
-    world normal), the reference's own world normal (3,K) or None, agree (S,K) bool."""
+    positions xyz (K,3), mean attributes (K,C) (rgb, confidence, and with C = 7 the summed-up
+    world normal), the reference's own world normal (K,3) or None, agree (K,S) bool."""
+    K = idx.shape[0]
     normals = None
     if ref_normal is not None:  # the mean normal, or the reference's where the views cancel out
-        n = mean[4:7]  # 3,K
-        norm = np.sqrt((n * n).sum(axis=0, keepdims=True))  # 1,K
-        n_ref = ref_normal / np.maximum(np.sqrt((ref_normal * ref_normal).sum(axis=0, keepdims=True)), 1e-12)
-        normals = np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), n_ref).T.astype(np.float32)  # K,3
-    vis_mask = np.concatenate([np.ones_like(agree[:1]), agree])  # 1+S,K
+        n = mean[:, 4:7]  # K,3
+        norm = np.sqrt((n * n).sum(axis=1, keepdims=True))  # K,1
+        n_ref = ref_normal / np.maximum(np.sqrt((ref_normal * ref_normal).sum(axis=1, keepdims=True)), 1e-12)
+        normals = np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), n_ref).astype(np.float32)  # K,3
+    vis_mask = np.ones((K, 1 + agree.shape[1]), np.bool_)  # K,1+S   the reference, then the sources
+    vis_mask[:, 1:] = agree
     vis_ids = np.asarray([r] + list(sources), np.uint32)  # 1+S
-    K = idx.shape[0]
     return FusedPoints(
         xyz=np.ascontiguousarray(xyz, dtype=np.float32),
-        rgb=np.clip(np.round(mean[:3].T), 0, 255).astype(np.uint8),
-        normals=None if normals is None else np.ascontiguousarray(normals),
-        confidence=mean[3].astype(np.float32),
-        vis_counts=vis_mask.sum(axis=0).astype(np.uint32),
-        vis_indices=vis_ids[np.nonzero(vis_mask.T)[1]],  # point after point
+        rgb=np.clip(np.round(mean[:, :3]), 0, 255).astype(np.uint8),
+        normals=normals,
+        confidence=mean[:, 3].astype(np.float32),
+        vis_counts=vis_mask.sum(axis=1).astype(np.uint32),
+        vis_indices=vis_ids[np.nonzero(vis_mask)[1]],  # point after point
         origin=np.stack([np.full(K, r, np.int64), idx.astype(np.int64)], 1),
     )
 
@@ -441,11 +442,11 @@ def _relative_maps(view, src_views) -> tuple[np.ndarray, ...]:
     back = K_ref @ Rt @ np.linalg.inv(K_src)  # S,3,3
     bt = -(K_ref @ Rt @ t)[..., 0]  # S,3
     ft = (K_src @ t)[..., 0]  # S,3
-    return fwd, ft, back, bt, kinv, T_src[:, :3, :3].transpose(0, 2, 1)
+    return fwd, ft, back, bt, kinv, np.ascontiguousarray(T_src[:, :3, :3].transpose(0, 2, 1))
 
 
 def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[int], bank: ViewBank,
-                        marks: FusedPixels, chunk: int) -> tuple[FusedPoints | None, tuple[int, int, int, int]]:
+                        marks: FusedPixels, chunk: int) -> tuple[list[FusedPoints], tuple[int, int, int, int]]:
     """:func:`_fuse_reference` with the compiled kernel :func:`.kernels.fuse_pixels` (CPU; one
     pass per (pixel, source) pair, the sources read in place from the bank's slots)."""
     from . import kernels
@@ -461,11 +462,11 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
     idx_all = np.flatnonzero(candidates)
     counts = [int(valid.sum()), int(confident.sum()), int(idx_all.size)]
     if not sources or not idx_all.size:
-        return None, (*counts, 0)
+        return [], (*counts, 0)
     S = len(sources)
     fwd, ft, back, bt, kinv, R_src_t = _relative_maps(view, [scene.views[s] for s in sources])
     T_ref = np.asarray(view.T, np.float64)
-    R_ref, t_ref = T_ref[:3, :3], T_ref[:3, 3]
+    R_ref_t, t_ref = np.ascontiguousarray(T_ref[:3, :3].T), T_ref[:3, 3].copy()  # camera-to-world rotation
     sizes = np.asarray([bank.size(s) for s in sources], np.int64)  # S,2
     ref_attr = bank.attr[ref_slot, :H, :W]  # H,W,C
     C = ref_attr.shape[2]
@@ -475,6 +476,7 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
     alive = [conf.mark_fused and marks.alive(s) for s in sources]
     Hm, Wm = bank.depth.shape[1:]
     mark = np.zeros((S, Hm * Wm) if any(alive) else (0, 1), np.uint8)
+    view_ids = np.asarray([r] + sources, np.int64)  # 1+S
     step = max(1024, chunk // S)
     out: list[FusedPoints] = []
     kept_total = 0
@@ -486,21 +488,29 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
         xyz = np.empty((N, 3), np.float64)
         attr = np.empty((N, C), np.float64)
         ref_normal = np.empty((N, 3), np.float64)
-        kernels.fuse_pixels(idx, depth, ref_attr, R_ref.T, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
+        kernels.fuse_pixels(idx, depth, ref_attr, R_ref_t, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
                             bank.inv, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
                             0.01, tiny, bool(conf.average), mark, keep, agree, xyz, attr, ref_normal)
-        kept = np.flatnonzero(keep)  # K
-        if kept.size == 0:
+        K = int(keep.sum())
+        if K == 0:
             continue
-        world = (xyz[kept] - t_ref) @ R_ref  # K,3   R_ref^T (X - t)
-        out.append(_points(r, idx[kept], world, attr[kept].T, ref_normal[kept].T if C == 7 else None,
-                           agree[kept].T, sources))
-        kept_total += kept.size
+        V = K + int(agree[keep].sum())
+        pts = FusedPoints(xyz=np.empty((K, 3), np.float32), rgb=np.empty((K, 3), np.uint8),
+                          normals=np.empty((K, 3), np.float32) if C == 7 else None,
+                          confidence=np.empty(K, np.float32), vis_counts=np.empty(K, np.uint32),
+                          vis_indices=np.empty(V, np.uint32), origin=np.full((K, 2), r, np.int64))
+        pixel = np.empty(K, np.int64)
+        kernels.emit_points(keep, idx, xyz, attr, ref_normal, agree, R_ref_t, t_ref, view_ids, pts.xyz, pts.rgb,
+                            pts.normals if C == 7 else np.empty((0, 3), np.float32), pts.confidence,
+                            pts.vis_counts, pts.vis_indices, pixel)
+        pts.origin[:, 1] = pixel
+        out.append(pts)
+        kept_total += K
     for j, s in enumerate(sources):
         if alive[j]:
             h, w = sizes[j]
             marks.merge(s, mark[j, :h * w])
-    return FusedPoints.concatenate(out, C == 7), (*counts, kept_total)
+    return out, (*counts, kept_total)
 
 
 def voxel_merge(points: FusedPoints, voxel: float) -> FusedPoints:

@@ -175,96 +175,135 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
     S = slots.shape[0]
     C = ref_attr.shape[2]
     W_ref = ref_depth.shape[1]
-    top = S
+    bar = np.float64(S) if dynamic else 1.0  # a pair agrees when its level is below this
     block = 512
     for blk in prange((N + block - 1) // block):
         lo, hi = blk * block, min(N, (blk + 1) * block)
-        level = np.empty((hi - lo, S))
-        at = np.empty((hi - lo, S, 2))
-        pt = np.empty((hi - lo, S, 3))
-        acc = np.empty(C)
-        # sources outer, pixels inner: one source's maps at a time in the cache
+        P = hi - lo
+        level = np.empty((P, S))
+        where = np.empty((P, S), np.int64)  # the agreeing source pixel to mark, or -1
+        sums = np.zeros((P, 3 + C))  # the agreeing sources' points and attributes
+        count = np.ones(P)  # the reference and its agreeing sources
+        hist = np.zeros(S + 2, np.int64)
+        # sources outer, pixels inner: one source's maps at a time in the cache, and the
+        # agreeing pairs' contributions read while they are
         for j in range(S):
+            H, W, b = sizes[j, 0], sizes[j, 1], slots[j]
             for n in range(lo, hi):
+                i = n - lo
                 yr = idx[n] // W_ref
                 xr = idx[n] - yr * W_ref
                 e, q, ax, ay, X0, X1, X2 = _round_trip_one(np.float64(xr), np.float64(yr),
                                                            np.float64(ref_depth[yr, xr]), fwd, ft, back, bt, j,
-                                                           kinv, inv, slots[j], sizes[j, 0], sizes[j, 1],
-                                                           max_spread, tiny)
-                i = n - lo
-                if dynamic:
-                    level[i, j] = max(e * thr_a, q * thr_b)
-                else:
-                    level[i, j] = 0.0 if (e < thr_a and q < thr_b) else np.inf
-                at[i, j, 0], at[i, j, 1] = ax, ay
-                pt[i, j, 0], pt[i, j, 1], pt[i, j, 2] = X0, X1, X2
-        for n in range(lo, hi):
-            i = n - lo
-            yr = idx[n] // W_ref
-            xr = idx[n] - yr * W_ref
-            z = np.float64(ref_depth[yr, xr])
-            ok = False
-            if dynamic:
-                for m in range(2, top + 1):
-                    count = 0
-                    for j in range(S):
-                        if level[i, j] < m:
-                            count += 1
-                    if count >= m:
-                        ok = True
-                        break
-                bar = top
-            else:
-                count = 0
-                for j in range(S):
-                    if level[i, j] < 1.0:
-                        count += 1
-                ok = count >= min_views
-                bar = 1.0
-            keep[n] = ok
-            if not ok:
-                continue
-            # the reference's own point and attributes, then every agreeing source's
-            X0 = kinv[0, 0] * xr * z + kinv[0, 1] * yr * z + kinv[0, 2] * z
-            X1 = kinv[1, 0] * xr * z + kinv[1, 1] * yr * z + kinv[1, 2] * z
-            X2 = kinv[2, 0] * xr * z + kinv[2, 1] * yr * z + kinv[2, 2] * z
-            s0, s1, s2 = X0, X1, X2
-            for c in range(4):
-                acc[c] = ref_attr[yr, xr, c]
-            if C == 7:
-                n0, n1, n2 = ref_attr[yr, xr, 4], ref_attr[yr, xr, 5], ref_attr[yr, xr, 6]
-                for c in range(3):
-                    acc[4 + c] = rot_ref[c, 0] * n0 + rot_ref[c, 1] * n1 + rot_ref[c, 2] * n2
-                    ref_normal[n, c] = acc[4 + c]
-            count_v = 1.0
-            for j in range(S):
-                a = level[i, j] < bar
-                agree[n, j] = a
-                if not a:
+                                                           kinv, inv, b, H, W, max_spread, tiny)
+                lv = max(e * thr_a, q * thr_b) if dynamic else (0.0 if (e < thr_a and q < thr_b) else np.inf)
+                level[i, j] = lv
+                where[i, j] = -1
+                if not lv < bar:
                     continue
-                count_v += 1.0
-                s0 += pt[i, j, 0]
-                s1 += pt[i, j, 1]
-                s2 += pt[i, j, 2]
-                H, W, b = sizes[j, 0], sizes[j, 1], slots[j]
-                xn, yn = _round_half_even(at[i, j, 0]), _round_half_even(at[i, j, 1])
-                if mark.shape[0] and xn >= 0 and xn <= W - 1 and yn >= 0 and yn <= H - 1:
-                    mark[j, int(yn) * W + int(xn)] = 1
+                count[i] += 1.0
+                sums[i, 0] += X0
+                sums[i, 1] += X1
+                sums[i, 2] += X2
+                xn, yn = _round_half_even(ax), _round_half_even(ay)
+                if xn >= 0 and xn <= W - 1 and yn >= 0 and yn <= H - 1:
+                    where[i, j] = int(yn) * W + int(xn)
                 xi = int(min(max(xn, 0.0), W - 1.0))
                 yi = int(min(max(yn, 0.0), H - 1.0))
                 for c in range(4):
-                    acc[c] += attr[b, yi, xi, c]
+                    sums[i, 3 + c] += attr[b, yi, xi, c]
                 if C == 7:
                     n0, n1, n2 = attr[b, yi, xi, 4], attr[b, yi, xi, 5], attr[b, yi, xi, 6]
                     for c in range(3):
-                        acc[4 + c] += rot_src[j, c, 0] * n0 + rot_src[j, c, 1] * n1 + rot_src[j, c, 2] * n2
+                        sums[i, 7 + c] += rot_src[j, c, 0] * n0 + rot_src[j, c, 1] * n1 + rot_src[j, c, 2] * n2
+        for n in range(lo, hi):
+            i = n - lo
+            ok = False
+            if dynamic:  # for some m in 2..S at least m sources agree at level m
+                # hist[b]: sources whose smallest passing level is b (level < m iff floor(level) + 1 <= m)
+                hist[:] = 0
+                for j in range(S):
+                    if level[i, j] < bar:
+                        hist[int(level[i, j]) + 1] += 1
+                k = hist[1]
+                for m in range(2, S + 1):
+                    k += hist[m]
+                    if k >= m:
+                        ok = True
+                        break
+            else:
+                ok = count[i] - 1.0 >= min_views
+            keep[n] = ok
+            if not ok:
+                continue
+            # the reference's own point and attributes join the agreeing sources'
+            yr = idx[n] // W_ref
+            xr = idx[n] - yr * W_ref
+            z = np.float64(ref_depth[yr, xr])
+            X0 = kinv[0, 0] * xr * z + kinv[0, 1] * yr * z + kinv[0, 2] * z
+            X1 = kinv[1, 0] * xr * z + kinv[1, 1] * yr * z + kinv[1, 2] * z
+            X2 = kinv[2, 0] * xr * z + kinv[2, 1] * yr * z + kinv[2, 2] * z
+            cv = count[i]
             if average:
-                xyz[n, 0], xyz[n, 1], xyz[n, 2] = s0 / count_v, s1 / count_v, s2 / count_v
+                xyz[n, 0], xyz[n, 1], xyz[n, 2] = (X0 + sums[i, 0]) / cv, (X1 + sums[i, 1]) / cv, (X2 + sums[i, 2]) / cv
             else:
                 xyz[n, 0], xyz[n, 1], xyz[n, 2] = X0, X1, X2
-            for c in range(C):
-                attr_out[n, c] = acc[c] / count_v
+            for c in range(4):
+                attr_out[n, c] = (ref_attr[yr, xr, c] + sums[i, 3 + c]) / cv
+            if C == 7:
+                n0, n1, n2 = ref_attr[yr, xr, 4], ref_attr[yr, xr, 5], ref_attr[yr, xr, 6]
+                for c in range(3):
+                    rn = rot_ref[c, 0] * n0 + rot_ref[c, 1] * n1 + rot_ref[c, 2] * n2
+                    ref_normal[n, c] = rn
+                    attr_out[n, 4 + c] = (rn + sums[i, 7 + c]) / cv
+            for j in range(S):
+                agree[n, j] = level[i, j] < bar
+                if mark.shape[0] and where[i, j] >= 0:
+                    mark[j, where[i, j]] = 1
+
+
+@njit(cache=True)
+def emit_points(keep, idx, xyz, attr, ref_normal, agree, rot_ref, t_ref, view_ids, out_xyz, out_rgb, out_normal,
+                out_conf, out_counts, out_vis, out_pixel):
+    """Compact the kept pixels of :func:`fuse_pixels` into point records, in one serial pass.
+
+    keep (N,), idx (N,), xyz (N,3) (reference camera frame), attr (N,C), ref_normal (N,3),
+    agree (N,S) as fuse_pixels wrote them; rot_ref (3,3) camera-to-world, t_ref (3,) the
+    world-to-camera translation; view_ids (1+S,) the reference's and the sources' view indices.
+    Writes K = keep.sum() records: out_xyz (K,3) world, out_rgb (K,3) uint8 (rounded half to
+    even, clipped), out_normal (K,3) (C = 7: the unit mean normal, or the reference's where the
+    views cancel out), out_conf (K,), out_counts (K,) views per point, out_vis (V,) their ids
+    point after point (the reference first), out_pixel (K,) the flat reference pixel.
+    """
+    N, S = agree.shape
+    C = attr.shape[1]
+    k = 0
+    v = 0
+    for n in range(N):
+        if not keep[n]:
+            continue
+        X0, X1, X2 = xyz[n, 0] - t_ref[0], xyz[n, 1] - t_ref[1], xyz[n, 2] - t_ref[2]
+        for c in range(3):
+            out_xyz[k, c] = rot_ref[c, 0] * X0 + rot_ref[c, 1] * X1 + rot_ref[c, 2] * X2
+            out_rgb[k, c] = np.uint8(min(max(_round_half_even(attr[n, c]), 0.0), 255.0))
+        out_conf[k] = attr[n, 3]
+        if C == 7:
+            m0, m1, m2 = attr[n, 4], attr[n, 5], attr[n, 6]
+            norm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+            if not norm > 1e-6:
+                m0, m1, m2 = ref_normal[n, 0], ref_normal[n, 1], ref_normal[n, 2]
+                norm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+            norm = max(norm, 1e-12)
+            out_normal[k, 0], out_normal[k, 1], out_normal[k, 2] = m0 / norm, m1 / norm, m2 / norm
+        out_vis[v] = view_ids[0]
+        v += 1
+        for j in range(S):
+            if agree[n, j]:
+                out_vis[v] = view_ids[1 + j]
+                v += 1
+        out_counts[k] = 1 + agree[n].sum()
+        out_pixel[k] = idx[n]
+        k += 1
 
 
 def signed_inverse(inv: np.ndarray, smooth: np.ndarray) -> np.ndarray:
