@@ -217,36 +217,37 @@ class ViewBank:
 
     def load(self, views: list[int]) -> np.ndarray:
         """Bring ``views`` into slots (at most ``slots`` views); returns their slots (len(views),) int64."""
-        if len(set(views)) > self.slots:
-            raise ValueError(f"{len(set(views))} views do not fit in {self.slots} slots")
-        for i in views:
+        wanted = list(dict.fromkeys(views))
+        if len(wanted) > self.slots:
+            raise ValueError(f"{len(wanted)} views do not fit in {self.slots} slots")
+        for i in wanted:
             if i in self._slot:
                 self._slot.move_to_end(i)
-        out = []
-        for i in views:
-            if i not in self._slot:
-                if len(self._slot) < self.slots:
-                    slot = len(self._slot)
-                else:
-                    victim = next(v for v in self._slot if v not in views)
-                    slot = self._slot.pop(victim)
-                self._fill(slot, i)
-                self._slot[i] = slot
-            out.append(self._slot[i])
+        missing = [i for i in wanted if i not in self._slot]
+        for i in missing:
+            if len(self._slot) < self.slots:
+                slot = len(self._slot)
+            else:
+                victim = next(v for v in self._slot if v not in wanted)
+                slot = self._slot.pop(victim)
+            self._slot[i] = slot
+        for i in missing:
+            self._fill(self._slot[i], i, read_view_arrays(self.scene.views[i], self.root,
+                                                          want_normals=self.want_normals))
         used = sum(self.scene.views[i].height * self.scene.views[i].width for i in self._slot)
         self.peak_bytes = max(self.peak_bytes, used * self._bytes_per_pixel)
-        return np.asarray(out, np.int64)
+        return np.asarray([self._slot[i] for i in views], np.int64)
 
     def size(self, index: int) -> tuple[int, int]:
         v = self.scene.views[index]
         return v.height, v.width
 
-    def _fill(self, slot: int, index: int) -> None:
+    def _fill(self, slot: int, index: int, arrays: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
         from ..geometry.consistency import depth_lookup
         from .kernels import signed_inverse
 
         h, w = self.size(index)
-        depth, conf, attr = read_view_arrays(self.scene.views[index], self.root, want_normals=self.want_normals)
+        depth, conf, attr = arrays
         if (h, w) != self.depth.shape[1:]:  # a smaller view: nothing of the slot's last view stays
             for bank in (self.depth, self.confidence, self.inv, self.attr):
                 bank[slot] = 0
