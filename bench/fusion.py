@@ -64,11 +64,13 @@ def child(args) -> None:
             warm_up()
         startup = time.perf_counter() - t_start
         base = status_mb("VmRSS")
-        method, _, at = args.child.partition("@")
+        backend, _, spec = args.child.rpartition(":")
+        method, _, at = spec.partition("@")
         conf = FusionConfig(method=method, conf=float(at) if at else args.conf)
         (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
         t0, c0 = time.perf_counter(), time.process_time()
-        run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads)
+        run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads,
+                   backend=backend or "auto")
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
     emit({"seconds": seconds, "cpu_seconds": cpu, "startup_seconds": startup, "peak_rss_mb": peak,
@@ -108,9 +110,11 @@ def main() -> None:
                    help="fuse GT depth + noise + outliers, or the plane-sweep estimator's maps (true cameras)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads of every method")
     p.add_argument("--device", default="cpu", help="torch device of our fusion (cpu, cuda)")
-    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--repeat", type=int, default=5, help="runs per method (taking turns); the fastest is reported")
     p.add_argument("--taus", default="0.001,0.0025,0.01", help="F-score thresholds as fractions of the scene extent")
-    p.add_argument("--methods", default="dynamic,static,pycolmap")
+    p.add_argument("--methods", default="dynamic,static,pycolmap",
+                   help="comma-separated: pycolmap, or ours as [BACKEND:]METHOD[@CONF] (torch:dynamic@0.5: "
+                        "our torch backend; default backend: compiled kernels on the CPU)")
     p.add_argument("--min-views", type=int, default=1,
                    help="recall over the GT surface seen by at least this many cameras (1: by any)")
     p.add_argument("--work", default=None, help="work folder (default: a temporary folder)")
@@ -125,6 +129,7 @@ def main() -> None:
         child(args)
         return
 
+    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
@@ -147,40 +152,51 @@ def main() -> None:
     gt = load_ground_truth(scene_dir / "gt")
     taus = [float(t) for t in args.taus.split(",")]
 
-    rows = []
-    for method in args.methods.split(","):
-        out = work / "clouds" / ws.name / method / "fused.ply"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        runs = []
-        for _ in range(args.repeat):
-            cmd = [__file__, "--child", method, "--ws", str(ws), "--out", str(out),
+    # the methods take turns, repeat after repeat, so that a change in the machine's load hits all alike
+    methods = args.methods.split(",")
+    outs = {m: work / "clouds" / ws.name / m.replace(":", "-") / "fused.ply" for m in methods}
+    runs: dict[str, list[dict]] = {m: [] for m in methods}
+    failed: set[str] = set()
+    for _ in range(args.repeat):
+        for method in methods:
+            if method in failed:
+                continue
+            outs[method].parent.mkdir(parents=True, exist_ok=True)
+            cmd = [__file__, "--child", method, "--ws", str(ws), "--out", str(outs[method]),
                    "--threads", str(args.threads), "--conf", str(args.conf), "--device", args.device,
                    "--input-type", input_type]
             r = run_child(cmd)
             if "error" in r:
                 console.print(f"[red]{method} failed[/]\n{r['stderr'][-2000:]}")
-                break
-            runs.append(r)
-        if not runs:
+                failed.add(method)
+                continue
+            runs[method].append(r)
+    rows = []
+    for method in methods:
+        if not runs[method]:
             continue
-        best = min(runs, key=lambda x: x["seconds"])
-        acc, comp, _, _ = point_distances(out, gt, exact_within=2 * max(taus) * gt.extent, min_views=args.min_views)
+        best = min(runs[method], key=lambda x: x["seconds"])
+        acc, comp, _, _ = point_distances(outs[method], gt, exact_within=2 * max(taus) * gt.extent,
+                                          min_views=args.min_views)
         scores = [distance_metrics(acc, comp, t * gt.extent) for t in taus]
-        rows.append({"method": method, "runs": runs, "seconds": best["seconds"], "cpu_seconds": best["cpu_seconds"],
-                     "startup_seconds": min(x["startup_seconds"] for x in runs),
-                     "peak_rss_mb": max(x["peak_rss_mb"] for x in runs),
-                     "base_rss_mb": min(x["base_rss_mb"] for x in runs), "scores": scores})
+        rows.append({"method": method, "runs": runs[method], "seconds": best["seconds"],
+                     "median_seconds": float(np.median([x["seconds"] for x in runs[method]])),
+                     "cpu_seconds": best["cpu_seconds"],
+                     "startup_seconds": min(x["startup_seconds"] for x in runs[method]),
+                     "peak_rss_mb": max(x["peak_rss_mb"] for x in runs[method]),
+                     "base_rss_mb": min(x["base_rss_mb"] for x in runs[method]), "scores": scores})
 
     table = Table(title=f"fusion: {args.kind} scene, {args.views} views {w}x{h}, {what}, {args.threads} thread(s)")
-    for col in ("method", "time s", "CPU s", "start-up s", "peak RSS MB", "points", "acc mean", "acc med", "comp mean"):
+    for col in ("method", "time s", "median s", "CPU s", "start-up s", "peak RSS MB", "points", "acc mean", "acc med", "comp mean"):
         table.add_column(col, justify="right")
     for t in taus:
         table.add_column(f"P/R/F @{t * 100:g}%", justify="right")
     for row in rows:
         s0 = row["scores"][0]
-        label = row["method"].replace("@", " conf ")
+        label = row["method"].replace("@", " conf ").replace(":", " ")
         table.add_row(label if row["method"] == "pycolmap" else f"ours {label}",
-                      f"{row['seconds']:.2f}", f"{row['cpu_seconds']:.2f}", f"{row['startup_seconds']:.2f}",
+                      f"{row['seconds']:.2f}", f"{row['median_seconds']:.2f}", f"{row['cpu_seconds']:.2f}",
+                      f"{row['startup_seconds']:.2f}",
                       f"{row['peak_rss_mb']:.0f} (+{row['peak_rss_mb'] - row['base_rss_mb']:.0f})",
                       f"{s0['points']:,}", f"{s0['accuracy_mean']:.2e}", f"{s0['accuracy_median']:.2e}",
                       f"{s0['completeness_mean']:.2e}",

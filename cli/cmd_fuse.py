@@ -27,7 +27,8 @@ def summary_table(summary: dict, out: Path) -> Table:
         v = int(summary.get(key, 0))
         table.add_row(label, f"{v:,}", f"{100 * v / n:.1f} %")
     table.add_row("points written", f"{summary.get('points', 0):,}", "")
-    table.add_row("time", f"{summary.get('seconds', 0.0):.1f} s on {summary.get('device', '?')}", "")
+    how = " (compiled kernels)" if summary.get("backend") == "kernels" else ""
+    table.add_row("time", f"{summary.get('seconds', 0.0):.1f} s on {summary.get('device', '?')}{how}", "")
     table.add_row("output", str(out), "")
     return table
 
@@ -51,9 +52,9 @@ def fuse_cmd(
     min_views: int = typer.Option(2, "--min-views", help="static: agreeing sources needed (reference not counted)."),
     no_mark: bool = typer.Option(False, "--no-mark",
                                  help="Do not mark fused source pixels (emits a surface point once per view)."),
-    device: str = typer.Option("auto", "--device", help="torch device: auto, cpu or cuda."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (default: torch's; 1 is often "
-                                                                  "fastest on a busy machine)."),
+    device: str = typer.Option("auto", "--device",
+                               help="auto (cuda when there is one, else cpu), cpu (compiled kernels) or cuda (torch)."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (default: all cores)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo a fusion made with other options."),
 ) -> None:
     """Check every depth map against its source views and fuse the consistent pixels into a PLY."""

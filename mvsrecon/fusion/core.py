@@ -138,6 +138,8 @@ class FusionSummary:
     """Points written (after voxel merging)."""
     seconds: float = 0.0
     device: str = "cpu"
+    backend: str = "kernels"
+    """What did the work: 'kernels' (compiled CPU kernels) or 'torch' (tensor operations on ``device``)."""
     peak_cache_bytes: int = 0
     per_view: list[dict[str, Any]] = field(default_factory=list)
 
@@ -291,7 +293,7 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
     else:
         store = MapCache(scene, root, capacity=capacity, want_normals=want_normals, device=dev, dtype=dtype)
     marks = FusedPixels(scene)
-    summary = FusionSummary(views_without_depth=len(scene.views) - len(have), device=str(dev))
+    summary = FusionSummary(views_without_depth=len(scene.views) - len(have), device=str(dev), backend=backend)
     parts: list[FusedPoints] = []
     if progress:
         progress("start", total=len(have))

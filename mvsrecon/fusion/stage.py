@@ -33,12 +33,14 @@ def stage_config(conf: FusionConfig, workspace: Path, out: Path) -> dict[str, An
 def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None = None, *,
                overwrite: bool = False, device: str | None = "auto", chunk: int = 1 << 20,
                cache_size: int | None = None, progress: Callable[..., Any] | None = None,
-               threads: int | None = None) -> Path:
+               threads: int | None = None, backend: str = "auto") -> Path:
     """Fuse the depth maps of ``workspace`` into the binary PLY ``out`` (and ``out.vis``).
 
     Returns the path of the cloud. The run's summary is in ``out.parent/stage.json``
     (``summary``); ``progress(event, **info)`` receives "start", "view", "end" and, when the
-    stage is skipped, "skipped" (with the previous marker).
+    stage is skipped, "skipped" (with the previous marker). ``device``, ``threads`` and
+    ``backend`` choose where and how the work runs (see :func:`fuse_scene`), not the result,
+    so they are not part of the stage config.
     """
     conf.validate()
     workspace = Path(workspace)
@@ -57,7 +59,7 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
             progress("skipped", marker=state.previous)
         return out
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
-                                 progress=progress, threads=threads)
+                                 progress=progress, threads=threads, backend=backend)
     write_fused(out, points)
     info = to_dict(summary)
     info.pop("per_view", None)

@@ -200,16 +200,24 @@ class ViewBank:
         self.scene, self.root = scene, Path(root)
         self.want_normals = want_normals
         self.min_conf = source_min_confidence
-        self.slots = max(1, int(slots))
+        self.slots = max(1, min(int(slots), len(views)))
         Hm = max(scene.views[i].height for i in views)
         Wm = max(scene.views[i].width for i in views)
         C = 7 if want_normals else 4
         B = self.slots
-        # np.zeros: pages are only touched as slots fill
-        self.depth = np.zeros((B, Hm, Wm), dtype)
-        self.confidence = np.zeros((B, Hm, Wm), dtype)
-        self.inv = np.zeros((B, Hm, Wm), dtype)  # signed: see kernels.signed_inverse
-        self.attr = np.zeros((B, Hm, Wm, C), dtype)
+
+        def zeros(shape):
+            # written in one pass now: the first touch of fresh memory in one sweep costs a fraction
+            # of what scattered first touches while filling slots cost (measured: 0.02 s vs 0.1 s
+            # for 147 MB), and every slot is filled anyway (slots <= views)
+            a = np.empty(shape, dtype)
+            a.fill(0)
+            return a
+
+        self.depth = zeros((B, Hm, Wm))
+        self.confidence = zeros((B, Hm, Wm))
+        self.inv = zeros((B, Hm, Wm))  # signed: see kernels.signed_inverse
+        self.attr = zeros((B, Hm, Wm, C))
         self._slot: OrderedDict[int, int] = OrderedDict()  # view -> slot, least recently used first
         self.loads = 0
         self.peak_bytes = 0
