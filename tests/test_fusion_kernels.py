@@ -161,3 +161,36 @@ def test_view_bank_keeps_what_is_asked_and_reuses_the_oldest_slot(tmp_path):
         bank.load([0, 1, 2, 3])
     assert bank.peak_bytes == 3 * v.height * v.width * 10 * 4
     json.dumps(bank.peak_bytes)  # a plain int for stage.json
+
+
+def test_assemble_view_cleans_the_maps_by_hand():
+    depth_raw = np.array([[1.0, np.nan, -2.0], [np.inf, -np.inf, 3.0]], np.float32)[::-1]  # bottom-up, as PFM
+    conf_raw = np.array([[0.5, np.nan, 1.0], [0.0, 0.25, 0.75]], np.float32)
+    normal_raw = np.zeros((2, 3, 3), np.float32)
+    normal_raw[0, 0] = [np.nan, 0.6, 0.8]
+    image = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
+    depth, conf, attr = np.empty((2, 3), np.float32), np.empty((2, 3), np.float32), np.empty((2, 3, 7), np.float32)
+    kernels.assemble_view(depth_raw, conf_raw, normal_raw, image, depth, conf, attr)
+    assert depth.tolist() == [[0.0, 0.0, 3.0], [1.0, 0.0, 0.0]]
+    assert conf.tolist() == [[0.5, 0.0, 1.0], [0.0, 0.25, 0.75]]
+    assert attr[..., :3].tolist() == image.tolist() and attr[..., 3].tolist() == conf.tolist()
+    assert attr[0, 0, 4:].tolist() == pytest.approx([0.0, 0.6, 0.8])
+    # no confidence map: all ones; no normals: C = 4
+    attr4 = np.empty((2, 3, 4), np.float32)
+    kernels.assemble_view(depth_raw, np.zeros((0, 0), np.float32), np.zeros((0, 0, 3), np.float32), image, depth,
+                          conf, attr4)
+    assert (conf == 1).all() and (attr4[..., 3] == 1).all()
+
+
+def test_big_endian_maps_read_like_little_endian_ones(tmp_path):
+    from mvsrecon.fusion.workspace import read_view_arrays
+
+    scene, _ = make_workspace(tmp_path, n=2)
+    v = scene.views[0]
+    little = read_view_arrays(v, tmp_path, want_normals=True)
+    path = tmp_path / "depth" / f"{v.name}.pfm"
+    d = little[0]
+    # rewrite the depth map big-endian (positive scale), rows bottom-up
+    path.write_bytes(f"Pf\n{d.shape[1]} {d.shape[0]}\n1.0\n".encode() + d[::-1].astype(">f4").tobytes())
+    big = read_view_arrays(v, tmp_path, want_normals=True)
+    assert all(np.array_equal(a, b) for a, b in zip(little, big))

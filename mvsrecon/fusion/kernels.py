@@ -307,6 +307,34 @@ def emit_points(keep, idx, xyz, attr, ref_normal, agree, rot_ref, t_ref, view_id
         k += 1
 
 
+@njit(cache=True)
+def assemble_view(depth_raw, conf_raw, normal_raw, image, depth, conf, attr):
+    """Copy one view's maps into place in one pass, cleaning them as fusion reads them.
+
+    depth_raw (H,W), conf_raw (H,W) or (0,0) for none (all ones), normal_raw (H,W,3) or (0,0,3)
+    for none, image (H,W,3) uint8: the maps as read (any strides: PFM rows are stored bottom-up).
+    Writes depth (H,W) (NaN, inf and negative values -> 0 = invalid), conf (H,W) (NaN -> 0) and
+    attr (H,W,C): rgb, confidence, and with C = 7 the normal (NaN -> 0).
+    """
+    H, W = depth.shape
+    has_conf = conf_raw.shape[0] > 0
+    has_normal = normal_raw.shape[0] > 0 and attr.shape[2] == 7
+    for y in range(H):
+        for x in range(W):
+            d = depth_raw[y, x]
+            depth[y, x] = d if (d >= 0.0 and d < np.inf) else 0.0
+            c = conf_raw[y, x] if has_conf else 1.0
+            c = 0.0 if c != c else c
+            conf[y, x] = c
+            for k in range(3):
+                attr[y, x, k] = image[y, x, k]
+            attr[y, x, 3] = c
+            if has_normal:
+                for k in range(3):
+                    v = normal_raw[y, x, k]
+                    attr[y, x, 4 + k] = 0.0 if v != v else v
+
+
 def signed_inverse(inv: np.ndarray, smooth: np.ndarray) -> np.ndarray:
     """inv (H,W) inverse depth (0 = invalid), smooth (H-1,W-1) bool its smooth 2x2 blocks (see
     ``DepthLookup``) -> (H,W) the inverse depth, negated where the block with that top-left pixel

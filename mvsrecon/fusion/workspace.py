@@ -104,47 +104,52 @@ def _resolve_image(view: View, root: Path) -> Path:
     return Path(root) / p
 
 
-def read_view_arrays(view: View, root: Path, *, want_normals: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The maps of one view as numpy float32 arrays: depth (H,W) (0 = invalid; NaN, inf and
-    negative values read as invalid), confidence (H,W) (ones without a confidence map) and attr
-    (H,W,C) (see :attr:`ViewMaps.attr`). FormatError when a map's size is not the view's."""
+def read_view_arrays(view: View, root: Path, *, want_normals: bool,
+                     out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The maps of one view as float arrays: depth (H,W) (0 = invalid; NaN, inf and negative
+    values read as invalid), confidence (H,W) (ones without a confidence map) and attr (H,W,C)
+    (see :attr:`ViewMaps.attr`). ``out``: the three arrays to read into (a cache's slots: each
+    file's data is copied once, from the file's bytes into place), else new float32 arrays.
+    FormatError when a map's size is not the view's."""
     from ..io.images import read_image
     from ..io.pfm import read_pfm
 
     shape = (view.height, view.width)
-    path = depth_path(root, view.name)
-    depth = read_pfm(path)
+    C = 7 if want_normals else 4
+    if out is None:
+        out = (np.empty(shape, np.float32), np.empty(shape, np.float32), np.empty((*shape, C), np.float32))
+    depth, conf, attr = out
     fix = ("rerun the depth stage with --overwrite so that the maps match scene.json "
            "(every map must have the size of its view)")
-    if depth.ndim != 2 or depth.shape != shape:
-        raise FormatError(f"depth map is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]} "
+    native = lambda a: a if a.dtype.isnative else a.astype(np.float32)  # noqa: E731   big-endian PFMs
+    path = depth_path(root, view.name)
+    d_raw = read_pfm(path, copy=False)
+    if d_raw.ndim != 2 or d_raw.shape != shape:
+        raise FormatError(f"depth map is {d_raw.shape[1] if d_raw.ndim > 1 else '?'}x{d_raw.shape[0]} "
                           f"but scene.json says {view.width}x{view.height} for view {view.name}", path, fix)
-    depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
-    depth[depth < 0] = 0
+    c_raw = np.zeros((0, 0), np.float32)
     cpath = confidence_path(root, view.name)
     if cpath.is_file():
-        conf = read_pfm(cpath)
-        if conf.shape != shape:
-            raise FormatError(f"confidence map is {conf.shape[-1]}x{conf.shape[0]} but scene.json says "
-                              f"{view.width}x{view.height} for view {view.name}", cpath, fix)
-        conf = np.nan_to_num(conf, nan=0.0)
-    else:
-        conf = np.ones(shape, np.float32)
-    normal = None
+        c_raw = read_pfm(cpath, copy=False)
+        if c_raw.shape != shape:
+            raise FormatError(f"confidence map is {c_raw.shape[1] if c_raw.ndim > 1 else '?'}x{c_raw.shape[0]} "
+                              f"but scene.json says {view.width}x{view.height} for view {view.name}", cpath, fix)
+    n_raw = np.zeros((0, 0, 3), np.float32)
     if want_normals:
         npath = normal_path(root, view.name)
-        normal = read_pfm(npath)
-        if normal.shape != (*shape, 3):
-            raise FormatError(f"normal map has shape {normal.shape}, expected ({view.height}, {view.width}, 3) "
+        n_raw = read_pfm(npath, copy=False)
+        if n_raw.shape != (*shape, 3):
+            raise FormatError(f"normal map has shape {n_raw.shape}, expected ({view.height}, {view.width}, 3) "
                               f"for view {view.name}", npath, fix)
-        normal = np.nan_to_num(normal, nan=0.0)
     img = read_image(_resolve_image(view, root))
     if img.shape[:2] != shape:
         import cv2
 
         img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
-    channels = [img.astype(np.float32), conf[..., None]] + ([normal] if normal is not None else [])
-    attr = np.concatenate(channels, axis=2)  # H,W,C
+    from .kernels import assemble_view
+
+    assemble_view(native(d_raw), native(c_raw), native(n_raw), img, depth, conf, attr)
     return depth, conf, attr
 
 
@@ -240,8 +245,7 @@ class ViewBank:
                 slot = self._slot.pop(victim)
             self._slot[i] = slot
         for i in missing:
-            self._fill(self._slot[i], i, read_view_arrays(self.scene.views[i], self.root,
-                                                          want_normals=self.want_normals))
+            self._fill(self._slot[i], i)
         used = sum(self.scene.views[i].height * self.scene.views[i].width for i in self._slot)
         self.peak_bytes = max(self.peak_bytes, used * self._bytes_per_pixel)
         return np.asarray([self._slot[i] for i in views], np.int64)
@@ -250,19 +254,18 @@ class ViewBank:
         v = self.scene.views[index]
         return v.height, v.width
 
-    def _fill(self, slot: int, index: int, arrays: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    def _fill(self, slot: int, index: int) -> None:
         from ..geometry.consistency import depth_lookup
         from .kernels import signed_inverse
 
         h, w = self.size(index)
-        depth, conf, attr = arrays
         if (h, w) != self.depth.shape[1:]:  # a smaller view: nothing of the slot's last view stays
             for bank in (self.depth, self.confidence, self.inv, self.attr):
                 bank[slot] = 0
-        self.depth[slot, :h, :w] = depth
-        self.confidence[slot, :h, :w] = conf
-        self.attr[slot, :h, :w] = attr
+        depth, conf, attr = read_view_arrays(self.scene.views[index], self.root, want_normals=self.want_normals,
+                                             out=(self.depth[slot, :h, :w], self.confidence[slot, :h, :w],
+                                                  self.attr[slot, :h, :w]))
         src = depth if self.min_conf is None else np.where(conf >= self.min_conf, depth, 0).astype(depth.dtype)
-        inv, smooth = depth_lookup(torch.from_numpy(src).to(torch.from_numpy(self.depth[slot]).dtype)[None])
+        inv, smooth = depth_lookup(torch.from_numpy(np.ascontiguousarray(src))[None])
         self.inv[slot, :h, :w] = signed_inverse(inv[0].numpy(), smooth[0].numpy())
         self.loads += 1

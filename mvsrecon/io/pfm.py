@@ -39,8 +39,11 @@ def _header_tokens(data: bytes, count: int, path: Path) -> tuple[list[bytes], in
     return tokens, i + 1  # skip the single whitespace byte after the scale
 
 
-def read_pfm(path: str | Path) -> np.ndarray:
-    """Read a PFM file into (H,W) (``Pf``) or (H,W,3) (``PF``) float32, top row first."""
+def read_pfm(path: str | Path, *, copy: bool = True) -> np.ndarray:
+    """Read a PFM file into (H,W) (``Pf``) or (H,W,3) (``PF``) float32, top row first.
+
+    ``copy=False``: a read-only view of the file's bytes instead (rows flipped by striding, the
+    file's byte order), for a caller that copies it into its own array anyway."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -70,6 +73,8 @@ def read_pfm(path: str | Path) -> np.ndarray:
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
     array = np.frombuffer(data, dtype=dtype, count=width * height * channels, offset=offset)
     shape = (height, width, 3) if channels == 3 else (height, width)
+    if not copy:
+        return array.reshape(shape)[::-1]
     return np.ascontiguousarray(array.reshape(shape)[::-1], dtype=np.float32)
 
 
