@@ -194,3 +194,29 @@ def test_big_endian_maps_read_like_little_endian_ones(tmp_path):
     path.write_bytes(f"Pf\n{d.shape[1]} {d.shape[0]}\n1.0\n".encode() + d[::-1].astype(">f4").tobytes())
     big = read_view_arrays(v, tmp_path, want_normals=True)
     assert all(np.array_equal(a, b) for a, b in zip(little, big))
+
+
+def test_backends_agree_when_the_views_differ_in_size(tmp_path):
+    """Real workspaces (COLMAP's undistortion) have views of different sizes: the bank pads them."""
+    from mvsrecon.io.images import read_image, write_image
+    from mvsrecon.io.pfm import read_pfm, write_pfm
+
+    scene, _ = make_workspace(tmp_path, n=6, noise=1e-3, seed=2)
+    for i, (dh, dw) in ((1, (5, 7)), (3, (0, 11)), (4, (9, 0))):  # crop the bottom / right: K stays
+        v = scene.views[i]
+        v.height, v.width = v.height - dh, v.width - dw
+        for sub in ("depth", "confidence", "normal"):
+            path = tmp_path / sub / f"{v.name}.pfm"
+            write_pfm(path, read_pfm(path)[:v.height, :v.width])
+        write_image(tmp_path / v.image_path, read_image(tmp_path / v.image_path)[:v.height, :v.width])
+    a, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", backend="kernels")
+    b, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", backend="torch")
+    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
+    common, ia, ib = np.intersect1d(key(a), key(b), return_indices=True)
+    assert len(a) > 1000 and len(common) >= 0.999 * max(len(a), len(b))
+    assert np.allclose(a.xyz[ia], b.xyz[ib], atol=1e-4)
+    # the cropped views' points come from inside them
+    for i in (1, 3, 4):
+        v = scene.views[i]
+        pix = a.origin[a.origin[:, 0] == i, 1]
+        assert pix.size and (pix // v.width < v.height).all()

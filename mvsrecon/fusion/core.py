@@ -2,16 +2,22 @@
 one coloured, oriented 3D point per consistent surface sample.
 
 For each reference view (in scene order) and each of its pixels with depth and enough
-confidence, :func:`mvsrecon.geometry.consistency.reproject` makes the round trip through the
-reference's ranked sources (batched over sources, chunked over pixels), and the dynamic or
-static check decides. A kept pixel becomes the mean of the reference's 3D point and the
+confidence, the round trip through the reference's ranked sources (project into the source,
+read its depth robustly, project back; see :mod:`mvsrecon.geometry.consistency`) feeds the
+dynamic or static check. A kept pixel becomes the mean of the reference's 3D point and the
 agreeing sources' points; its colour, normal (rotated to world) and confidence are the means
-over the same views (read at the nearest pixel of each source), and its visibility is the reference plus the agreeing sources.
+over the same views (read at the nearest pixel of each source), and its visibility is the
+reference plus the agreeing sources.
+
+Two implementations make the same points (up to float rounding at a threshold): on the CPU the
+compiled kernels of :mod:`.kernels`, one pass per (pixel, source) pair over views held in a
+:class:`~.workspace.ViewBank`; on any torch device (CUDA) tensor operations batched over
+sources and chunked over pixels, over a :class:`~.workspace.MapCache`.
 
 Duplicates: a kept pixel marks the source pixels it agreed with as *fused*, and fused pixels
 are not emitted again when their view becomes the reference (as COLMAP's fusion does). The
 only state kept across references is that 1-bit-per-pixel mask of the views not yet processed;
-depth maps live in an LRU cache sized to a reference and its sources, so memory does not grow
+the maps themselves are held for a reference and its sources (plus one), so memory does not grow
 with the number of views. ``voxel`` additionally merges the points falling in one voxel.
 """
 from __future__ import annotations
@@ -247,7 +253,8 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
     """Fuse the depth maps of ``scene`` stored under ``root`` into one cloud.
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
-    number of views held in memory (default: a reference and its sources). ``progress`` is an
+    number of views kept in memory between references (default: ``num_sources + 2``; the
+    kernels hold at least a reference and its sources at once). ``progress`` is an
     optional callback ``progress(event, **info)`` with events "start" (total), "view" (name,
     kept, seconds) and "end" (summary). ``threads`` sets the CPU threads (torch's and the
     kernels') for the run (None: the defaults, all cores). ``backend``: "kernels" (compiled CPU
@@ -458,6 +465,8 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
     slot_all = bank.load([r] + sources)
     ref_slot, slots = int(slot_all[0]), slot_all[1:]
     depth, confidence = bank.depth[ref_slot, :H, :W], bank.confidence[ref_slot, :H, :W]
+    if (H, W) != bank.depth.shape[1:]:  # a smaller view: contiguous copies (one compiled kernel variant)
+        depth = np.ascontiguousarray(depth)
     valid = depth > 0
     confident = valid & (confidence >= conf.conf)
     candidates = confident & ~marks.get(r) if conf.mark_fused else confident
@@ -470,7 +479,7 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
     T_ref = np.asarray(view.T, np.float64)
     R_ref_t, t_ref = np.ascontiguousarray(T_ref[:3, :3].T), T_ref[:3, 3].copy()  # camera-to-world rotation
     sizes = np.asarray([bank.size(s) for s in sources], np.int64)  # S,2
-    ref_attr = bank.attr[ref_slot, :H, :W]  # H,W,C
+    ref_attr = np.ascontiguousarray(bank.attr[ref_slot, :H, :W])  # H,W,C   (a view when the view is full-size)
     C = ref_attr.shape[2]
     tiny = float(np.finfo(bank.depth.dtype).tiny)
     dynamic = conf.method == "dynamic"

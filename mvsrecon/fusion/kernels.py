@@ -307,7 +307,19 @@ def emit_points(keep, idx, xyz, attr, ref_normal, agree, rot_ref, t_ref, view_id
         k += 1
 
 
-@njit(cache=True)
+def _assemble_signatures():
+    """Explicit types for :func:`assemble_view`: its inputs come as C arrays, strided read-only
+    views of a file's bytes, or slot views of a bank, and one compiled variant ('A' layout,
+    read-only inputs) takes them all instead of one compile per combination."""
+    from numba import types
+
+    A = lambda dt, nd, ro=False: types.Array(dt, nd, "A", readonly=ro)  # noqa: E731
+    f32 = types.float32
+    return [types.void(A(f32, 2, True), A(f32, 2, True), A(f32, 3, True), A(types.uint8, 3, True),
+                       A(dt, 2), A(dt, 2), A(dt, 3)) for dt in (types.float32, types.float64)]
+
+
+@njit(_assemble_signatures(), cache=True)
 def assemble_view(depth_raw, conf_raw, normal_raw, image, depth, conf, attr):
     """Copy one view's maps into place in one pass, cleaning them as fusion reads them.
 
