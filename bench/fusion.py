@@ -1,29 +1,22 @@
 """Fusion benchmark: our dynamic and static fusion against pycolmap.stereo_fusion on the same depth maps.
 
 The depth maps are a synthetic scene's exact GT depth plus relative Gaussian noise and a fraction
-of gross outliers (``mvsrecon.fusion.gt_workspace``); the same maps are written in COLMAP's
-dense layout for pycolmap. Every method runs in its own subprocess (``--repeat`` times; the
-fastest run is reported) so that peak memory (max RSS) is its own. Each cloud is scored against
+of gross outliers (``mvsrecon.fusion.gt_workspace``), or with ``--depth planesweep`` the plane-sweep
+estimator's maps; the same maps are written in COLMAP's dense layout for pycolmap. Every method
+runs in its own subprocess so that peak memory (max RSS) is its own; the methods take turns
+``--repeat`` times and the fastest and the median run are reported (start-up apart). Each cloud is scored against
 the GT mesh: accuracy / completeness (mean, median) and precision / recall / F-score at each
 ``tau`` (fractions of the scene extent). Our methods run with ``--conf 0`` by default, because
 pycolmap has no confidence input: the comparison is of the geometric checks alone.
 
     python bench/fusion.py [--views 10] [--size 320x240] [--noise 5e-4] [--outliers 0.05] [--threads 1]
+    python bench/fusion.py --depth planesweep --views 12 --size 640x480 --kind room --threads 2 \
+        --methods dynamic@0.5,static@0.5,torch:dynamic@0.5,pycolmap
 
-Measured 2026-12-13 on the shared dev machine (AMD EPYC, 2 cores, load 3-7, no GPU; torch 2.13 CPU,
-pycolmap 4.2.1), one thread each, best of 2-3 runs (time includes reading the maps and writing the PLY):
+Measured tables (with the machine) are in bench/README.md.
 
-    320x240, 10 views, noise 5e-4, 5 % outliers     time s  CPU s  peak RSS MB  points   F @0.1% / 0.25% / 1%
-      ours dynamic                                    0.98   0.92   387          177,381  49.6 / 68.8 / 83.0
-      ours static                                     0.82   0.81   394          192,524  54.3 / 76.7 / 87.8
-      pycolmap.stereo_fusion                          0.62   0.64   120           29,628  20.6 / 58.7 / 85.9
-    640x480, 10 views, noise 2e-4, 2 % outliers
-      ours dynamic                                    5.94   2.95   698          780,908  73.9 / 81.9 / 88.4
-      ours static                                     4.30   2.94   698          787,022  74.2 / 82.1 / 88.6
-      pycolmap.stereo_fusion                          4.23   2.17   196          117,552  47.8 / 77.7 / 89.1
-
-Precision is 100 % for all (the depth maps are GT plus noise); recall is over the GT surface seen
-by at least one camera, so surface seen by one or two views only (which our checks, needing two
+On the GT maps precision is 100 % for all; recall is over the GT surface seen by at least one
+camera (``--min-views``), so surface seen by one or two views only (which our checks, needing two
 agreeing sources, never keep) bounds it.
 """
 from __future__ import annotations
