@@ -158,9 +158,9 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
     idx (N,) flat reference pixels (y * W + x) with depth ref_depth (H,W) and attributes
     ref_attr (H,W,C); rot_ref (3,3) the reference's camera-to-world rotation, kinv (3,3) its
     K^-1. Source j is slot slots[j] of the banks inv (B,Hm,Wm) (signed inverse depth, see
-    :func:`signed_inverse`) and attr (B,Hm,Wm,C), of
-    size sizes[j] = (H_j, W_j), with maps fwd, ft, back, bt (S,...) as in
-    :func:`_round_trip_one` and camera-to-world rotation rot_src[j]. The check is dynamic
+    :func:`signed_inverse`) and attr (B,Hm,Wm,C), of size sizes[j] = (H_j, W_j), with maps
+    fwd, ft, back, bt (S,...) as in :func:`_round_trip_one` and camera-to-world rotation
+    rot_src[j]. The check is dynamic
     (a source agrees at level m when ``max(err * thr_a, dd * thr_b) < m``; kept when for some m
     in 2..S at least m sources agree at level m; ``agree``: at level S) or static (agrees when
     ``err < thr_a`` and ``dd < thr_b``; kept when at least min_views agree).
@@ -169,8 +169,8 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
     the reference camera frame (mean over the reference and the agreeing sources when
     ``average``); attr_out (N,C) the mean attributes (rgb, confidence, and with C = 7 the
     normal, in world); ref_normal (N,3) the reference's own world normal (C = 7). mark (S,Hm*Wm)
-    uint8: 1 at each agreeing source pixel (nearest to where its depth was read; mark.shape[0]
-    == 0: no marking).
+    uint8: 1 at each agreeing source pixel of a kept pixel (nearest to where its depth was read;
+    mark.shape[0] == 0: no marking; threads may set the same byte, always to 1).
     """
     N = idx.shape[0]
     S = slots.shape[0]
