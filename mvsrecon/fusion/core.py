@@ -117,7 +117,16 @@ class FusedPoints:
     def concatenate(cls, parts: list["FusedPoints"], with_normals: bool) -> "FusedPoints":
         if not parts:
             return cls.empty(with_normals)
-        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+
+        def cat(name):  # np.concatenate allocates with np.empty: see ViewBank for why np.zeros
+            arrays = [getattr(p, name) for p in parts]
+            out = np.zeros((sum(a.shape[0] for a in arrays), *arrays[0].shape[1:]), arrays[0].dtype)
+            at = 0
+            for a in arrays:
+                out[at:at + a.shape[0]] = a
+                at += a.shape[0]
+            return out
+
         origin = cat("origin") if all(p.origin is not None for p in parts) else None
         return cls(cat("xyz"), cat("rgb"), cat("normals") if with_normals else None, cat("confidence"),
                    cat("vis_counts"), cat("vis_indices"), origin)
@@ -495,10 +504,10 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
         idx = idx_all[start:start + step]  # N
         N = idx.size
         keep = np.zeros(N, np.bool_)
-        agree = np.empty((N, S), np.bool_)
-        xyz = np.empty((N, 3), np.float64)
-        attr = np.empty((N, C), np.float64)
-        ref_normal = np.empty((N, 3), np.float64)
+        agree = np.zeros((N, S), np.bool_)  # np.zeros, not np.empty: see ViewBank
+        xyz = np.zeros((N, 3), np.float64)
+        attr = np.zeros((N, C), np.float64)
+        ref_normal = np.zeros((N, 3), np.float64)
         kernels.fuse_pixels(idx, depth, ref_attr, R_ref_t, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
                             bank.inv, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
                             0.01, tiny, bool(conf.average), mark, keep, agree, xyz, attr, ref_normal)
@@ -506,11 +515,12 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
         if K == 0:
             continue
         V = K + int(agree[keep].sum())
-        pts = FusedPoints(xyz=np.empty((K, 3), np.float32), rgb=np.empty((K, 3), np.uint8),
-                          normals=np.empty((K, 3), np.float32) if C == 7 else None,
-                          confidence=np.empty(K, np.float32), vis_counts=np.empty(K, np.uint32),
-                          vis_indices=np.empty(V, np.uint32), origin=np.full((K, 2), r, np.int64))
-        pixel = np.empty(K, np.int64)
+        pts = FusedPoints(xyz=np.zeros((K, 3), np.float32), rgb=np.zeros((K, 3), np.uint8),
+                          normals=np.zeros((K, 3), np.float32) if C == 7 else None,
+                          confidence=np.zeros(K, np.float32), vis_counts=np.zeros(K, np.uint32),
+                          vis_indices=np.zeros(V, np.uint32), origin=np.zeros((K, 2), np.int64))
+        pts.origin[:, 0] = r
+        pixel = np.zeros(K, np.int64)
         kernels.emit_points(keep, idx, xyz, attr, ref_normal, agree, R_ref_t, t_ref, view_ids, pts.xyz, pts.rgb,
                             pts.normals if C == 7 else np.empty((0, 3), np.float32), pts.confidence,
                             pts.vis_counts, pts.vis_indices, pixel)

@@ -36,7 +36,7 @@ def vis_bytes(counts: np.ndarray, indices: np.ndarray) -> bytes:
     if counts.sum() != indices.size:
         raise ValueError(f"visibility counts sum to {counts.sum()} but {indices.size} indices were given")
     P = counts.size
-    body = np.empty(P + indices.size, dtype="<u4")
+    body = np.zeros(P + indices.size, dtype="<u4")  # np.zeros: see fusion.workspace.ViewBank
     starts = np.arange(P) + np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     is_count = np.zeros(body.size, bool)
     is_count[starts] = True

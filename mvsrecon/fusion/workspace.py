@@ -118,7 +118,7 @@ def read_view_arrays(view: View, root: Path, *, want_normals: bool,
     shape = (view.height, view.width)
     C = 7 if want_normals else 4
     if out is None:
-        out = (np.empty(shape, np.float32), np.empty(shape, np.float32), np.empty((*shape, C), np.float32))
+        out = (np.zeros(shape, np.float32), np.zeros(shape, np.float32), np.zeros((*shape, C), np.float32))
     depth, conf, attr = out
     fix = ("rerun the depth stage with --overwrite so that the maps match scene.json "
            "(every map must have the size of its view)")
@@ -212,12 +212,11 @@ class ViewBank:
         B = self.slots
 
         def zeros(shape):
-            # written in one pass now: the first touch of fresh memory in one sweep costs a fraction
-            # of what scattered first touches while filling slots cost (measured: 0.02 s vs 0.1 s
-            # for 147 MB), and every slot is filled anyway (slots <= views)
-            a = np.empty(shape, dtype)
-            a.fill(0)
-            return a
+            # np.zeros (calloc), never np.empty + fill: numpy asks for transparent huge pages on
+            # the large blocks np.empty takes from malloc, and where the kernel backs them slowly
+            # (this VM: 1.4-4.6 s to first write 0.9 GB, against 0.1 s for calloc'd memory), the
+            # first touch of the bank cost more than the fusion itself
+            return np.zeros(shape, dtype)
 
         self.depth = zeros((B, Hm, Wm))
         self.confidence = zeros((B, Hm, Wm))

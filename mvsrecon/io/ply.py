@@ -106,7 +106,7 @@ def _ply_type(dtype: str) -> str:
 
 
 def _pack(fields: list[tuple[str, str]], columns: list[np.ndarray], n: int) -> np.ndarray:
-    table = np.empty(n, dtype=np.dtype(fields))
+    table = np.zeros(n, dtype=np.dtype(fields))  # calloc: no slow first touch of huge pages
     for (name, _), column in zip(fields, columns):
         table[name] = column
     return table
