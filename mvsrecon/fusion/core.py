@@ -293,6 +293,41 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
         finally:
             torch.set_num_threads(previous[0])
             numba.set_num_threads(previous[1])
+    with small_pages():
+        return _fuse_views(conf, scene, root, dev, chunk, cache_size, dtype, progress, backend, t0)
+
+
+def small_pages():
+    """Context: numpy's large arrays without transparent huge pages (numpy advises them by
+    default, ``NUMPY_MADVISE_HUGEPAGE``). Where the kernel backs advised memory by compacting on
+    the fault, first touches stall: on this project's VM the first fill of a 0.9 GB view bank took
+    8 s with the advice and 0.4 s without. Restores numpy's setting on exit."""
+    import contextlib
+
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray  # type: ignore[no-redef]
+    setter = getattr(multiarray, "_set_madvise_hugepage", None)
+
+    @contextlib.contextmanager
+    def ctx():
+        if setter is None:
+            yield
+            return
+        previous = setter(False)
+        try:
+            yield
+        finally:
+            setter(previous)
+
+    return ctx()
+
+
+def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device, chunk: int,
+                cache_size: int | None, dtype: torch.dtype, progress: Callable[..., Any] | None, backend: str,
+                t0: float) -> tuple[FusedPoints, FusionSummary]:
+    """:func:`fuse_scene` once its options are resolved."""
     have = views_with_depth(scene, root)
     have_set = set(have)
     if not any(int(s) in have_set and int(s) != i for i in have for s, _ in scene.views[i].sources):
