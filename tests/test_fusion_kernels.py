@@ -220,3 +220,22 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
         v = scene.views[i]
         pix = a.origin[a.origin[:, 0] == i, 1]
         assert pix.size and (pix // v.width < v.height).all()
+
+
+def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
+    from mvsrecon.fusion.core import FusedPoints
+    from mvsrecon.fusion.output import vis_path, write_fused, write_vis
+    from mvsrecon.io.ply import write_ply
+
+    scene, _ = make_workspace(tmp_path / "ws", n=5, noise=1e-3, seed=4)
+    parts, summary = fuse_scene(FusionConfig(), scene, tmp_path / "ws", device="cpu", chunk=4000, parts_only=True)
+    assert len(parts) > 3 and summary.points == sum(len(p) for p in parts)
+    write_fused(tmp_path / "a.ply", parts)
+    whole = FusedPoints.concatenate(parts, True)  # the one-array writers, as a reference
+    write_ply(tmp_path / "b.ply", whole.xyz, rgb=whole.rgb, normals=whole.normals,
+              extra={"confidence": whole.confidence, "num_views": whole.vis_counts})
+    write_vis(vis_path(tmp_path / "b.ply"), whole.vis_counts, whole.vis_indices)
+    for name in ("a.ply", "b.ply"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+    assert vis_path(tmp_path / "a.ply").read_bytes() == vis_path(tmp_path / "b.ply").read_bytes()

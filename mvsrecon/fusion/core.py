@@ -258,7 +258,7 @@ def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, coun
 def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: str | torch.device | None = "auto",
                chunk: int = 1 << 20, cache_size: int | None = None, dtype: torch.dtype = torch.float32,
                progress: Callable[..., Any] | None = None, threads: int | None = None,
-               backend: str = "auto") -> tuple[FusedPoints, FusionSummary]:
+               backend: str = "auto", parts_only: bool = False) -> tuple[FusedPoints, FusionSummary]:
     """Fuse the depth maps of ``scene`` stored under ``root`` into one cloud.
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
@@ -269,7 +269,9 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
     kernels') for the run (None: the defaults, all cores). ``backend``: "kernels" (compiled CPU
     kernels, :mod:`.kernels`), "torch" (tensor operations, any device) or "auto" (kernels on
     the CPU, torch elsewhere); both make the same points up to float rounding. Returns the
-    points and a :class:`FusionSummary`.
+    points and a :class:`FusionSummary`; with ``parts_only`` the points as a list of parts in
+    order (what :func:`.output.write_fused` streams without one more copy of the cloud; not
+    with ``voxel``).
     """
     conf.validate()
     root = Path(root)
@@ -289,12 +291,24 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
         numba.set_num_threads(min(max(1, int(threads)), numba.config.NUMBA_NUM_THREADS))
         try:
             return fuse_scene(conf, scene, root, device=dev, chunk=chunk, cache_size=cache_size, dtype=dtype,
-                              progress=progress, backend=backend)
+                              progress=progress, backend=backend, parts_only=parts_only)
         finally:
             torch.set_num_threads(previous[0])
             numba.set_num_threads(previous[1])
     with small_pages():
-        return _fuse_views(conf, scene, root, dev, chunk, cache_size, dtype, progress, backend, t0)
+        parts, summary, with_normals = _fuse_views(conf, scene, root, dev, chunk, cache_size, dtype, progress,
+                                                   backend, t0)
+        if parts_only:
+            if conf.voxel:
+                raise InputError("voxel merging needs the whole cloud", fix="call without parts_only")
+            parts = parts or [FusedPoints.empty(with_normals)]
+            _finish(parts, summary, t0, progress)
+            return parts, summary
+        points = FusedPoints.concatenate(parts, with_normals)
+    if conf.voxel:
+        points = voxel_merge(points, conf.voxel)
+    _finish(points, summary, t0, progress)
+    return points, summary
 
 
 def small_pages():
@@ -326,8 +340,9 @@ def small_pages():
 
 def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device, chunk: int,
                 cache_size: int | None, dtype: torch.dtype, progress: Callable[..., Any] | None, backend: str,
-                t0: float) -> tuple[FusedPoints, FusionSummary]:
-    """:func:`fuse_scene` once its options are resolved."""
+                t0: float) -> tuple[list[FusedPoints], FusionSummary, bool]:
+    """:func:`fuse_scene` once its options are resolved: the points in parts (a reference's
+    chunk each, no voxel merging), the summary so far, and whether the points have normals."""
     have = views_with_depth(scene, root)
     have_set = set(have)
     if not any(int(s) in have_set and int(s) != i for i in have for s, _ in scene.views[i].sources):
@@ -371,15 +386,17 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
                                  "kept": kept_here, "seconds": round(seconds, 4)})
         if progress:
             progress("view", name=view.name, kept=kept_here, seconds=seconds)
-    points = FusedPoints.concatenate(parts, want_normals)
-    if conf.voxel:
-        points = voxel_merge(points, conf.voxel)
-    summary.points = len(points)
     summary.peak_cache_bytes = store.peak_bytes
+    return parts, summary, want_normals
+
+
+def _finish(points: FusedPoints | list[FusedPoints], summary: FusionSummary, t0: float,
+            progress: Callable[..., Any] | None):
+    """Complete the summary with the number of points and the time, and report the end."""
+    summary.points = len(points) if isinstance(points, FusedPoints) else sum(len(p) for p in points)
     summary.seconds = time.perf_counter() - t0
     if progress:
         progress("end", summary=summary)
-    return points, summary
 
 
 def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int], cache: MapCache,

@@ -29,8 +29,9 @@ def vis_path(ply_path: str | Path) -> Path:
     return p.with_name(p.name + ".vis")
 
 
-def vis_bytes(counts: np.ndarray, indices: np.ndarray) -> bytes:
-    """Encode visibility lists: counts (P,), indices (sum(counts),) -> COLMAP ``.vis`` bytes."""
+def _vis_body(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """counts (P,), indices (sum(counts),) -> the .vis body after its header: per point its
+    count, then its indices, as little-endian uint32."""
     counts = np.asarray(counts, dtype=np.int64)
     indices = np.asarray(indices, dtype=np.int64)
     if counts.sum() != indices.size:
@@ -42,7 +43,12 @@ def vis_bytes(counts: np.ndarray, indices: np.ndarray) -> bytes:
     is_count[starts] = True
     body[is_count] = counts
     body[~is_count] = indices
-    return struct.pack("<Q", P) + body.tobytes()
+    return body
+
+
+def vis_bytes(counts: np.ndarray, indices: np.ndarray) -> bytes:
+    """Encode visibility lists: counts (P,), indices (sum(counts),) -> COLMAP ``.vis`` bytes."""
+    return struct.pack("<Q", np.asarray(counts).size) + _vis_body(counts, indices).tobytes()
 
 
 def write_vis(path: str | Path, counts: np.ndarray, indices: np.ndarray) -> Path:
@@ -75,12 +81,24 @@ def read_vis(path: str | Path) -> list[np.ndarray]:
     return out
 
 
-def write_fused(path: str | Path, points: FusedPoints) -> Path:
-    """Write ``points`` as ``path`` (binary PLY) and ``path.vis``, each atomically; returns ``path``."""
-    from ..io.ply import write_ply
+def write_fused(path: str | Path, points: FusedPoints | list[FusedPoints]) -> Path:
+    """Write ``points`` (one cloud, or its parts in order) as ``path`` (binary PLY) and
+    ``path.vis``, each atomically, one part at a time; returns ``path``."""
+    from ..io.atomic import atomic_path
+    from ..io.ply import write_ply_parts
 
     path = Path(path)
-    write_ply(path, points.xyz, rgb=points.rgb, normals=points.normals,
-              extra={"confidence": points.confidence.astype(np.float32), "num_views": points.vis_counts})
-    write_vis(vis_path(path), points.vis_counts, points.vis_indices)
+    parts = [points] if isinstance(points, FusedPoints) else list(points)
+    if not parts:
+        raise ValueError("write_fused needs a cloud or at least one part (which may be empty)")
+    counts_u8 = max((int(p.vis_counts.max()) for p in parts if len(p)), default=0) <= 255
+    write_ply_parts(path, [{"xyz": p.xyz, "rgb": p.rgb, "normals": p.normals,
+                            "extra": {"confidence": p.confidence.astype(np.float32),
+                                      "num_views": p.vis_counts.astype(np.uint8) if counts_u8 else p.vis_counts}}
+                           for p in parts])
+    with atomic_path(vis_path(path)) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(struct.pack("<Q", sum(len(p) for p in parts)))
+            for p in parts:
+                f.write(_vis_body(p.vis_counts, p.vis_indices).data)
     return path

@@ -58,12 +58,14 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
         if progress:
             progress("skipped", marker=state.previous)
         return out
+    # without voxel merging the cloud is written part by part, never copied whole
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
-                                 progress=progress, threads=threads, backend=backend)
+                                 progress=progress, threads=threads, backend=backend, parts_only=not conf.voxel)
     write_fused(out, points)
+    normals = (points if not conf.voxel else [points])[0].normals is not None
     info = to_dict(summary)
     info.pop("per_view", None)
     info["fractions"] = summary.fractions()
-    info["normals"] = points.normals is not None
+    info["normals"] = normals
     write_marker(stage_dir, STAGE, sconf, inputs={"workspace": workspace, "output": out}, summary=info)
     return out

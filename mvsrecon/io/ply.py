@@ -138,6 +138,31 @@ def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
     return _write(Path(path), lines, [_pack(fields, columns, n)])
 
 
+def write_ply_parts(path: str | Path, parts: list[dict]) -> Path:
+    """Write the concatenation of ``parts`` as one binary PLY, atomically, packing one part at a
+    time (no copy of the whole cloud). Each part is a dict of :func:`write_ply`'s arguments
+    (``xyz``, optional ``rgb``, ``normals``, ``extra``) with the same properties; extra integer
+    columns should come as uint8 where they are to be stored as uchar (decided per part)."""
+    if not parts:
+        raise ValueError("write_ply_parts needs at least one part")
+    tables = [_vertex_fields(p["xyz"], p.get("rgb"), p.get("normals"), p.get("extra")) for p in parts[:1]]
+    fields = tables[0][0]
+    n = sum(len(p["xyz"]) for p in parts)
+    header = "\n".join(["ply", "format binary_little_endian 1.0", "comment written by mvsrecon",
+                        f"element vertex {n}", *[f"property {_ply_type(t)} {name}" for name, t in fields],
+                        "end_header"]) + "\n"
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            for p in parts:
+                got, columns = _vertex_fields(p["xyz"], p.get("rgb"), p.get("normals"), p.get("extra"))
+                if got != fields:
+                    raise ValueError(f"parts differ in their PLY properties: {got} vs {fields}")
+                f.write(_pack(fields, columns, len(p["xyz"])).data)
+    return path
+
+
 def write_mesh_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
                    rgb: np.ndarray | None = None) -> Path:
     """Write a triangle mesh: vertices (N,3), faces (F,3) vertex indices, rgb (N,3) uint8."""
