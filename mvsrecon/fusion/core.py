@@ -22,6 +22,7 @@ with the number of views. ``voxel`` additionally merges the points falling in on
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -311,31 +312,25 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
     return points, summary
 
 
+@contextlib.contextmanager
 def small_pages():
     """Context: numpy's large arrays without transparent huge pages (numpy advises them by
     default, ``NUMPY_MADVISE_HUGEPAGE``). Where the kernel backs advised memory by compacting on
     the fault, first touches stall: on this project's VM the first fill of a 0.9 GB view bank took
     8 s with the advice and 0.4 s without. Restores numpy's setting on exit."""
-    import contextlib
-
     try:
         from numpy._core import multiarray
     except ImportError:  # numpy < 2
         from numpy.core import multiarray  # type: ignore[no-redef]
     setter = getattr(multiarray, "_set_madvise_hugepage", None)
-
-    @contextlib.contextmanager
-    def ctx():
-        if setter is None:
-            yield
-            return
-        previous = setter(False)
-        try:
-            yield
-        finally:
-            setter(previous)
-
-    return ctx()
+    if setter is None:
+        yield
+        return
+    previous = setter(False)
+    try:
+        yield
+    finally:
+        setter(previous)
 
 
 def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device, chunk: int,

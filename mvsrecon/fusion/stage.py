@@ -62,7 +62,7 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
                                  progress=progress, threads=threads, backend=backend, parts_only=not conf.voxel)
     write_fused(out, points)
-    normals = (points if not conf.voxel else [points])[0].normals is not None
+    normals = (points[0] if isinstance(points, list) else points).normals is not None
     info = to_dict(summary)
     info.pop("per_view", None)
     info["fractions"] = summary.fractions()

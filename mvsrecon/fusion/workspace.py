@@ -196,8 +196,9 @@ class ViewBank:
     Slot arrays are sized to the largest view: depth and confidence (B,Hm,Wm), the signed
     inverse depth a source is read through (``DepthLookup`` in one array, see
     :func:`.kernels.signed_inverse`; with ``source_min_confidence`` only the pixels at or above
-    that confidence) and the attributes (B,Hm,Wm,C). :meth:`load` brings a set of views into slots, reusing the least recently used
-    slots of other views, so memory is ``slots`` views however many the scene has.
+    that confidence) and the attributes (B,Hm,Wm,C). :meth:`load` brings a set of views into
+    slots, reusing the least recently used slots of other views, so memory is ``slots`` views
+    however many the scene has.
     """
 
     def __init__(self, scene: Scene, root: Path, views: list[int], *, slots: int, want_normals: bool,
@@ -211,17 +212,14 @@ class ViewBank:
         C = 7 if want_normals else 4
         B = self.slots
 
-        def zeros(shape):
-            # np.zeros (calloc), never np.empty + fill: numpy asks for transparent huge pages on
-            # the large blocks np.empty takes from malloc, and where the kernel backs them slowly
-            # (this VM: 1.4-4.6 s to first write 0.9 GB, against 0.1 s for calloc'd memory), the
-            # first touch of the bank cost more than the fusion itself
-            return np.zeros(shape, dtype)
-
-        self.depth = zeros((B, Hm, Wm))
-        self.confidence = zeros((B, Hm, Wm))
-        self.inv = zeros((B, Hm, Wm))  # signed: see kernels.signed_inverse
-        self.attr = zeros((B, Hm, Wm, C))
+        # np.zeros (calloc), not np.empty: numpy asks for transparent huge pages on the large
+        # blocks np.empty takes from malloc, and where the kernel backs them slowly (this VM:
+        # 1.4-4.6 s to first write 0.9 GB, against 0.1 s for calloc'd memory), the first touch of
+        # the bank cost more than the fusion itself
+        self.depth = np.zeros((B, Hm, Wm), dtype)
+        self.confidence = np.zeros((B, Hm, Wm), dtype)
+        self.inv = np.zeros((B, Hm, Wm), dtype)  # signed: see kernels.signed_inverse
+        self.attr = np.zeros((B, Hm, Wm, C), dtype)
         self._slot: OrderedDict[int, int] = OrderedDict()  # view -> slot, least recently used first
         self.loads = 0
         self.peak_bytes = 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -112,14 +113,15 @@ def _pack(fields: list[tuple[str, str]], columns: list[np.ndarray], n: int) -> n
     return table
 
 
-def _write(path: Path, header_lines: list[str], tables: list[np.ndarray]) -> Path:
+def _write(path: Path, header_lines: list[str], tables: Iterable[np.ndarray]) -> Path:
+    """Write the header, then each table's bytes (tables may be produced one at a time)."""
     header = "\n".join(["ply", "format binary_little_endian 1.0", "comment written by mvsrecon",
                         *header_lines, "end_header"]) + "\n"
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(header.encode("ascii"))
             for table in tables:
-                f.write(table.tobytes())
+                f.write(np.ascontiguousarray(table).data)
     return path
 
 
@@ -132,10 +134,7 @@ def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
     {name: (N,)}: bool/uint8 and integer arrays within 0..255 are stored as uchar, other
     numbers as float. Returns the path.
     """
-    fields, columns = _vertex_fields(xyz, rgb, normals, extra)
-    n = len(columns[0])
-    lines = [f"element vertex {n}"] + [f"property {_ply_type(t)} {name}" for name, t in fields]
-    return _write(Path(path), lines, [_pack(fields, columns, n)])
+    return write_ply_parts(path, [{"xyz": xyz, "rgb": rgb, "normals": normals, "extra": extra}])
 
 
 def write_ply_parts(path: str | Path, parts: list[dict]) -> Path:
@@ -145,22 +144,18 @@ def write_ply_parts(path: str | Path, parts: list[dict]) -> Path:
     columns should come as uint8 where they are to be stored as uchar (decided per part)."""
     if not parts:
         raise ValueError("write_ply_parts needs at least one part")
-    tables = [_vertex_fields(p["xyz"], p.get("rgb"), p.get("normals"), p.get("extra")) for p in parts[:1]]
-    fields = tables[0][0]
+    fields = _vertex_fields(parts[0]["xyz"], parts[0].get("rgb"), parts[0].get("normals"), parts[0].get("extra"))[0]
     n = sum(len(p["xyz"]) for p in parts)
-    header = "\n".join(["ply", "format binary_little_endian 1.0", "comment written by mvsrecon",
-                        f"element vertex {n}", *[f"property {_ply_type(t)} {name}" for name, t in fields],
-                        "end_header"]) + "\n"
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(header.encode("ascii"))
-            for p in parts:
-                got, columns = _vertex_fields(p["xyz"], p.get("rgb"), p.get("normals"), p.get("extra"))
-                if got != fields:
-                    raise ValueError(f"parts differ in their PLY properties: {got} vs {fields}")
-                f.write(_pack(fields, columns, len(p["xyz"])).data)
-    return path
+    lines = [f"element vertex {n}"] + [f"property {_ply_type(t)} {name}" for name, t in fields]
+
+    def tables():
+        for p in parts:
+            got, columns = _vertex_fields(p["xyz"], p.get("rgb"), p.get("normals"), p.get("extra"))
+            if got != fields:
+                raise ValueError(f"parts differ in their PLY properties: {got} vs {fields}")
+            yield _pack(fields, columns, len(columns[0]))
+
+    return _write(Path(path), lines, tables())
 
 
 def write_mesh_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
