@@ -52,6 +52,10 @@ def fuse_cmd(
     min_views: int = typer.Option(2, "--min-views", help="static: agreeing sources needed (reference not counted)."),
     no_mark: bool = typer.Option(False, "--no-mark",
                                  help="Do not mark fused source pixels (emits a surface point once per view)."),
+    mark_radius: float = typer.Option(1.0, "--mark-radius",
+                                      help="A point consumes the source pixels within this many px of where their "
+                                           "depths were read (1: those interpolated from; 0.5: the nearest only, "
+                                           "a denser cloud)."),
     device: str = typer.Option("auto", "--device",
                                help="auto (cuda when there is one, else cpu), cpu (compiled kernels) or cuda (torch)."),
     threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (default: all cores)."),
@@ -63,7 +67,8 @@ def fuse_cmd(
 
     config = FusionConfig(method=method, conf=conf, num_sources=num_sources, pix_base=pix_base,
                           depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
-                          min_views=min_views, voxel=voxel, mark_fused=not no_mark)
+                          min_views=min_views, voxel=voxel, mark_fused=not no_mark,
+                          mark_radius=mark_radius)
     out = out if out is not None else default_output(workspace)
     bar = FusionProgress(console)
     try:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from fusion_scene import colour, make_workspace, one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.errors import FormatError, InputError, WorkspaceError
@@ -59,13 +60,29 @@ def test_conf_threshold_trades_points_for_accuracy(tmp_path):
 
 def test_marking_fused_pixels_removes_duplicates(tmp_path):
     scene, _ = make_workspace(tmp_path, n=6)
-    once, s1 = fuse_scene(FusionConfig(mark_fused=True), scene, tmp_path, device="cpu")
-    every, s2 = fuse_scene(FusionConfig(mark_fused=False), scene, tmp_path, device="cpu")
-    assert s1.already_fused > 0 and s2.already_fused == 0
-    assert len(once) < 0.5 * len(every)
+    read, s1 = fuse_scene(FusionConfig(mark_fused=True), scene, tmp_path, device="cpu")  # mark_radius 1
+    nearest, s2 = fuse_scene(FusionConfig(mark_radius=0.5), scene, tmp_path, device="cpu")
+    every, s3 = fuse_scene(FusionConfig(mark_fused=False), scene, tmp_path, device="cpu")
+    assert s1.already_fused > s2.already_fused > 0 and s3.already_fused == 0
+    assert len(read) < 0.8 * len(nearest) and len(nearest) < 0.5 * len(every)
     # the same surface is still covered: every duplicate-free point cloud cell is occupied
     cells = lambda p: set(map(tuple, np.floor(p.xyz[:, :2] / 0.1).astype(int)))  # noqa: E731
-    assert len(cells(once)) >= 0.97 * len(cells(every))
+    assert len(cells(read)) >= 0.97 * len(cells(every)) and len(cells(nearest)) >= 0.97 * len(cells(every))
+
+
+def test_consumed_pixels_by_hand():
+    from mvsrecon.fusion.core import consumed_pixels
+
+    xy = torch.tensor([[2.3, 3.0, 0.2, 9.6], [4.7, 4.0, 0.5, 1.5]])  # 2,4 in a 10 x 6 view (W x H)
+    flat = lambda r: sorted(set(consumed_pixels(xy, (6, 10), r).tolist()))  # noqa: E731
+    # nearest (half to even): (2, 5), (3, 4), (0, 0), (10 -> outside, 2)
+    assert flat(0.5) == sorted([5 * 10 + 2, 4 * 10 + 3, 0])
+    # radius 1: the pixels each position is interpolated from: x 2..3 and y 4..5; a pixel centre
+    # consumes itself only; x 0..1, y 0..1; the last position its in-view column (9) at y 1..2
+    assert flat(1.0) == [0, 1, 10, 11, 19, 29, 42, 43, 52, 53]
+    # radius 1.5 around (2.3, 4.7): x 1..3, y 4..5 (6 is outside the view)
+    assert sorted(consumed_pixels(xy[:, :1], (6, 10), 1.5).unique().tolist()) == [41, 42, 43, 51, 52, 53]
+    assert consumed_pixels(xy, (6, 10), 1.0).dtype == torch.int64
 
 
 def test_voxel_merge_averages_and_unions(tmp_path):

@@ -38,6 +38,9 @@ from ..scene.model import Scene
 from .workspace import MapCache, ViewBank, normal_path, views_with_depth
 
 METHODS = ("dynamic", "static")
+MARK_SLACK = 1e-3
+"""px: a pixel at exactly ``mark_radius`` from a read position (common: the slow read path
+lands on pixel centres) is not consumed, whatever the rounding of float32 or float64 says."""
 
 
 @dataclass
@@ -65,6 +68,11 @@ class FusionConfig:
     """Merge the points inside each voxel of this size (world units); None = no merging."""
     mark_fused: bool = True
     """Mark the source pixels that a point was fused from, so they are not emitted again."""
+    mark_radius: float = 1.0
+    """Which source pixels a point consumes: the nearest to where each agreeing source's depth
+    was read and every pixel less than this (px, along both axes) from there. 1: the pixels the
+    depth was interpolated from (a surface sample is emitted about once); 0.5: the nearest only
+    (a denser cloud where views see the surface at different scales)."""
     average: bool = True
     """Place a point at the mean of the reference's and the agreeing sources' 3D points (False:
     at the reference pixel's own point; colour, normal and confidence are averaged either way)."""
@@ -81,6 +89,9 @@ class FusionConfig:
             raise InputError("consistency thresholds must be positive")
         if self.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {self.min_views}")
+        if not 0.0 < self.mark_radius <= 2.0:
+            raise InputError(f"--mark-radius must be in (0, 2] pixels, got {self.mark_radius}",
+                             fix="1 marks the pixels a depth was read from; 0.5 the nearest only")
         if self.voxel is not None and not self.voxel > 0:
             raise InputError(f"--voxel must be positive, got {self.voxel}")
 
@@ -248,6 +259,27 @@ def _nearest(attrs: list[torch.Tensor], xy: torch.Tensor) -> torch.Tensor:
         y = torch.round(xy[j, 1]).clamp(0, H - 1).long()  # K
         picked.append(a.reshape(H * W, C).index_select(0, y * W + x).T)  # C,K
     return torch.stack(picked)  # S,C,K
+
+
+def consumed_pixels(xy: torch.Tensor, size: tuple[int, int], radius: float) -> torch.Tensor:
+    """Positions xy (2,M) in a view of size (H, W) -> flat pixel indices (y * W + x) (M',) that
+    they consume: each position's nearest pixel (rounded half to even) and, for radius > 0.5,
+    every pixel less than ``radius`` (minus MARK_SLACK) from it along both axes; pixels outside
+    the view dropped (duplicates kept)."""
+    h, w = size
+    nearest = torch.round(xy).long()  # 2,M
+    picks = [nearest]
+    if radius > 0.5:
+        base = torch.floor(xy).long()  # 2,M
+        reach = int(np.ceil(radius))
+        for dy in range(-reach + 1, reach + 1):
+            for dx in range(-reach + 1, reach + 1):
+                c = base + torch.tensor([[dx], [dy]], device=xy.device)  # 2,M
+                near = ((c - xy).abs() < radius - MARK_SLACK).all(dim=0)  # M
+                picks.append(c[:, near])  # 2,M'
+    uv = torch.cat(picks, dim=1)  # 2,M''
+    inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)  # M''
+    return uv[1, inside] * w + uv[0, inside]  # M'
 
 
 def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -456,10 +488,7 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int]
         if conf.mark_fused:
             for j, s in enumerate(sources):
                 if alive[j] and agree_np[j].any():
-                    uv = torch.round(xy[j][:, A[j]]).long()  # 2,M
-                    h, w = sizes[j]
-                    inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)
-                    marks.mark(s, (uv[1, inside] * w + uv[0, inside]).cpu().numpy())
+                    marks.mark(s, consumed_pixels(xy[j][:, A[j]], sizes[j], conf.mark_radius).cpu().numpy())
         out.append(_points(r, idx_k.cpu().numpy(), xyz.cpu().numpy(), mean.T.cpu().numpy(),
                            ref_at[4:7].T.cpu().numpy() if want_normals else None, agree_np.T, sources))
         kept_total += int(k.numel())
@@ -557,7 +586,8 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
         ref_normal = np.zeros((N, 3), np.float64)
         kernels.fuse_pixels(idx, depth, ref_attr, R_ref_t, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
                             bank.inv, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
-                            0.01, tiny, bool(conf.average), mark, keep, agree, xyz, attr, ref_normal)
+                            0.01, tiny, bool(conf.average), mark, float(conf.mark_radius) - MARK_SLACK, keep, agree,
+                            xyz, attr, ref_normal)
         K = int(keep.sum())
         if K == 0:
             continue

@@ -152,7 +152,7 @@ def round_trip(px, py, d, fwd, ft, back, bt, kinv, inv, smooth, max_spread, tiny
 @njit(cache=True, parallel=True, fastmath=_FAST)
 def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, back, bt, rot_src,
                 inv, attr, dynamic, thr_a, thr_b, min_views, max_spread, tiny, average,
-                mark, keep, agree, xyz, attr_out, ref_normal):
+                mark, mark_radius, keep, agree, xyz, attr_out, ref_normal):
     """Check and fuse N reference pixels against S sources in one pass per (pixel, source) pair.
 
     idx (N,) flat reference pixels (y * W + x) with depth ref_depth (H,W) and attributes
@@ -169,8 +169,10 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
     the reference camera frame (mean over the reference and the agreeing sources when
     ``average``); attr_out (N,C) the mean attributes (rgb, confidence, and with C = 7 the
     normal, in world); ref_normal (N,3) the reference's own world normal (C = 7). mark (S,Hm*Wm)
-    uint8: 1 at each agreeing source pixel of a kept pixel (nearest to where its depth was read;
-    mark.shape[0] == 0: no marking; threads may set the same byte, always to 1).
+    uint8: 1 at the source pixels an agreeing source of a kept pixel consumed: the nearest to
+    where its depth was read and, with mark_radius > 0.5, every pixel less than mark_radius from
+    there along both axes (1: the four pixels it was interpolated from); mark.shape[0] == 0: no
+    marking; threads may set the same byte, always to 1).
     """
     N = idx.shape[0]
     S = slots.shape[0]
@@ -183,6 +185,8 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
         P = hi - lo
         level = np.empty((P, S))
         where = np.empty((P, S), np.int64)  # the agreeing source pixel to mark, or -1
+        at_x = np.empty((P, S))  # where each agreeing source's depth was read
+        at_y = np.empty((P, S))
         sums = np.zeros((P, 3 + C))  # the agreeing sources' points and attributes
         count = np.ones(P)  # the reference and its agreeing sources
         hist = np.zeros(S + 2, np.int64)
@@ -206,6 +210,7 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
                 sums[i, 0] += X0
                 sums[i, 1] += X1
                 sums[i, 2] += X2
+                at_x[i, j], at_y[i, j] = ax, ay
                 xn, yn = _round_half_even(ax), _round_half_even(ay)
                 if xn >= 0 and xn <= W - 1 and yn >= 0 and yn <= H - 1:
                     where[i, j] = int(yn) * W + int(xn)
@@ -259,8 +264,20 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
                     attr_out[n, 4 + c] = (rn + sums[i, 7 + c]) / cv
             for j in range(S):
                 agree[n, j] = level[i, j] < bar
-                if mark.shape[0] and where[i, j] >= 0:
+                if not (mark.shape[0] and level[i, j] < bar):
+                    continue
+                if where[i, j] >= 0:  # the nearest pixel
                     mark[j, where[i, j]] = 1
+                if mark_radius > 0.5:  # and every pixel within mark_radius (per axis)
+                    H, W = sizes[j, 0], sizes[j, 1]
+                    ax, ay = at_x[i, j], at_y[i, j]
+                    y_lo = max(0, int(math.floor(ay - mark_radius)) + 1)
+                    y_hi = min(H - 1, int(math.ceil(ay + mark_radius)) - 1)
+                    x_lo = max(0, int(math.floor(ax - mark_radius)) + 1)
+                    x_hi = min(W - 1, int(math.ceil(ax + mark_radius)) - 1)
+                    for cy in range(y_lo, y_hi + 1):
+                        for cx in range(x_lo, x_hi + 1):
+                            mark[j, cy * W + cx] = 1
 
 
 @njit(cache=True)
