@@ -50,6 +50,9 @@ def fuse_cmd(
     max_reproj: float = typer.Option(1.0, "--max-reproj", help="static: largest reprojection error (px)."),
     max_depth_diff: float = typer.Option(0.01, "--max-depth-diff", help="static: largest relative depth difference."),
     min_views: int = typer.Option(2, "--min-views", help="static: agreeing sources needed (reference not counted)."),
+    max_spread: float = typer.Option(0.05, "--max-spread",
+                                     help="Relative inverse-depth spread within which 4 source pixels are read as "
+                                          "one surface (bilinear); beyond it, as a depth edge."),
     no_mark: bool = typer.Option(False, "--no-mark",
                                  help="Do not mark fused source pixels (emits a surface point once per view)."),
     mark_radius: float = typer.Option(1.0, "--mark-radius",
@@ -68,7 +71,7 @@ def fuse_cmd(
     config = FusionConfig(method=method, conf=conf, num_sources=num_sources, pix_base=pix_base,
                           depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
                           min_views=min_views, voxel=voxel, mark_fused=not no_mark,
-                          mark_radius=mark_radius)
+                          mark_radius=mark_radius, max_spread=max_spread)
     out = out if out is not None else default_output(workspace)
     bar = FusionProgress(console)
     try:

@@ -66,6 +66,28 @@ def test_sample_depth_is_exact_on_a_tilted_plane():
     assert torch.isclose(got[4], on_plane[4], rtol=1e-12)  # the outlier is a far corner: left out
 
 
+def test_sample_depth_reads_a_steep_plane_as_one_surface():
+    # a plane at ~65 degrees to the view: 1.5-2.9 % inverse depth from pixel to pixel, a surface
+    # and not a depth edge; a 1 % spread takes it for edges and snaps reads to pixel centres
+    n, c = torch.tensor([2.0, 0.0, 1.0], dtype=torch.float64), 3.0
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
+                            indexing="ij")
+    rays = torch.linalg.inv(_K()) @ torch.stack([xs.flatten(), ys.flatten(), torch.ones(H * W, dtype=torch.float64)])
+    inv = ((n @ rays) / c).reshape(H, W)
+    step = (inv[:, 1:] - inv[:, :-1]).abs() / torch.minimum(inv[:, 1:], inv[:, :-1])
+    assert 0.014 < step.min() and step.max() < 0.03
+    depth = (1.0 / inv).unsqueeze(0)
+    g = torch.Generator().manual_seed(3)
+    xy = torch.stack([torch.rand(40, generator=g, dtype=torch.float64) * (W - 1),
+                      torch.rand(40, generator=g, dtype=torch.float64) * (H - 1)]).unsqueeze(0)
+    exact = c / (n @ (torch.linalg.inv(_K()) @ torch.cat([xy[0], torch.ones(1, 40, dtype=torch.float64)])))
+    got, at = sample_depth(depth, xy)  # default spread: 5 %
+    assert torch.equal(at, xy) and torch.allclose(got[0], exact, rtol=1e-12)
+    got, at = sample_depth(depth, xy, max_spread=0.01)
+    moved = (at - xy).abs().amax(dim=1)[0] > 1e-6
+    assert moved.float().mean() > 0.9 and not torch.allclose(got[0], exact, rtol=1e-3)
+
+
 def _fronto_plane_case(src_scale: float = 1.0):
     """Reference at the origin, source at x = 0.5, fronto-parallel plane z = 2 (source's map scaled)."""
     b, z = 0.5, 2.0

@@ -14,7 +14,7 @@ from mvsrecon.fusion import FusionConfig, fuse_scene
 from mvsrecon.fusion import kernels
 from mvsrecon.fusion.core import FusedPixels, _relative_maps
 from mvsrecon.fusion.workspace import ViewBank, load_scene
-from mvsrecon.geometry.consistency import depth_lookup, reproject
+from mvsrecon.geometry.consistency import MAX_SPREAD, depth_lookup, reproject
 from mvsrecon.scene.model import View
 
 
@@ -57,7 +57,7 @@ def test_round_trip_matches_reproject():
     at, pt = np.empty((2, N)), np.empty((3, N))
     err, dd = np.empty(N), np.empty(N)
     kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, fwd[0], ft[0], back[0], bt[0], kinv,
-                       lookup.inv[0].numpy(), lookup.smooth[0].numpy(), 0.01, float(np.finfo(np.float64).tiny),
+                       lookup.inv[0].numpy(), lookup.smooth[0].numpy(), MAX_SPREAD, float(np.finfo(np.float64).tiny),
                        at, pt, err, dd)
     valid = rep.valid[0].numpy()
     assert 0.3 < valid.mean() < 0.95  # both valid and invalid pairs are exercised
@@ -105,10 +105,11 @@ def test_fused_pixels_mark_and_merge():
     assert not marks.get(1).any()
 
 
-@pytest.mark.parametrize("method,mark_radius", [("dynamic", 1.0), ("static", 1.0), ("dynamic", 0.5), ("static", 1.5)])
-def test_backends_make_the_same_points(tmp_path, method, mark_radius):
+@pytest.mark.parametrize("method,mark_radius,max_spread", [("dynamic", 1.0, MAX_SPREAD), ("static", 1.0, MAX_SPREAD),
+                                                           ("dynamic", 0.5, 0.01), ("static", 1.5, 0.01)])
+def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread):
     scene, _ = make_workspace(tmp_path, n=6, noise=2e-3, outliers=0.1, seed=5, confidence="noise")
-    conf = FusionConfig(method=method, conf=0.3, mark_radius=mark_radius)
+    conf = FusionConfig(method=method, conf=0.3, mark_radius=mark_radius, max_spread=max_spread)
     a, sa = fuse_scene(conf, scene, tmp_path, device="cpu", backend="kernels")
     b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", backend="torch")
     assert len(a) > 1000 and sa.pixels == sb.pixels and sa.low_confidence == sb.low_confidence

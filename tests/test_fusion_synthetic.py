@@ -48,6 +48,17 @@ def test_exact_depth_lands_on_the_gt_surface(synthetic):
     assert np.quantile(d, 0.99) < 5e-4 * gt.extent and d.mean() < 5e-5 * gt.extent
 
 
+def test_exact_depth_the_dynamic_check_keeps_what_the_static_check_keeps(synthetic):
+    """On exact maps every verifiable pixel should pass both checks: the robust depth read must
+    not take steep surfaces for depth edges (at this size, with a 1 % spread, dynamic kept 68 %)."""
+    root, _, _ = synthetic
+    scene = load_scene(root / "exact")
+    keys = lambda p: {(int(v), int(q)) for v, q in p.origin}  # noqa: E731
+    dyn, _ = fuse_scene(FusionConfig(mark_fused=False), scene, root / "exact", device="cpu")
+    sta, _ = fuse_scene(FusionConfig(method="static", mark_fused=False), scene, root / "exact", device="cpu")
+    assert len(keys(dyn) & keys(sta)) >= 0.95 * len(keys(sta))
+
+
 def test_noise_and_outliers(synthetic):
     root, gt, _ = synthetic
     exact, _ = fuse_scene(FusionConfig(mark_fused=False), load_scene(root / "exact"), root / "exact", device="cpu")

@@ -33,7 +33,8 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputError, WorkspaceError
-from ..geometry.consistency import DepthLookup, depth_lookup, dynamic_agreement, reproject, static_agreement
+from ..geometry.consistency import (MAX_SPREAD, DepthLookup, depth_lookup, dynamic_agreement, reproject,
+                                    static_agreement)
 from ..scene.model import Scene
 from .workspace import MapCache, ViewBank, normal_path, views_with_depth
 
@@ -66,6 +67,10 @@ class FusionConfig:
     """static: number of agreeing sources needed (the reference itself not counted)."""
     voxel: float | None = None
     """Merge the points inside each voxel of this size (world units); None = no merging."""
+    max_spread: float = MAX_SPREAD
+    """Relative spread of inverse depth within which the four source pixels around a read position
+    count as one surface (read bilinearly); beyond it only those that agree with the nearest pixel
+    are read (depth edges, outliers; see ``geometry.consistency.sample_depth``)."""
     mark_fused: bool = True
     """Mark the source pixels that a point was fused from, so they are not emitted again."""
     mark_radius: float = 1.0
@@ -89,6 +94,9 @@ class FusionConfig:
             raise InputError("consistency thresholds must be positive")
         if self.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {self.min_views}")
+        if not self.max_spread >= 0:
+            raise InputError(f"--max-spread must be non-negative, got {self.max_spread}",
+                             fix=f"the default is {MAX_SPREAD}")
         if not 0.0 < self.mark_radius <= 2.0:
             raise InputError(f"--mark-radius must be in (0, 2] pixels, got {self.mark_radius}",
                              fix="1 marks the pixels a depth was read from; 0.5 the nearest only")
@@ -233,7 +241,7 @@ def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: Fusi
     (a list of S (H_j,W_j,C), see ViewMaps.attr); K (S,3,3), T (S,4,4)."""
     maps = [cache.get(s) for s in sources]
     # the MVSNet/Gipuma filter (static) drops unconfident source depths
-    parts = [m.as_source(conf.conf if conf.method == "static" else None) for m in maps]
+    parts = [m.as_source(conf.conf if conf.method == "static" else None, conf.max_spread) for m in maps]
     if all(d.shape == parts[0][0].shape for d, _ in parts):
         depth = torch.cat([d for d, _ in parts])  # S,H,W
         lookup = DepthLookup(torch.cat([lk.inv for _, lk in parts]), torch.cat([lk.smooth for _, lk in parts]))
@@ -242,7 +250,7 @@ def _stack_sources(cache: MapCache, scene: Scene, sources: list[int], conf: Fusi
         Wm = max(d.shape[2] for d, _ in parts)
         pad = lambda t: F.pad(t, (0, Wm - t.shape[2], 0, Hm - t.shape[1]))  # noqa: E731  zeros = invalid
         depth = torch.cat([pad(d) for d, _ in parts])  # S,Hm,Wm
-        lookup = depth_lookup(depth)
+        lookup = depth_lookup(depth, conf.max_spread)
     K = torch.tensor(np.stack([scene.views[s].K for s in sources]), dtype=dtype, device=device)
     T = torch.tensor(np.stack([scene.views[s].T for s in sources]), dtype=dtype, device=device)
     cache.note_peak()
@@ -382,7 +390,8 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
         np_dtype = np.float64 if dtype == torch.float64 else np.float32
         # a reference and its sources must be in the bank at once
         store = ViewBank(scene, root, have, slots=max(capacity, conf.num_sources + 1), want_normals=want_normals,
-                         source_min_confidence=conf.conf if conf.method == "static" else None, dtype=np_dtype)
+                         source_min_confidence=conf.conf if conf.method == "static" else None,
+                         max_spread=conf.max_spread, dtype=np_dtype)
     else:
         store = MapCache(scene, root, capacity=capacity, want_normals=want_normals, device=dev, dtype=dtype)
     marks = FusedPixels(scene)
@@ -460,7 +469,8 @@ def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int]
     for idx in idx_all.split(step):
         pix = torch.stack([(idx % W), (idx // W)]).to(dtype)  # 2,N
         d = flat_depth.index_select(0, idx)  # N
-        rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src, src_lookup=src_lookup)
+        rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src, src_lookup=src_lookup,
+                        max_spread=conf.max_spread)
         if conf.method == "dynamic":
             keep, agree = dynamic_agreement(rep, pix_base=conf.pix_base, depth_base=conf.depth_base)
         else:
@@ -586,8 +596,8 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
         ref_normal = np.zeros((N, 3), np.float64)
         kernels.fuse_pixels(idx, depth, ref_attr, R_ref_t, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
                             bank.inv, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
-                            0.01, tiny, bool(conf.average), mark, float(conf.mark_radius) - MARK_SLACK, keep, agree,
-                            xyz, attr, ref_normal)
+                            float(conf.max_spread), tiny, bool(conf.average), mark,
+                            float(conf.mark_radius) - MARK_SLACK, keep, agree, xyz, attr, ref_normal)
         K = int(keep.sum())
         if K == 0:
             continue

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import FormatError, WorkspaceError
+from ..geometry.consistency import MAX_SPREAD
 from ..scene.model import Scene, View
 
 
@@ -76,18 +77,20 @@ class ViewMaps:
     def has_normals(self) -> bool:
         return self.attr.shape[-1] == 7
 
-    def as_source(self, min_confidence: float | None = None):
-        """(depth (1,H,W), DepthLookup of it) as a source view reads it, computed once per view:
-        the depth itself, or with ``min_confidence`` only its pixels at or above that confidence."""
-        if min_confidence not in self._as_source:
+    def as_source(self, min_confidence: float | None = None, max_spread: float = MAX_SPREAD):
+        """(depth (1,H,W), DepthLookup of it with ``max_spread``) as a source view reads it,
+        computed once per view: the depth itself, or with ``min_confidence`` only its pixels at or
+        above that confidence."""
+        key = (min_confidence, max_spread)
+        if key not in self._as_source:
             from ..geometry.consistency import depth_lookup
 
             d = self.depth
             if min_confidence is not None:
                 d = torch.where(self.confidence >= min_confidence, d, torch.zeros_like(d))
             d = d.unsqueeze(0)  # 1,H,W
-            self._as_source[min_confidence] = (d, depth_lookup(d))
-        return self._as_source[min_confidence]
+            self._as_source[key] = (d, depth_lookup(d, max_spread))
+        return self._as_source[key]
 
     @property
     def nbytes(self) -> int:
@@ -202,8 +205,10 @@ class ViewBank:
     """
 
     def __init__(self, scene: Scene, root: Path, views: list[int], *, slots: int, want_normals: bool,
-                 source_min_confidence: float | None = None, dtype=np.float32):
+                 source_min_confidence: float | None = None, max_spread: float = MAX_SPREAD,
+                 dtype=np.float32):
         self.scene, self.root = scene, Path(root)
+        self.max_spread = max_spread
         self.want_normals = want_normals
         self.min_conf = source_min_confidence
         self.slots = max(1, min(int(slots), len(views)))
@@ -263,6 +268,6 @@ class ViewBank:
                                              out=(self.depth[slot, :h, :w], self.confidence[slot, :h, :w],
                                                   self.attr[slot, :h, :w]))
         src = depth if self.min_conf is None else np.where(conf >= self.min_conf, depth, 0).astype(depth.dtype)
-        inv, smooth = depth_lookup(torch.from_numpy(np.ascontiguousarray(src))[None])
+        inv, smooth = depth_lookup(torch.from_numpy(np.ascontiguousarray(src))[None], self.max_spread)
         self.inv[slot, :h, :w] = signed_inverse(inv[0].numpy(), smooth[0].numpy())
         self.loads += 1

@@ -20,6 +20,14 @@ import torch
 import torch.nn.functional as F
 
 
+MAX_SPREAD = 0.05
+"""Default relative spread of inverse depth within which the four pixels around a read position
+count as one surface (:func:`sample_depth`). 1 % took the pixels of steep surfaces (a 75-85
+degree slant changes the depth by 1-5 % from pixel to pixel at 320-640 px widths) for depth
+edges, and reading them at a snapped position cost the dynamic check 7 % of the round trips that
+exact depth maps pass; 5 % still keeps a jump of 5 % (a surface in front of another) apart."""
+
+
 class Reprojection(NamedTuple):
     """The round trip of N reference pixels through S source views."""
 
@@ -99,7 +107,7 @@ class DepthLookup(NamedTuple):
     """(S,H-1,W-1) bool, :func:`smooth_blocks` of ``inv``."""
 
 
-def depth_lookup(depth: torch.Tensor, max_spread: float = 0.01) -> DepthLookup:
+def depth_lookup(depth: torch.Tensor, max_spread: float = MAX_SPREAD) -> DepthLookup:
     """depth (S,H,W) z-depth (0 = invalid) -> its :class:`DepthLookup`."""
     tiny = torch.finfo(depth.dtype).tiny
     inv = torch.where(depth > 0, 1.0 / depth.clamp(min=tiny), torch.zeros_like(depth))  # S,H,W
@@ -111,7 +119,7 @@ def depth_lookup(depth: torch.Tensor, max_spread: float = 0.01) -> DepthLookup:
     return DepthLookup(inv, smooth)
 
 
-def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0.01,
+def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = MAX_SPREAD,
                  lookup: DepthLookup | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth of S depth maps at S sets of points, robust to depth edges and outliers.
 
@@ -177,13 +185,13 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = 0
 
 def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tensor, T_ref: torch.Tensor,
               src_depth: torch.Tensor, K_src: torch.Tensor, T_src: torch.Tensor, *,
-              src_lookup: DepthLookup | None = None) -> Reprojection:
+              src_lookup: DepthLookup | None = None, max_spread: float = MAX_SPREAD) -> Reprojection:
     """Round trip of reference pixels through every source view.
 
     depth_ref (N,) z-depths (> 0) of the reference pixels pix_ref (2,N); K_ref (3,3), T_ref (4,4);
     src_depth (S,H,W) source depth maps (0 = invalid; different sizes: pad with zeros);
     K_src (S,3,3), T_src (S,4,4); ``src_lookup``: ``depth_lookup(src_depth)`` when already
-    computed. Returns a :class:`Reprojection`.
+    computed with the same ``max_spread`` (see :func:`sample_depth`). Returns a :class:`Reprojection`.
     """
     S = src_depth.shape[0]
     dtype = depth_ref.dtype
@@ -200,7 +208,7 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     p = fwd @ ref_h + K_src @ t  # S,3,N
     z_src = p[:, 2]  # S,N   depth in the source
     src_xy = p[:, :2] / z_src.clamp(min=1e-12).unsqueeze(1)  # S,2,N
-    d_src, at = sample_depth(src_depth, src_xy, lookup=src_lookup)  # S,N ; S,2,N
+    d_src, at = sample_depth(src_depth, src_xy, max_spread=max_spread, lookup=src_lookup)  # S,N ; S,2,N
     src_h = torch.cat([at * d_src.unsqueeze(1), d_src.unsqueeze(1)], dim=1)  # S,3,N
     q = back @ src_h + back_t  # S,3,N   the source's point as a homogeneous reference pixel
     z_back = q[:, 2]  # S,N
