@@ -49,7 +49,7 @@ def child(args) -> None:
     else:
         import torch
 
-        from mvsrecon.fusion import FusionConfig, run_fusion
+        from mvsrecon.fusion import run_fusion
 
         if args.device == "cpu":
             from mvsrecon.fusion.kernels import warm_up
@@ -57,17 +57,37 @@ def child(args) -> None:
             warm_up()
         startup = time.perf_counter() - t_start
         base = status_mb("VmRSS")
-        backend, _, spec = args.child.rpartition(":")
-        method, _, at = spec.partition("@")
-        conf = FusionConfig(method=method, conf=float(at) if at else args.conf)
+        backend, conf = parse_method(args.child, args.conf)
         (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
         t0, c0 = time.perf_counter(), time.process_time()
-        run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads,
-                   backend=backend or "auto")
+        run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads, backend=backend)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = status_mb("VmHWM")  # ru_maxrss would carry the forking parent's peak over
     emit({"seconds": seconds, "cpu_seconds": cpu, "startup_seconds": startup, "peak_rss_mb": peak,
           "base_rss_mb": base})
+
+
+def parse_method(spec: str, default_conf: float):
+    """'[BACKEND:]METHOD[@CONF][+FIELD=VALUE...]' (e.g. 'torch:dynamic@0.5', 'static@0.5+min_views=1')
+    -> (backend or 'auto', FusionConfig)."""
+    import dataclasses
+
+    from mvsrecon.fusion import FusionConfig
+
+    backend, _, spec = spec.rpartition(":")
+    spec, *options = spec.split("+")
+    method, _, at = spec.partition("@")
+    fields = {f.name: f for f in dataclasses.fields(FusionConfig)}
+    extra = {}
+    for option in options:
+        key, _, value = option.partition("=")
+        if key not in fields:
+            raise SystemExit(f"unknown fusion option '{key}' in '{spec}'")
+        kind = type(getattr(FusionConfig(), key))
+        extra[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    conf = FusionConfig(method=method, conf=float(at) if at else default_conf, **extra)
+    conf.validate()
+    return backend or "auto", conf
 
 
 def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
@@ -106,8 +126,9 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=5, help="runs per method (taking turns); the fastest is reported")
     p.add_argument("--taus", default="0.001,0.0025,0.01", help="F-score thresholds as fractions of the scene extent")
     p.add_argument("--methods", default="dynamic,static,pycolmap",
-                   help="comma-separated: pycolmap, or ours as [BACKEND:]METHOD[@CONF] (torch:dynamic@0.5: "
-                        "our torch backend; default backend: compiled kernels on the CPU)")
+                   help="comma-separated: pycolmap, or ours as [BACKEND:]METHOD[@CONF][+FIELD=VALUE...] "
+                        "(torch:dynamic@0.5: our torch backend, default: compiled kernels on the CPU; "
+                        "static@0.5+min_views=1: a FusionConfig field set)")
     p.add_argument("--min-views", type=int, default=1,
                    help="recall over the GT surface seen by at least this many cameras (1: by any)")
     p.add_argument("--work", default=None, help="work folder (default: a temporary folder)")
@@ -130,7 +151,7 @@ def main() -> None:
     from mvsrecon.fusion.gt_workspace import gt_depth_workspace
     from mvsrecon.synthetic import render_synthetic
 
-    console = Console(width=170)
+    console = Console(width=240)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-fusion-"))
     w, h = (int(v) for v in args.size.lower().split("x"))
     scene_dir = work / f"scene-{args.kind}-{args.seed}-{args.views}-{w}x{h}"
@@ -186,7 +207,7 @@ def main() -> None:
         table.add_column(f"P/R/F @{t * 100:g}%", justify="right")
     for row in rows:
         s0 = row["scores"][0]
-        label = row["method"].replace("@", " conf ").replace(":", " ")
+        label = row["method"].replace("@", " conf ").replace(":", " ").replace("+", " ")
         table.add_row(label if row["method"] == "pycolmap" else f"ours {label}",
                       f"{row['seconds']:.2f}", f"{row['median_seconds']:.2f}", f"{row['cpu_seconds']:.2f}",
                       f"{row['startup_seconds']:.2f}",
