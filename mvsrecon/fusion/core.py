@@ -14,8 +14,9 @@ compiled kernels of :mod:`.kernels`, one pass per (pixel, source) pair over view
 :class:`~.workspace.ViewBank`; on any torch device (CUDA) tensor operations batched over
 sources and chunked over pixels, over a :class:`~.workspace.MapCache`.
 
-Duplicates: a kept pixel marks the source pixels it agreed with as *fused*, and fused pixels
-are not emitted again when their view becomes the reference (as COLMAP's fusion does). The
+Duplicates: a kept pixel marks the source pixels it agreed with as *fused* (by default the
+pixels each agreeing depth was interpolated from, ``mark_radius``), and fused pixels are not
+emitted again when their view becomes the reference (as COLMAP's fusion does). The
 only state kept across references is that 1-bit-per-pixel mask of the views not yet processed;
 the maps themselves are held for a reference and its sources (plus one), so memory does not grow
 with the number of views. ``voxel`` additionally merges the points falling in one voxel.
