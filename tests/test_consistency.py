@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from mvsrecon.geometry.consistency import (Reprojection, dynamic_agreement, reproject, sample_bilinear,
-                                            sample_depth, static_agreement)
+from mvsrecon.geometry.consistency import (Reprojection, dynamic_agreement, reproject, round_trip_maps,
+                                            sample_bilinear, sample_depth, static_agreement)
 
 F, CX, CY = 100.0, 15.0, 10.0
 W, H = 32, 21
@@ -86,6 +86,16 @@ def test_sample_depth_reads_a_steep_plane_as_one_surface():
     got, at = sample_depth(depth, xy, max_spread=0.01)
     moved = (at - xy).abs().amax(dim=1)[0] > 1e-6
     assert moved.float().mean() > 0.9 and not torch.allclose(got[0], exact, rtol=1e-3)
+
+
+def test_round_trip_maps_of_a_translated_camera_by_hand():
+    # source at x = 0.5 with the same K: x_src = x - F * 0.5 / d, so fwd = I, fwd_t = (-F/2, 0, 0)
+    fwd, fwd_t, back, back_t, kinv = round_trip_maps(_K(), _pose(0.0), _K()[None], _pose(0.5)[None])
+    eye = torch.eye(3, dtype=torch.float64)
+    assert torch.allclose(fwd[0], eye) and torch.allclose(back[0], eye)
+    assert fwd_t[0].tolist() == pytest.approx([-F * 0.5, 0.0, 0.0])
+    assert back_t[0].tolist() == pytest.approx([F * 0.5, 0.0, 0.0])
+    assert torch.allclose(kinv @ _K(), eye)
 
 
 def _fronto_plane_case(src_scale: float = 1.0):

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from ..errors import InputError, WorkspaceError
 from ..geometry.consistency import (MAX_SPREAD, DepthLookup, depth_lookup, dynamic_agreement, reproject,
-                                    static_agreement)
+                                    round_trip_maps, static_agreement)
 from ..scene.model import Scene
 from .workspace import MapCache, ViewBank, normal_path, views_with_depth
 
@@ -533,20 +533,13 @@ def _points(r: int, idx: np.ndarray, xyz: np.ndarray, mean: np.ndarray, ref_norm
 
 
 def _relative_maps(view, src_views) -> tuple[np.ndarray, ...]:
-    """The homogeneous maps of the round trip, float64: fwd (S,3,3) and ft (S,3) take a
-    reference pixel * depth to the source's, back (S,3,3) and bt (S,3) the way back; kinv (3,3)
-    the reference's K^-1; R_src_t (S,3,3) the sources' camera-to-world rotations."""
-    K_ref, T_ref = np.asarray(view.K, np.float64), np.asarray(view.T, np.float64)
-    kinv = np.linalg.inv(K_ref)
-    K_src = np.stack([np.asarray(v.K, np.float64) for v in src_views])  # S,3,3
+    """:func:`~mvsrecon.geometry.consistency.round_trip_maps` of ``view`` and ``src_views`` in
+    float64 numpy, as the kernels take them: fwd (S,3,3), ft (S,3), back (S,3,3), bt (S,3),
+    kinv (3,3), and R_src_t (S,3,3) the sources' camera-to-world rotations."""
+    t64 = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
     T_src = np.stack([np.asarray(v.T, np.float64) for v in src_views])  # S,4,4
-    rel = T_src @ np.linalg.inv(T_ref)  # S,4,4   reference camera -> source camera
-    R, t = rel[:, :3, :3], rel[:, :3, 3:]  # S,3,3 ; S,3,1
-    Rt = R.transpose(0, 2, 1)  # S,3,3
-    fwd = K_src @ R @ kinv  # S,3,3
-    back = K_ref @ Rt @ np.linalg.inv(K_src)  # S,3,3
-    bt = -(K_ref @ Rt @ t)[..., 0]  # S,3
-    ft = (K_src @ t)[..., 0]  # S,3
+    maps = round_trip_maps(t64(view.K), t64(view.T), t64(np.stack([v.K for v in src_views])), t64(T_src))
+    fwd, ft, back, bt, kinv = (np.ascontiguousarray(m.numpy()) for m in maps)
     return fwd, ft, back, bt, kinv, np.ascontiguousarray(T_src[:, :3, :3].transpose(0, 2, 1))
 
 

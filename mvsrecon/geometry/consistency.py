@@ -183,6 +183,25 @@ def sample_depth(depth: torch.Tensor, xy: torch.Tensor, *, max_spread: float = M
     return torch.where(out > 0, 1.0 / out.clamp(min=tiny), torch.zeros_like(out)), at
 
 
+def round_trip_maps(K_ref: torch.Tensor, T_ref: torch.Tensor, K_src: torch.Tensor,
+                    T_src: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The affine maps of the round trip between a reference and S sources, each composed into one.
+
+    K_ref (3,3), T_ref (4,4) world-to-camera, K_src (S,3,3), T_src (S,4,4) -> fwd (S,3,3),
+    fwd_t (S,3): a reference pixel times its depth, (x d, y d, d), to the source's homogeneous
+    pixel ``fwd @ h + fwd_t``; back (S,3,3), back_t (S,3): a source pixel times its depth to the
+    reference's; K_ref_inv (3,3). (Used by :func:`reproject` and, in float64, by the CPU fusion
+    kernels.)
+    """
+    rel = T_src @ torch.linalg.inv(T_ref)  # S,4,4   reference camera -> source camera
+    R, t = rel[:, :3, :3], rel[:, :3, 3:]  # S,3,3 ; S,3,1
+    Rt = R.transpose(1, 2)  # S,3,3
+    K_ref_inv, K_src_inv = torch.linalg.inv(K_ref), torch.linalg.inv(K_src)  # 3,3 ; S,3,3
+    fwd = K_src @ R @ K_ref_inv  # S,3,3
+    back = K_ref @ Rt @ K_src_inv  # S,3,3
+    return fwd, (K_src @ t)[..., 0], back, -(K_ref @ Rt @ t)[..., 0], K_ref_inv
+
+
 def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tensor, T_ref: torch.Tensor,
               src_depth: torch.Tensor, K_src: torch.Tensor, T_src: torch.Tensor, *,
               src_lookup: DepthLookup | None = None, max_spread: float = MAX_SPREAD) -> Reprojection:
@@ -193,19 +212,12 @@ def reproject(depth_ref: torch.Tensor, pix_ref: torch.Tensor, K_ref: torch.Tenso
     K_src (S,3,3), T_src (S,4,4); ``src_lookup``: ``depth_lookup(src_depth)`` when already
     computed with the same ``max_spread`` (see :func:`sample_depth`). Returns a :class:`Reprojection`.
     """
-    S = src_depth.shape[0]
     dtype = depth_ref.dtype
-    K_ref, T_ref = K_ref.to(dtype), T_ref.to(dtype)
-    K_src, T_src = K_src.to(dtype), T_src.to(dtype)
-    rel = T_src @ torch.linalg.inv(T_ref)  # S,4,4  reference camera -> source camera
-    R, t = rel[:, :3, :3], rel[:, :3, 3:]  # S,3,3 ; S,3,1
-    K_ref_inv, K_src_inv = torch.linalg.inv(K_ref), torch.linalg.inv(K_src)
-    # pixel * depth -> homogeneous pixel in the other camera, composed into one affine map each way
-    fwd = K_src @ R @ K_ref_inv  # S,3,3
-    back = K_ref @ R.transpose(1, 2) @ K_src_inv  # S,3,3
-    back_t = -(K_ref @ R.transpose(1, 2) @ t)  # S,3,1
+    fwd, fwd_t, back, back_t, K_ref_inv = round_trip_maps(K_ref.to(dtype), T_ref.to(dtype), K_src.to(dtype),
+                                                          T_src.to(dtype))
+    fwd_t, back_t = fwd_t.unsqueeze(-1), back_t.unsqueeze(-1)  # S,3,1
     ref_h = torch.stack([pix_ref[0] * depth_ref, pix_ref[1] * depth_ref, depth_ref])  # 3,N
-    p = fwd @ ref_h + K_src @ t  # S,3,N
+    p = fwd @ ref_h + fwd_t  # S,3,N
     z_src = p[:, 2]  # S,N   depth in the source
     src_xy = p[:, :2] / z_src.clamp(min=1e-12).unsqueeze(1)  # S,2,N
     d_src, at = sample_depth(src_depth, src_xy, max_spread=max_spread, lookup=src_lookup)  # S,N ; S,2,N
