@@ -53,6 +53,24 @@ def test_fuse_eval_mesh_commands(plane_ws, tmp_path, capsys):
     assert (out.parent / "mesh.ply").is_file() and "faces" in capsys.readouterr().out
 
 
+def test_fuse_marking_and_read_options(plane_ws, tmp_path, capsys):
+    def points(*opts):
+        out = tmp_path / "_".join(o.strip("-") for o in opts) / "cloud.ply"
+        main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu", "--conf", "0", *opts])
+        capsys.readouterr()
+        return len(read_ply(out)["xyz"]), json.loads((out.parent / "stage.json").read_text())
+
+    n, marker = points()
+    assert marker["config"]["fusion"]["mark_radius"] == 1.0 and marker["config"]["fusion"]["max_spread"] == 0.05
+    nearest, marker = points("--mark-radius", "0.5")
+    assert marker["config"]["fusion"]["mark_radius"] == 0.5 and nearest > 1.2 * n
+    both, _ = points("--method", "static", "--min-views", "1")
+    assert both > n  # surface two views agree on
+    with pytest.raises(SystemExit) as e:
+        main(["fuse", str(plane_ws), "--out", str(tmp_path / "x.ply"), "--mark-radius", "3", "--device", "cpu"])
+    assert e.value.code == 2 and "--mark-radius" in capsys.readouterr().err
+
+
 def test_fuse_command_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["fuse", str(tmp_path), "--device", "cpu"])
