@@ -161,9 +161,10 @@ def test_chunking_and_cache_size_do_not_change_the_result(tmp_path, backend):
     assert len(a) == len(b) and np.allclose(a.xyz, b.xyz) and (a.vis_indices == b.vis_indices).all()
     # memory (64x48 px views): the torch path's cache holds at most cache_size views (depth, conf
     # and 7 attributes in float32, as a source its inverse depth and smooth-block mask); the
-    # kernels' bank a reference and its 2 sources however small cache_size is (depth, conf,
-    # signed inverse depth and 7 attributes in float32). The default holds num_sources + 2 = 4.
-    per_view, held = (64 * 48 * 10 * 4, 3) if backend == "kernels" else (64 * 48 * (9 * 4 + 4 + 1), 2)
+    # kernels' bank a reference and its 2 sources however small cache_size is (depth, signed
+    # inverse depth, confidence and normal in float32, colour in uint8). The default holds
+    # num_sources + 2 = 4.
+    per_view, held = (64 * 48 * (6 * 4 + 3), 3) if backend == "kernels" else (64 * 48 * (9 * 4 + 4 + 1), 2)
     assert sb.peak_cache_bytes <= held * per_view < sa.peak_cache_bytes <= 4 * per_view
 
 

@@ -160,7 +160,8 @@ def test_view_bank_keeps_what_is_asked_and_reuses_the_oldest_slot(tmp_path):
     assert np.allclose(np.abs(bank.inv[1]), 1 / depth)
     with pytest.raises(ValueError):
         bank.load([0, 1, 2, 3])
-    assert bank.peak_bytes == 3 * v.height * v.width * 10 * 4
+    assert bank.peak_bytes == 3 * v.height * v.width * (6 * 4 + 3)  # depth, inverse, 4 attributes; uint8 rgb
+    assert np.array_equal(bank.confidence[1, :v.height, :v.width], read_pfm(tmp_path / "confidence" / f"{v.name}.pfm"))
     json.dumps(bank.peak_bytes)  # a plain int for stage.json
 
 
@@ -170,17 +171,17 @@ def test_assemble_view_cleans_the_maps_by_hand():
     normal_raw = np.zeros((2, 3, 3), np.float32)
     normal_raw[0, 0] = [np.nan, 0.6, 0.8]
     image = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
-    depth, conf, attr = np.empty((2, 3), np.float32), np.empty((2, 3), np.float32), np.empty((2, 3, 7), np.float32)
-    kernels.assemble_view(depth_raw, conf_raw, normal_raw, image, depth, conf, attr)
+    depth, rgb, attr = np.empty((2, 3), np.float32), np.empty((2, 3, 3), np.uint8), np.empty((2, 3, 4), np.float32)
+    kernels.assemble_view(depth_raw, conf_raw, normal_raw, image, depth, rgb, attr)
     assert depth.tolist() == [[0.0, 0.0, 3.0], [1.0, 0.0, 0.0]]
-    assert conf.tolist() == [[0.5, 0.0, 1.0], [0.0, 0.25, 0.75]]
-    assert attr[..., :3].tolist() == image.tolist() and attr[..., 3].tolist() == conf.tolist()
-    assert attr[0, 0, 4:].tolist() == pytest.approx([0.0, 0.6, 0.8])
-    # no confidence map: all ones; no normals: C = 4
-    attr4 = np.empty((2, 3, 4), np.float32)
+    assert attr[..., 0].tolist() == [[0.5, 0.0, 1.0], [0.0, 0.25, 0.75]]
+    assert rgb.tolist() == image.tolist()
+    assert attr[0, 0, 1:].tolist() == pytest.approx([0.0, 0.6, 0.8])
+    # no confidence map: all ones; no normals: the confidence only
+    attr1 = np.empty((2, 3, 1), np.float32)
     kernels.assemble_view(depth_raw, np.zeros((0, 0), np.float32), np.zeros((0, 0, 3), np.float32), image, depth,
-                          conf, attr4)
-    assert (conf == 1).all() and (attr4[..., 3] == 1).all()
+                          rgb, attr1)
+    assert (attr1 == 1).all()
 
 
 def test_big_endian_maps_read_like_little_endian_ones(tmp_path):

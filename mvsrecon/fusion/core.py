@@ -568,8 +568,9 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
     T_ref = np.asarray(view.T, np.float64)
     R_ref_t, t_ref = np.ascontiguousarray(T_ref[:3, :3].T), T_ref[:3, 3].copy()  # camera-to-world rotation
     sizes = np.asarray([bank.size(s) for s in sources], np.int64)  # S,2
-    ref_attr = np.ascontiguousarray(bank.attr[ref_slot, :H, :W])  # H,W,C   (a view when the view is full-size)
-    C = ref_attr.shape[2]
+    ref_rgb = np.ascontiguousarray(bank.rgb[ref_slot, :H, :W])  # H,W,3   (views when the view is full-size)
+    ref_attr = np.ascontiguousarray(bank.attr[ref_slot, :H, :W])  # H,W,A
+    C = 3 + ref_attr.shape[2]  # the means: rgb, confidence (, normal)
     tiny = float(np.finfo(bank.depth.dtype).tiny)
     dynamic = conf.method == "dynamic"
     thr_a, thr_b = (conf.pix_base, conf.depth_base) if dynamic else (conf.max_reproj, conf.max_depth_diff)
@@ -588,8 +589,8 @@ def _fuse_reference_cpu(conf: FusionConfig, scene: Scene, r: int, sources: list[
         xyz = np.zeros((N, 3), np.float64)
         attr = np.zeros((N, C), np.float64)
         ref_normal = np.zeros((N, 3), np.float64)
-        kernels.fuse_pixels(idx, depth, ref_attr, R_ref_t, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
-                            bank.inv, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
+        kernels.fuse_pixels(idx, depth, ref_rgb, ref_attr, R_ref_t, kinv, slots, sizes, fwd, ft, back, bt, R_src_t,
+                            bank.inv, bank.rgb, bank.attr, dynamic, float(thr_a), float(thr_b), int(conf.min_views),
                             float(conf.max_spread), tiny, bool(conf.average), mark,
                             float(conf.mark_radius) - MARK_SLACK, keep, agree, xyz, attr, ref_normal)
         K = int(keep.sum())

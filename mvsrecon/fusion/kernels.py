@@ -150,16 +150,17 @@ def round_trip(px, py, d, fwd, ft, back, bt, kinv, inv, smooth, max_spread, tiny
 
 
 @njit(cache=True, parallel=True, fastmath=_FAST)
-def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, back, bt, rot_src,
-                inv, attr, dynamic, thr_a, thr_b, min_views, max_spread, tiny, average,
+def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, back, bt, rot_src,
+                inv, rgb, attr, dynamic, thr_a, thr_b, min_views, max_spread, tiny, average,
                 mark, mark_radius, keep, agree, xyz, attr_out, ref_normal):
     """Check and fuse N reference pixels against S sources in one pass per (pixel, source) pair.
 
-    idx (N,) flat reference pixels (y * W + x) with depth ref_depth (H,W) and attributes
-    ref_attr (H,W,C); rot_ref (3,3) the reference's camera-to-world rotation, kinv (3,3) its
-    K^-1. Source j is slot slots[j] of the banks inv (B,Hm,Wm) (signed inverse depth, see
-    :func:`signed_inverse`) and attr (B,Hm,Wm,C), of size sizes[j] = (H_j, W_j), with maps
-    fwd, ft, back, bt (S,...) as in :func:`_round_trip_one` and camera-to-world rotation
+    idx (N,) flat reference pixels (y * W + x) with depth ref_depth (H,W), colour ref_rgb
+    (H,W,3) uint8 and attributes ref_attr (H,W,A) (confidence, and with A = 4 the normal);
+    rot_ref (3,3) the reference's camera-to-world rotation, kinv (3,3) its K^-1. Source j is
+    slot slots[j] of the banks inv (B,Hm,Wm) (signed inverse depth, see :func:`signed_inverse`),
+    rgb (B,Hm,Wm,3) and attr (B,Hm,Wm,A), of size sizes[j] = (H_j, W_j), with maps fwd, ft,
+    back, bt (S,...) as in :func:`_round_trip_one` and camera-to-world rotation
     rot_src[j]. The check is dynamic
     (a source agrees at level m when ``max(err * thr_a, dd * thr_b) < m``; kept when for some m
     in 2..S at least m sources agree at level m; ``agree``: at level S) or static (agrees when
@@ -167,8 +168,8 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
 
     Writes keep (N,) bool and, for the kept pixels: agree (N,S) bool; xyz (N,3) the point in
     the reference camera frame (mean over the reference and the agreeing sources when
-    ``average``); attr_out (N,C) the mean attributes (rgb, confidence, and with C = 7 the
-    normal, in world); ref_normal (N,3) the reference's own world normal (C = 7). mark (S,Hm*Wm)
+    ``average``); attr_out (N,3+A) the means of rgb, confidence and with A = 4 the normal (in
+    world); ref_normal (N,3) the reference's own world normal (A = 4). mark (S,Hm*Wm)
     uint8: 1 at the source pixels an agreeing source of a kept pixel consumed: the nearest to
     where its depth was read and, with mark_radius > 0.5, every pixel less than mark_radius from
     there along both axes (1: the four pixels it was interpolated from); mark.shape[0] == 0: no
@@ -176,7 +177,7 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
     """
     N = idx.shape[0]
     S = slots.shape[0]
-    C = ref_attr.shape[2]
+    A = ref_attr.shape[2]
     W_ref = ref_depth.shape[1]
     bar = np.float64(S) if dynamic else 1.0  # a pair agrees when its level is below this
     block = 512
@@ -187,7 +188,7 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
         where = np.empty((P, S), np.int64)  # the agreeing source pixel to mark, or -1
         at_x = np.empty((P, S))  # where each agreeing source's depth was read
         at_y = np.empty((P, S))
-        sums = np.zeros((P, 3 + C))  # the agreeing sources' points and attributes
+        sums = np.zeros((P, 6 + A))  # the agreeing sources' points, colours and attributes
         count = np.ones(P)  # the reference and its agreeing sources
         hist = np.zeros(S + 2, np.int64)
         # sources outer, pixels inner: one source's maps at a time in the cache, and the
@@ -216,10 +217,11 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
                     where[i, j] = int(yn) * W + int(xn)
                 xi = int(min(max(xn, 0.0), W - 1.0))
                 yi = int(min(max(yn, 0.0), H - 1.0))
-                for c in range(4):
-                    sums[i, 3 + c] += attr[b, yi, xi, c]
-                if C == 7:
-                    n0, n1, n2 = attr[b, yi, xi, 4], attr[b, yi, xi, 5], attr[b, yi, xi, 6]
+                for c in range(3):
+                    sums[i, 3 + c] += rgb[b, yi, xi, c]
+                sums[i, 6] += attr[b, yi, xi, 0]
+                if A == 4:
+                    n0, n1, n2 = attr[b, yi, xi, 1], attr[b, yi, xi, 2], attr[b, yi, xi, 3]
                     for c in range(3):
                         sums[i, 7 + c] += rot_src[j, c, 0] * n0 + rot_src[j, c, 1] * n1 + rot_src[j, c, 2] * n2
         for n in range(lo, hi):
@@ -254,10 +256,11 @@ def fuse_pixels(idx, ref_depth, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, 
                 xyz[n, 0], xyz[n, 1], xyz[n, 2] = (X0 + sums[i, 0]) / cv, (X1 + sums[i, 1]) / cv, (X2 + sums[i, 2]) / cv
             else:
                 xyz[n, 0], xyz[n, 1], xyz[n, 2] = X0, X1, X2
-            for c in range(4):
-                attr_out[n, c] = (ref_attr[yr, xr, c] + sums[i, 3 + c]) / cv
-            if C == 7:
-                n0, n1, n2 = ref_attr[yr, xr, 4], ref_attr[yr, xr, 5], ref_attr[yr, xr, 6]
+            for c in range(3):
+                attr_out[n, c] = (ref_rgb[yr, xr, c] + sums[i, 3 + c]) / cv
+            attr_out[n, 3] = (ref_attr[yr, xr, 0] + sums[i, 6]) / cv
+            if A == 4:
+                n0, n1, n2 = ref_attr[yr, xr, 1], ref_attr[yr, xr, 2], ref_attr[yr, xr, 3]
                 for c in range(3):
                     rn = rot_ref[c, 0] * n0 + rot_ref[c, 1] * n1 + rot_ref[c, 2] * n2
                     ref_normal[n, c] = rn
@@ -333,35 +336,33 @@ def _assemble_signatures():
     A = lambda dt, nd, ro=False: types.Array(dt, nd, "A", readonly=ro)  # noqa: E731
     f32 = types.float32
     return [types.void(A(f32, 2, True), A(f32, 2, True), A(f32, 3, True), A(types.uint8, 3, True),
-                       A(dt, 2), A(dt, 2), A(dt, 3)) for dt in (types.float32, types.float64)]
+                       A(dt, 2), A(types.uint8, 3), A(dt, 3)) for dt in (types.float32, types.float64)]
 
 
 @njit(_assemble_signatures(), cache=True)
-def assemble_view(depth_raw, conf_raw, normal_raw, image, depth, conf, attr):
+def assemble_view(depth_raw, conf_raw, normal_raw, image, depth, rgb, attr):
     """Copy one view's maps into place in one pass, cleaning them as fusion reads them.
 
     depth_raw (H,W), conf_raw (H,W) or (0,0) for none (all ones), normal_raw (H,W,3) or (0,0,3)
     for none, image (H,W,3) uint8: the maps as read (any strides: PFM rows are stored bottom-up).
-    Writes depth (H,W) (NaN, inf and negative values -> 0 = invalid), conf (H,W) (NaN -> 0) and
-    attr (H,W,C): rgb, confidence, and with C = 7 the normal (NaN -> 0).
+    Writes depth (H,W) (NaN, inf and negative values -> 0 = invalid), rgb (H,W,3) uint8 and attr
+    (H,W,A): the confidence (NaN -> 0), and with A = 4 the normal (NaN -> 0).
     """
     H, W = depth.shape
     has_conf = conf_raw.shape[0] > 0
-    has_normal = normal_raw.shape[0] > 0 and attr.shape[2] == 7
+    has_normal = normal_raw.shape[0] > 0 and attr.shape[2] == 4
     for y in range(H):
         for x in range(W):
             d = depth_raw[y, x]
             depth[y, x] = d if (d >= 0.0 and d < np.inf) else 0.0
             c = conf_raw[y, x] if has_conf else 1.0
-            c = 0.0 if c != c else c
-            conf[y, x] = c
+            attr[y, x, 0] = 0.0 if c != c else c
             for k in range(3):
-                attr[y, x, k] = image[y, x, k]
-            attr[y, x, 3] = c
+                rgb[y, x, k] = image[y, x, k]
             if has_normal:
                 for k in range(3):
                     v = normal_raw[y, x, k]
-                    attr[y, x, 4 + k] = 0.0 if v != v else v
+                    attr[y, x, 1 + k] = 0.0 if v != v else v
 
 
 def signed_inverse(inv: np.ndarray, smooth: np.ndarray) -> np.ndarray:

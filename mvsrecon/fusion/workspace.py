@@ -110,19 +110,19 @@ def _resolve_image(view: View, root: Path) -> Path:
 def read_view_arrays(view: View, root: Path, *, want_normals: bool,
                      out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The maps of one view as float arrays: depth (H,W) (0 = invalid; NaN, inf and negative
-    values read as invalid), confidence (H,W) (ones without a confidence map) and attr (H,W,C)
-    (see :attr:`ViewMaps.attr`). ``out``: the three arrays to read into (a cache's slots: each
-    file's data is copied once, from the file's bytes into place), else new float32 arrays.
-    FormatError when a map's size is not the view's."""
+    """The maps of one view: depth (H,W) float (0 = invalid; NaN, inf and negative values read as
+    invalid), rgb (H,W,3) uint8 and attr (H,W,A) float: the confidence (ones without a
+    confidence map) and, with normals (A = 4), the unit normal in the camera frame. ``out``: the
+    three arrays to read into (a bank's slots: each file's data is copied once, from the file's
+    bytes into place), else new arrays (float32). FormatError when a map's size is not the view's."""
     from ..io.images import read_image
     from ..io.pfm import read_pfm
 
     shape = (view.height, view.width)
-    C = 7 if want_normals else 4
     if out is None:
-        out = (np.zeros(shape, np.float32), np.zeros(shape, np.float32), np.zeros((*shape, C), np.float32))
-    depth, conf, attr = out
+        out = (np.zeros(shape, np.float32), np.zeros((*shape, 3), np.uint8),
+               np.zeros((*shape, 4 if want_normals else 1), np.float32))
+    depth, rgb, attr = out
     fix = ("rerun the depth stage with --overwrite so that the maps match scene.json "
            "(every map must have the size of its view)")
     native = lambda a: a if a.dtype.isnative else a.astype(np.float32)  # noqa: E731   big-endian PFMs
@@ -152,14 +152,14 @@ def read_view_arrays(view: View, root: Path, *, want_normals: bool,
         img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
     from .kernels import assemble_view
 
-    assemble_view(native(d_raw), native(c_raw), native(n_raw), img, depth, conf, attr)
-    return depth, conf, attr
+    assemble_view(native(d_raw), native(c_raw), native(n_raw), img, depth, rgb, attr)
+    return depth, rgb, attr
 
 
 def _read_view(view: View, root: Path, *, want_normals: bool, device, dtype) -> ViewMaps:
-    depth, conf, attr = read_view_arrays(view, root, want_normals=want_normals)
+    depth, rgb, attr = read_view_arrays(view, root, want_normals=want_normals)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)  # noqa: E731
-    return ViewMaps(depth=t(depth), confidence=t(conf), attr=t(attr))
+    return ViewMaps(depth=t(depth), confidence=t(attr[..., 0]), attr=t(np.concatenate([rgb, attr], axis=-1)))
 
 
 class MapCache:
@@ -196,10 +196,11 @@ class MapCache:
 class ViewBank:
     """The views the CPU kernels read, in a fixed number of slots of preallocated arrays.
 
-    Slot arrays are sized to the largest view: depth and confidence (B,Hm,Wm), the signed
-    inverse depth a source is read through (``DepthLookup`` in one array, see
-    :func:`.kernels.signed_inverse`; with ``source_min_confidence`` only the pixels at or above
-    that confidence) and the attributes (B,Hm,Wm,C). :meth:`load` brings a set of views into
+    Slot arrays are sized to the largest view: depth (B,Hm,Wm), the signed inverse depth a
+    source is read through (``DepthLookup`` in one array, see :func:`.kernels.signed_inverse`;
+    with ``source_min_confidence`` only the pixels at or above that confidence), the colour
+    (B,Hm,Wm,3) uint8 and the attributes (B,Hm,Wm,A): confidence (also :attr:`confidence`) and,
+    with normals (A = 4), the normal; 4 * (2 + A) + 3 bytes per pixel. :meth:`load` brings a set of views into
     slots, reusing the least recently used slots of other views, so memory is ``slots`` views
     however many the scene has.
     """
@@ -214,7 +215,7 @@ class ViewBank:
         self.slots = max(1, min(int(slots), len(views)))
         Hm = max(scene.views[i].height for i in views)
         Wm = max(scene.views[i].width for i in views)
-        C = 7 if want_normals else 4
+        A = 4 if want_normals else 1
         B = self.slots
 
         # np.zeros (calloc), not np.empty: numpy asks for transparent huge pages on the large
@@ -222,13 +223,18 @@ class ViewBank:
         # 1.4-4.6 s to first write 0.9 GB, against 0.1 s for calloc'd memory), the first touch of
         # the bank cost more than the fusion itself
         self.depth = np.zeros((B, Hm, Wm), dtype)
-        self.confidence = np.zeros((B, Hm, Wm), dtype)
         self.inv = np.zeros((B, Hm, Wm), dtype)  # signed: see kernels.signed_inverse
-        self.attr = np.zeros((B, Hm, Wm, C), dtype)
+        self.rgb = np.zeros((B, Hm, Wm, 3), np.uint8)
+        self.attr = np.zeros((B, Hm, Wm, A), dtype)
         self._slot: OrderedDict[int, int] = OrderedDict()  # view -> slot, least recently used first
         self.loads = 0
         self.peak_bytes = 0
-        self._bytes_per_pixel = (3 + C) * self.depth.itemsize
+        self._bytes_per_pixel = (2 + A) * self.depth.itemsize + 3
+
+    @property
+    def confidence(self) -> np.ndarray:
+        """(B,Hm,Wm) the confidence maps (a view of ``attr``)."""
+        return self.attr[..., 0]
 
     def load(self, views: list[int]) -> np.ndarray:
         """Bring ``views`` into slots (at most ``slots`` views); returns their slots (len(views),) int64."""
@@ -262,12 +268,11 @@ class ViewBank:
 
         h, w = self.size(index)
         if (h, w) != self.depth.shape[1:]:  # a smaller view: nothing of the slot's last view stays
-            for bank in (self.depth, self.confidence, self.inv, self.attr):
+            for bank in (self.depth, self.inv, self.rgb, self.attr):
                 bank[slot] = 0
-        depth, conf, attr = read_view_arrays(self.scene.views[index], self.root, want_normals=self.want_normals,
-                                             out=(self.depth[slot, :h, :w], self.confidence[slot, :h, :w],
-                                                  self.attr[slot, :h, :w]))
-        src = depth if self.min_conf is None else np.where(conf >= self.min_conf, depth, 0).astype(depth.dtype)
+        out = (self.depth[slot, :h, :w], self.rgb[slot, :h, :w], self.attr[slot, :h, :w])
+        depth, _, attr = read_view_arrays(self.scene.views[index], self.root, want_normals=self.want_normals, out=out)
+        src = depth if self.min_conf is None else np.where(attr[..., 0] >= self.min_conf, depth, 0).astype(depth.dtype)
         inv, smooth = depth_lookup(torch.from_numpy(np.ascontiguousarray(src))[None], self.max_spread)
         self.inv[slot, :h, :w] = signed_inverse(inv[0].numpy(), smooth[0].numpy())
         self.loads += 1
