@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError, InputError
-from ..io.atomic import write_bytes_atomic
+from ..io.atomic import atomic_path
 from .core import FusedPoints
 
 
@@ -53,7 +53,18 @@ def vis_bytes(counts: np.ndarray, indices: np.ndarray) -> bytes:
 
 def write_vis(path: str | Path, counts: np.ndarray, indices: np.ndarray) -> Path:
     """Write a COLMAP ``fused.ply.vis`` file atomically; returns the path."""
-    return write_bytes_atomic(path, vis_bytes(counts, indices))
+    return write_vis_parts(path, [(counts, indices)])
+
+
+def write_vis_parts(path: str | Path, parts: list[tuple[np.ndarray, np.ndarray]]) -> Path:
+    """Write the visibility lists of ``parts`` ((counts, indices) each, in order) as one
+    ``.vis`` file, atomically, encoding one part at a time; returns the path."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(struct.pack("<Q", sum(np.asarray(counts).size for counts, _ in parts)))
+            for counts, indices in parts:
+                f.write(_vis_body(counts, indices).data)
+    return Path(path)
 
 
 def read_vis(path: str | Path) -> list[np.ndarray]:
@@ -84,7 +95,6 @@ def read_vis(path: str | Path) -> list[np.ndarray]:
 def write_fused(path: str | Path, points: FusedPoints | list[FusedPoints]) -> Path:
     """Write ``points`` (one cloud, or its parts in order) as ``path`` (binary PLY) and
     ``path.vis``, each atomically, one part at a time; returns ``path``."""
-    from ..io.atomic import atomic_path
     from ..io.ply import write_ply_parts
 
     path = Path(path)
@@ -96,9 +106,5 @@ def write_fused(path: str | Path, points: FusedPoints | list[FusedPoints]) -> Pa
                             "extra": {"confidence": p.confidence.astype(np.float32),
                                       "num_views": p.vis_counts.astype(np.uint8) if counts_u8 else p.vis_counts}}
                            for p in parts])
-    with atomic_path(vis_path(path)) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(struct.pack("<Q", sum(len(p) for p in parts)))
-            for p in parts:
-                f.write(_vis_body(p.vis_counts, p.vis_indices).data)
+    write_vis_parts(vis_path(path), [(p.vis_counts, p.vis_indices) for p in parts])
     return path
