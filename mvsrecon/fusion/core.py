@@ -272,21 +272,22 @@ def _nearest(attrs: list[torch.Tensor], xy: torch.Tensor) -> torch.Tensor:
 
 def consumed_pixels(xy: torch.Tensor, size: tuple[int, int], radius: float) -> torch.Tensor:
     """Positions xy (2,M) in a view of size (H, W) -> flat pixel indices (y * W + x) (M',) that
-    they consume: each position's nearest pixel (rounded half to even) and, for radius > 0.5,
-    every pixel less than ``radius`` (minus MARK_SLACK) from it along both axes; pixels outside
-    the view dropped (duplicates kept)."""
+    they consume: every pixel less than ``radius`` (minus MARK_SLACK) from a position along
+    both axes, which includes its nearest pixel, or with radius - MARK_SLACK <= 0.5 the nearest
+    pixel only (rounded half to even); pixels outside the view dropped (duplicates kept)."""
     h, w = size
-    nearest = torch.round(xy).long()  # 2,M
-    picks = [nearest]
-    if radius > 0.5:
+    reach = radius - MARK_SLACK
+    if reach <= 0.5:
+        uv = torch.round(xy).long()  # 2,M
+    else:
         base = torch.floor(xy).long()  # 2,M
-        reach = int(np.ceil(radius))
-        for dy in range(-reach + 1, reach + 1):
-            for dx in range(-reach + 1, reach + 1):
+        span = int(np.ceil(reach))
+        picks = []
+        for dy in range(-span + 1, span + 1):
+            for dx in range(-span + 1, span + 1):
                 c = base + torch.tensor([[dx], [dy]], device=xy.device)  # 2,M
-                near = ((c - xy).abs() < radius - MARK_SLACK).all(dim=0)  # M
-                picks.append(c[:, near])  # 2,M'
-    uv = torch.cat(picks, dim=1)  # 2,M''
+                picks.append(c[:, ((c - xy).abs() < reach).all(dim=0)])  # 2,M'
+        uv = torch.cat(picks, dim=1)  # 2,M''
     inside = (uv[0] >= 0) & (uv[0] < w) & (uv[1] >= 0) & (uv[1] < h)  # M''
     return uv[1, inside] * w + uv[0, inside]  # M'
 

@@ -185,8 +185,7 @@ def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, 
         lo, hi = blk * block, min(N, (blk + 1) * block)
         P = hi - lo
         level = np.empty((P, S))
-        where = np.empty((P, S), np.int64)  # the agreeing source pixel to mark, or -1
-        at_x = np.empty((P, S))  # where each agreeing source's depth was read
+        at_x = np.empty((P, S))  # where each agreeing source's depth was read (what it marks)
         at_y = np.empty((P, S))
         sums = np.zeros((P, 6 + A))  # the agreeing sources' points, colours and attributes
         count = np.ones(P)  # the reference and its agreeing sources
@@ -204,7 +203,6 @@ def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, 
                                                            kinv, inv, b, H, W, max_spread, tiny)
                 lv = max(e * thr_a, q * thr_b) if dynamic else (0.0 if (e < thr_a and q < thr_b) else np.inf)
                 level[i, j] = lv
-                where[i, j] = -1
                 if not lv < bar:
                     continue
                 count[i] += 1.0
@@ -213,8 +211,6 @@ def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, 
                 sums[i, 2] += X2
                 at_x[i, j], at_y[i, j] = ax, ay
                 xn, yn = _round_half_even(ax), _round_half_even(ay)
-                if xn >= 0 and xn <= W - 1 and yn >= 0 and yn <= H - 1:
-                    where[i, j] = int(yn) * W + int(xn)
                 xi = int(min(max(xn, 0.0), W - 1.0))
                 yi = int(min(max(yn, 0.0), H - 1.0))
                 for c in range(3):
@@ -269,11 +265,13 @@ def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, 
                 agree[n, j] = level[i, j] < bar
                 if not (mark.shape[0] and level[i, j] < bar):
                     continue
-                if where[i, j] >= 0:  # the nearest pixel
-                    mark[j, where[i, j]] = 1
-                if mark_radius > 0.5:  # and every pixel within mark_radius (per axis)
-                    H, W = sizes[j, 0], sizes[j, 1]
-                    ax, ay = at_x[i, j], at_y[i, j]
+                H, W = sizes[j, 0], sizes[j, 1]
+                ax, ay = at_x[i, j], at_y[i, j]
+                if mark_radius <= 0.5:  # the nearest pixel
+                    xn, yn = _round_half_even(ax), _round_half_even(ay)
+                    if xn >= 0 and xn <= W - 1 and yn >= 0 and yn <= H - 1:
+                        mark[j, int(yn) * W + int(xn)] = 1
+                else:  # every pixel less than mark_radius away along both axes (the nearest among them)
                     y_lo = max(0, int(math.floor(ay - mark_radius)) + 1)
                     y_hi = min(H - 1, int(math.ceil(ay + mark_radius)) - 1)
                     x_lo = max(0, int(math.floor(ax - mark_radius)) + 1)

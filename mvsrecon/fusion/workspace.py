@@ -200,9 +200,9 @@ class ViewBank:
     source is read through (``DepthLookup`` in one array, see :func:`.kernels.signed_inverse`;
     with ``source_min_confidence`` only the pixels at or above that confidence), the colour
     (B,Hm,Wm,3) uint8 and the attributes (B,Hm,Wm,A): confidence (also :attr:`confidence`) and,
-    with normals (A = 4), the normal; 4 * (2 + A) + 3 bytes per pixel. :meth:`load` brings a set of views into
-    slots, reusing the least recently used slots of other views, so memory is ``slots`` views
-    however many the scene has.
+    with normals (A = 4), the normal; 4 * (2 + A) + 3 bytes per pixel. :meth:`load` brings a set
+    of views into slots, reusing the least recently used slots of other views, so memory is
+    ``slots`` views however many the scene has.
     """
 
     def __init__(self, scene: Scene, root: Path, views: list[int], *, slots: int, want_normals: bool,
