@@ -77,13 +77,13 @@ def parse_method(spec: str, default_conf: float):
     backend, _, spec = spec.rpartition(":")
     spec, *options = spec.split("+")
     method, _, at = spec.partition("@")
-    fields = {f.name: f for f in dataclasses.fields(FusionConfig)}
+    defaults = {f.name: f.default for f in dataclasses.fields(FusionConfig)}
     extra = {}
     for option in options:
         key, _, value = option.partition("=")
-        if key not in fields:
+        if key not in defaults:
             raise SystemExit(f"unknown fusion option '{key}' in '{spec}'")
-        kind = type(getattr(FusionConfig(), key))
+        kind = float if defaults[key] is None else type(defaults[key])  # voxel: None or a size
         extra[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
     conf = FusionConfig(method=method, conf=float(at) if at else default_conf, **extra)
     conf.validate()
