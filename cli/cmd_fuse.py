@@ -66,7 +66,7 @@ def fuse_cmd(
 ) -> None:
     """Check every depth map against its source views and fuse the consistent pixels into a PLY."""
     from mvsrecon.fusion import FusionConfig, default_output, run_fusion
-    from mvsrecon.pipeline.stage import read_marker
+    from mvsrecon.stage import read_marker
 
     config = FusionConfig(method=method, conf=conf, num_sources=num_sources, pix_base=pix_base,
                           depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,

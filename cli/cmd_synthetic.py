@@ -37,7 +37,7 @@ def synthetic(
 
     from rich.table import Table
 
-    from mvsrecon.pipeline.stage import read_marker
+    from mvsrecon.stage import read_marker
     from mvsrecon.synthetic import render_synthetic
 
     w, h = _parse_size(size)

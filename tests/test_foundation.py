@@ -6,7 +6,7 @@ import pytest
 from mvsrecon.config import changed_keys, config_hash, from_dict, to_dict
 from mvsrecon.errors import InputError, MvsreconError, StageConfigError
 from mvsrecon.io.atomic import atomic_path, write_json_atomic
-from mvsrecon.pipeline.stage import check_stage, read_marker, write_marker
+from mvsrecon.stage import check_stage, read_marker, write_marker
 
 
 @dataclass
@@ -37,7 +37,7 @@ def test_stage_marker_skip_resume_and_config_change(tmp_path):
     assert not check_stage(tmp_path, "s", Conf()).done  # same config, unfinished: resume
     write_marker(tmp_path, "s", Conf())
     assert check_stage(tmp_path, "s", Conf()).done
-    with pytest.raises(StageConfigError, match=r"changed: a") as e:
+    with pytest.raises(StageConfigError, match=r"changed: --a") as e:
         check_stage(tmp_path, "s", Conf(a=5))
     assert "--overwrite" in str(e.value)
     with pytest.raises(StageConfigError, match="holds the 's' stage"):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mvsrecon.errors import InputError, WorkspaceError
-from mvsrecon.pipeline.stage import write_marker
+from mvsrecon.stage import write_marker
 from mvsrecon.scene.importer import detect_workspace, find_workspace, import_workspace
 
 

@@ -19,7 +19,7 @@ from mvsrecon.io.colmap_dense import read_colmap_array
 from mvsrecon.io.pfm import read_pfm, write_pfm
 from mvsrecon.pipeline.depth_stage import DepthConfig, output_paths, record_path, run_depth
 from mvsrecon.pipeline.infer import load_scene_for_depth
-from mvsrecon.pipeline.stage import read_marker
+from mvsrecon.stage import read_marker
 from mvsrecon.synthetic import render_synthetic
 
 SIZE = (160, 120)

@@ -12,7 +12,7 @@ import pytest
 from mvsrecon import sfm
 from mvsrecon.errors import InputError, SfMError, StageConfigError
 from mvsrecon.pipeline.sfm_stage import run_prepare, run_sfm, stage_summary
-from mvsrecon.pipeline.stage import read_marker
+from mvsrecon.stage import read_marker
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.geometry.align import umeyama
 

@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from ..config import to_dict
 from ..errors import WorkspaceError
-from ..pipeline.stage import check_stage, read_marker, write_marker
+from ..stage import check_stage, read_marker, write_marker
 from .core import FusionConfig, fuse_scene
 from .output import vis_path, write_fused
 from .workspace import load_scene

@@ -35,7 +35,7 @@ from ..geometry.warp import resize_intrinsics
 from ..errors import EstimationError, InputError, MvsreconError
 from ..io.atomic import atomic_path, write_json_atomic
 from ..scene.model import Scene, View
-from .stage import check_stage, write_marker
+from ..stage import check_stage, write_marker
 
 STAGE = "depth"
 

@@ -25,7 +25,7 @@ from ..errors import InputError
 from ..io.atomic import atomic_path
 from .depth_stage import DepthConfig
 from .infer import InferOptions, infer_workspace
-from .stage import read_marker
+from ..stage import read_marker
 
 UNTIL = ("sfm", "infer", "fuse")
 

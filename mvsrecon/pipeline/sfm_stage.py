@@ -37,7 +37,7 @@ from ..config import to_dict
 from ..errors import InputError, StageConfigError, WorkspaceError
 from ..io.images import is_image_file
 from ..scene.prepare import PrepareConfig, prepare_scene
-from .stage import MARKER, check_stage, read_marker, write_marker
+from ..stage import MARKER, check_stage, read_marker, write_marker
 
 SFM_STAGE = "sfm"
 PREPARE_STAGE = "prepare"

@@ -79,7 +79,7 @@ def resolve_workspace(path: str | Path) -> tuple[str, Path]:
 
 def find_workspace(path: str | Path) -> Workspace:
     """Detect the layout of ``path`` (module docstring); WorkspaceError saying what is missing."""
-    from ..pipeline.stage import read_marker  # noqa: PLC0415
+    from ..stage import read_marker  # noqa: PLC0415
 
     path = Path(path)
     if not path.exists():
@@ -157,7 +157,7 @@ def workspace_fingerprint(ws: Workspace) -> str:
 def undistorted_workspace(ws: Workspace, target: Path, *, num_threads: int = -1) -> Path:
     """Undistort ``ws``'s model and images into the dense workspace ``target`` (reused when done)."""
     from .. import sfm  # noqa: PLC0415
-    from ..pipeline.stage import check_stage, write_marker  # noqa: PLC0415
+    from ..stage import check_stage, write_marker  # noqa: PLC0415
 
     conf = {"model": _model_fingerprint(ws.model_dir), "images": str(ws.image_dir.resolve())}
     state = check_stage(target, UNDISTORT_STAGE, conf, overwrite=True)

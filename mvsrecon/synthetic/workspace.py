@@ -33,7 +33,7 @@ from ..io.colmap_model import write_colmap_model
 from ..io.images import write_image
 from ..io.pfm import write_pfm
 from ..io.ply import write_mesh_ply
-from ..pipeline.stage import MARKER, check_stage, write_marker
+from ..stage import MARKER, check_stage, write_marker
 from ..scene.model import Scene
 from .mesh import scene_mesh
 from .render import render_view
