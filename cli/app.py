@@ -26,6 +26,9 @@ console = Console()
 err_console = Console(stderr=True)
 
 _state = {"debug": False}
+# click's ClickException, found through typer's own re-export, so that it is the class typer raises
+# whether typer uses click itself or a vendored copy of it
+_CLICK_ERRORS = typer.BadParameter.__mro__[2]
 _USER_OS_ERRORS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT}
 
 
@@ -75,12 +78,10 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         err_console.print("[red]interrupted[/] (rerun the same command to resume)")
         sys.exit(130)
+    except _CLICK_ERRORS as e:  # a usage error: the usage line, the error and "try --help"
+        e.show()
+        sys.exit(2)
     except Exception as e:  # noqa: BLE001 - the top-level safety net
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
-            e.show()
-            sys.exit(e.exit_code)
         if isinstance(e, OSError) and e.errno in _USER_OS_ERRORS:  # a full or read-only disk
             err_console.print(f"[bold red]error:[/] [red]{e.strerror}[/]", highlight=False)
             if e.filename:

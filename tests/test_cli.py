@@ -14,7 +14,7 @@ def test_version_and_help():
     assert r.returncode == 0 and "point cloud" in r.stdout
 
 
-def test_user_error_exits_2_with_fix(monkeypatch):
+def test_user_error_exits_2_with_path_and_fix(capsys):
     from cli import app as app_mod
     from mvsrecon.errors import InputError
 
@@ -28,6 +28,8 @@ def test_user_error_exits_2_with_fix(monkeypatch):
         with pytest.raises(SystemExit) as e:
             app_mod.main(["boom-test"])
         assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert "no images here" in err and "/nowhere" in err and "pass a folder with photos" in err
     finally:
         app_mod.app.registered_commands = [c for c in app_mod.app.registered_commands if c.name != "boom-test"]
 
@@ -52,3 +54,12 @@ def test_unexpected_error_exits_1_without_traceback(capsys):
         assert "Traceback" in capsys.readouterr().err
     finally:
         app_mod.app.registered_commands = [c for c in app_mod.app.registered_commands if c.name != "crash-test"]
+
+
+def test_usage_errors_exit_2_with_the_usage_line():
+    for args, said in ((["fuse", "--bogus", "x"], "--bogus"), (["infer", "x", "--num-src", "abc"], "--num-src"),
+                       (["fuse"], "WORKSPACE")):
+        r = run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "Usage:" in r.stderr and "--help" in r.stderr and said in r.stderr, (args, r.stderr)
+        assert "unexpected error" not in r.stderr and "Traceback" not in r.stderr

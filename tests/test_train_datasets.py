@@ -158,3 +158,14 @@ def test_train_on_a_wrong_layout_fails_before_creating_the_run(tmp_path):
     with pytest.raises(WorkspaceError, match="not a BlendedMVS training folder"):
         train(conf, tmp_path / "run", options=TrainOptions(progress=False))
     assert not (tmp_path / "run" / "config.json").exists()
+
+
+def test_resize_nearest_takes_the_nearest_pixel_centre():
+    from mvsrecon.train.crop import resize_nearest
+
+    a = np.arange(24).reshape(4, 6)
+    # rows floor((i + 0.5) 4 / 3) = 0, 2, 3; columns floor((j + 0.5) 6 / 4) = 0, 2, 3, 5
+    expected = np.array([[0, 2, 3, 5], [12, 14, 15, 17], [18, 20, 21, 23]])
+    np.testing.assert_array_equal(resize_nearest(a, (3, 4)), expected)
+    np.testing.assert_array_equal(resize_nearest(a, (8, 12))[::2, ::2], a)  # doubling repeats each pixel
+    assert resize_nearest(np.ones((4, 6, 2), bool), (3, 4)).shape == (3, 4, 2)

@@ -68,7 +68,9 @@ def test_train_resume_export_and_infer(scene, tmp_path):
     load_official_state_dict(model, read_checkpoint(second.model_path))
     after = evaluate_depth(model, ds)
     print("depth error before / after:", {k: (before[k], after[k]) for k in ("mae", "within_rel_0.1")})
-    assert after["mae"] < 0.8 * before["mae"], (before, after)
+    # 32 steps from scratch are chaotic: one-pixel changes in the GT resize moved `after / before` between
+    # 0.57 and 0.85 (0.75 on this data); the gain in pixels within 10 % is steadier (+0.16 to +0.18)
+    assert after["mae"] < 0.9 * before["mae"], (before, after)
     assert after["within_rel_0.1"] > before["within_rel_0.1"] + 0.05, (before, after)
 
     # the export is an official-style checkpoint: weights import accepts it and infer runs on it

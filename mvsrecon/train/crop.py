@@ -50,10 +50,20 @@ def resize_view(image: np.ndarray, K: np.ndarray, size: tuple[int, int], depth: 
     interp = cv2.INTER_AREA if h < H or w < W else cv2.INTER_LINEAR
     image = cv2.resize(image, (w, h), interpolation=interp)
     if depth is not None:
-        depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+        depth = resize_nearest(depth, (h, w))
     if mask is not None:
-        mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST_EXACT).astype(bool)
+        mask = resize_nearest(mask, (h, w))
     return image, scale_intrinsics(K, w / W, h / H), depth, mask
+
+
+def resize_nearest(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H,W,...) -> (h,w,...) by the nearest pixel centre: output pixel i takes input pixel
+    floor((i + 0.5) H / h). Integer arithmetic, so the result is exact and the same whatever the
+    OpenCV version (OpenCV 4 and 5 round INTER_NEAREST_EXACT's ties differently)."""
+    (H, W), (h, w) = a.shape[:2], size
+    ys = (2 * np.arange(h) + 1) * H // (2 * h)
+    xs = (2 * np.arange(w) + 1) * W // (2 * w)
+    return a[ys[:, None], xs]
 
 
 def crop_view(image: np.ndarray, K: np.ndarray, y0: int, x0: int, size: tuple[int, int],

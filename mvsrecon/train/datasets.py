@@ -47,6 +47,7 @@ from ..errors import FormatError, InputError, WorkspaceError
 from ..io.images import image_size, read_image
 from ..io.mvsnet import MvsnetCam, read_cam_file, read_pair_file
 from ..io.pfm import read_pfm
+from .crop import resize_nearest
 
 
 @dataclass(frozen=True)
@@ -154,9 +155,7 @@ def _fit(depth: np.ndarray, mask: np.ndarray, shape: tuple[int, int]) -> tuple[n
     if depth.shape == shape:
         return depth, mask
     h, w = shape
-    depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
-    mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST_EXACT).astype(bool)
-    return depth, mask
+    return resize_nearest(depth, (h, w)), resize_nearest(mask, (h, w))
 
 
 @lru_cache(maxsize=4096)
@@ -279,7 +278,7 @@ class DTUTrainingSet(TrainingSet):
                 mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
                 if mask is None:
                     raise FormatError("cannot read the depth mask image", mask_path)
-                mask = cv2.resize(mask, depth.shape[::-1], interpolation=cv2.INTER_NEAREST_EXACT) > 10
+                mask = resize_nearest(mask, depth.shape) > 10
                 mask &= depth > 0
             else:
                 mask = depth > 0
