@@ -1,0 +1,110 @@
+"""Command-line options made from the config dataclasses, so no default or help is written twice.
+
+Each field of a config becomes one option: the flag is the field's name (``num_src`` ->
+``--num-src``, or ``metadata["flag"]`` where users know another spelling), the help is the
+field's docstring and the default is the field's default. A field of the same name in several
+configs of one command is one concept and so one option, set in all of them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import inspect
+import types
+import typing
+from typing import Any, Callable, Optional
+
+import typer
+
+from mvsrecon.config import field_docs
+
+
+def flag_of(f: dataclasses.Field) -> str:
+    """The long flag of a config field, without its leading dashes."""
+    return f.metadata.get("flag", f.name).replace("_", "-")
+
+
+def panel_of(cls: type) -> str:
+    """The help panel of a config's options: ``SfMConfig`` -> "SfM options"."""
+    return cls.__name__.removesuffix("Config").removesuffix("Options") + " options"
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return ...
+
+
+def _cli_type(hint: Any) -> Any:
+    """The type typer parses for a field annotation (``X | None`` -> ``Optional[X]``)."""
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return Optional[args[0]] if len(args) == 1 else str
+    if typing.get_origin(hint) is tuple:
+        return typing.Tuple[typing.get_args(hint)]  # noqa: UP006 - typer needs typing.Tuple
+    return hint
+
+
+def config_fields(*configs: type, exclude: tuple[str, ...] = ()) -> dict[str, dataclasses.Field]:
+    """The option fields of ``configs`` by field name, the first config's field where names repeat."""
+    fields: dict[str, dataclasses.Field] = {}
+    for cls in configs:
+        for f in dataclasses.fields(cls):
+            if f.name not in exclude and f.init and not f.name.startswith("_"):
+                fields.setdefault(f.name, f)
+    return fields
+
+
+def config_parameters(*configs: type, exclude: tuple[str, ...] = ()) -> list[inspect.Parameter]:
+    """One keyword parameter with a ``typer.Option`` per field of ``configs``."""
+    params = []
+    hints: dict[str, Any] = {}
+    docs: dict[str, str] = {}
+    panels: dict[str, str] = {}
+    for cls in configs:
+        hints = {**typing.get_type_hints(cls), **hints}
+        docs = {**field_docs(cls), **docs}
+        panels = {**{f.name: panel_of(cls) for f in dataclasses.fields(cls)}, **panels}
+    for name, f in config_fields(*configs, exclude=exclude).items():
+        default, flag, hint = _default(f), flag_of(f), hints[name]
+        if hint is bool:
+            decls = [f"--{flag}"] if not default else [f"--{flag}/--no-{flag}"]
+        else:
+            decls = [f"--{flag}"]
+        option = typer.Option(default, *decls, help=docs.get(name, ""), show_default=default not in (None, "", ...),
+                              rich_help_panel=panels[name])
+        params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=_cli_type(hint)))
+    return params
+
+
+def with_config_options(*configs: type, exclude: tuple[str, ...] = ()) -> Callable[[Callable], Callable]:
+    """Decorate a command whose ``**values`` receive the options of ``configs`` (see :func:`build`)."""
+
+    def decorate(fn: Callable) -> Callable:
+        own = [p for p in inspect.signature(fn, eval_str=True).parameters.values()
+               if p.kind is not inspect.Parameter.VAR_KEYWORD]
+        taken = {p.name for p in own}
+        extra = [p for p in config_parameters(*configs, exclude=exclude) if p.name not in taken]
+
+        @functools.wraps(fn)
+        def command(**kwargs: Any) -> Any:
+            return fn(**kwargs)
+
+        del command.__wrapped__  # typer must see the new signature, not fn's
+        command.__signature__ = inspect.Signature(own + extra)  # type: ignore[attr-defined]
+        command.__annotations__ = {p.name: p.annotation for p in own + extra}
+        return command
+
+    return decorate
+
+
+def build(cls: type, values: dict[str, Any], **fixed: Any) -> Any:
+    """An instance of config ``cls`` from a command's option ``values`` (its fields only) and ``fixed``."""
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    kwargs = {k: v for k, v in values.items() if k in names}
+    for k, v in kwargs.items():
+        if isinstance(v, list):  # typer gives tuples of nargs options as lists in some versions
+            kwargs[k] = tuple(v)
+    return cls(**{**kwargs, **fixed})
