@@ -47,11 +47,11 @@ def scene_case(work: Path, kind: str, seed: int, views: int, size: tuple[int, in
     from mvsrecon.io import read_image, read_pfm
     from mvsrecon.scene.io import load_scene
     from mvsrecon.scene.prepare import PrepareConfig, prepare_scene
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
     small = (size[0] // upsample, size[1] // upsample)
     out = work / f"{kind}_s{seed}_{views}v_{small[0]}x{small[1]}"
-    render_synthetic(out, seed=seed, views=views, size=small, kind=kind, progress=False)
+    run_synthetic(SyntheticConfig(seed=seed, views=views, width=small[0], height=small[1], kind=kind), out)
     scene = load_scene(out / "sparse", out / "images")
     prepare_scene(scene, PrepareConfig(num_src=num_src))
     data, gts = [], []

@@ -149,13 +149,13 @@ def main() -> None:
 
     from mvsrecon.eval import distance_metrics, load_ground_truth, point_distances
     from mvsrecon.fusion.gt_workspace import gt_depth_workspace
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
     console = Console(width=240)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-fusion-"))
     w, h = (int(v) for v in args.size.lower().split("x"))
     scene_dir = work / f"scene-{args.kind}-{args.seed}-{args.views}-{w}x{h}"
-    render_synthetic(scene_dir, seed=args.seed, views=args.views, size=(w, h), kind=args.kind, progress=False)
+    run_synthetic(SyntheticConfig(seed=args.seed, views=args.views, width=w, height=h, kind=args.kind), scene_dir)
     if args.depth == "gt":
         ws = work / f"ws-{scene_dir.name}-{args.noise:g}-{args.outliers:g}"
         gt_depth_workspace(scene_dir, ws, noise=args.noise, outliers=args.outliers, seed=args.seed + 1, colmap=True)

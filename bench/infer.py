@@ -105,12 +105,14 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from mvsrecon.synthetic import render_synthetic
+    from cli.progress import ProgressView
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
     work = Path(args.work)
     w, h = (int(v) for v in args.size.lower().split("x"))
-    scene = render_synthetic(work / f"objects-{args.seed}-{args.views}-{w}x{h}", seed=args.seed, views=args.views,
-                             size=(w, h), progress=True)
+    scene = work / f"objects-{args.seed}-{args.views}-{w}x{h}"
+    with ProgressView(Console(stderr=True)) as view:
+        run_synthetic(SyntheticConfig(seed=args.seed, views=args.views, width=w, height=h), scene, progress=view)
     weights = args.weights
     if args.estimator != "planesweep" and weights is None:
         weights = str(random_weights(args.estimator, work / f"random-{args.estimator}.pth"))

@@ -49,12 +49,12 @@ def resolve_scene(spec: str, work: Path, data: Path) -> tuple[str, Path, Path | 
         return "sample_scenes/objects", ROOT / "sample_scenes" / "objects" / "images", \
             ROOT / "sample_scenes" / "objects" / "gt"
     if spec.startswith("synthetic:"):
-        from mvsrecon.synthetic import render_synthetic
+        from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
         _, kind, views, size, seed = spec.split(":")
         w, h = (int(v) for v in size.lower().split("x"))
-        folder = render_synthetic(work / "scenes" / spec.replace(":", "-"), seed=int(seed), views=int(views),
-                                  size=(w, h), kind=kind, progress=False)
+        folder = work / "scenes" / spec.replace(":", "-")
+        run_synthetic(SyntheticConfig(seed=int(seed), views=int(views), width=w, height=h, kind=kind), folder)
         return f"{kind} {views}x{size} seed {seed}", folder / "images", folder / "gt"
     if spec.startswith("data:"):
         name = spec.split(":", 1)[1]

@@ -14,6 +14,7 @@ camera centre from their centroid). Only temple_sparse_ring has independent grou
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import re
@@ -110,15 +111,14 @@ def model_poses(sparse: Path) -> dict[str, np.ndarray]:
 
 
 def run_scene(name: str, out: Path, conf) -> dict:
-    from mvsrecon.pipeline.sfm_stage import run_sfm, stage_summary
+    from mvsrecon.sfm import run_sfm
 
     shutil.rmtree(out, ignore_errors=True)  # time a full run, not a cache hit
     start = time.perf_counter()
-    run_sfm(conf, SHARED / name / "images", out)
+    summary = run_sfm(conf, SHARED / name / "images", out)
     total = time.perf_counter() - start
-    summary = stage_summary(out)
     agreement = pose_agreement(model_poses(out / "sparse"), REFERENCE[name](SHARED / name))
-    return {"scene": name, "total_s": total, **summary, "agreement": agreement}
+    return {"scene": name, "total_s": total, **dataclasses.asdict(summary), "agreement": agreement}
 
 
 def main() -> None:

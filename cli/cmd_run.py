@@ -40,16 +40,17 @@ def run_cmd(
     from mvsrecon.pipeline.run import RunConfig, run_pipeline
     from mvsrecon.sfm import SfMConfig
 
-    from .progress import DepthProgress, FusionProgress
+    from .progress import DepthProgress, FusionProgress, ProgressView
 
     sfm_conf = SfMConfig(camera_model=camera_model, single_camera=single_camera, matcher=matcher, mapper=mapper,
                          max_image_size=max_image_size)
     run_conf = RunConfig(sfm=sfm_conf, depth=DepthConfig(estimator=estimator, num_src=num_src, max_size=max_size),
                          fusion=FusionConfig(method=method, conf=conf, num_sources=num_src, voxel=voxel))
     depth_prog, fusion_prog = DepthProgress(console), FusionProgress(console)
-    result = run_pipeline(run_conf, images, out, until=until, overwrite=overwrite,
-                          options=InferOptions(device=device, threads=threads), console=err_console,
-                          depth_progress=depth_prog, fusion_progress=fusion_prog)
+    with ProgressView(err_console) as view:
+        result = run_pipeline(run_conf, images, out, until=until, overwrite=overwrite,
+                              options=InferOptions(device=device, threads=threads), progress=view,
+                              depth_progress=depth_prog, fusion_progress=fusion_prog)
     for w in result.warnings:
         err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
     table = Table(title="mvsrecon run", show_header=False)

@@ -7,10 +7,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.table import Table
 
 from .app import app, console, err_console
-
-
 
 
 @contextlib.contextmanager
@@ -24,18 +23,47 @@ def _interruptible():
         sys.exit(130)
 
 
-def _print_warnings(warnings: list[str]) -> None:
-    for w in warnings:
-        err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
+def sfm_summary_table(s) -> Table:
+    """A table of an :class:`mvsrecon.sfm.SfMSummary`."""
+    table = Table(title="structure from motion", show_header=False)
+    table.add_column("", style="bold")
+    table.add_column("")
+    table.add_row("images", f"{s.images} used of {s.files} files")
+    table.add_row("registered", f"{s.registered} / {s.images}")
+    table.add_row("3D points", str(s.points))
+    table.add_row("mean reprojection error", f"{s.mean_reprojection_error:.3f} px")
+    table.add_row("mean track length", f"{s.mean_track_length:.2f}")
+    table.add_row("verified image pairs", str(s.verified_pairs))
+    for step, seconds in s.times:
+        table.add_row(f"time: {step}", f"{seconds:.1f} s")
+    table.add_row("dense workspace", s.dense)
+    return table
+
+
+def prepare_summary_table(s) -> Table:
+    """A table of an :class:`mvsrecon.scene.stage.PrepareSummary`."""
+    table = Table(title="scene preparation", show_header=False)
+    table.add_column("", style="bold")
+    table.add_column("")
+    table.add_row("views", str(len(s.views)))
+    if s.views:
+        table.add_row("depth range", f"near {min(v['near'] for v in s.views):.4g} .. "
+                                     f"far {max(v['far'] for v in s.views):.4g}")
+        counts = [len(v["sources"]) for v in s.views]
+        table.add_row("source views", f"{min(counts)} .. {max(counts)} per view")
+    table.add_row("fallback ranges", str(sum(1 for v in s.views if v.get("range_from") != "own points")))
+    for step, seconds in s.times:
+        table.add_row(f"time: {step}", f"{seconds:.1f} s")
+    return table
 
 
 def _prepare(workspace: Path, out: Path, conf, overwrite: bool) -> None:
-    from mvsrecon.pipeline.sfm_stage import prepare_summary_table, run_prepare, stage_summary
+    from mvsrecon.scene.stage import run_prepare
 
-    with _interruptible():
-        run_prepare(conf, workspace, out, overwrite=overwrite, console=err_console)
-    summary = stage_summary(out)
-    _print_warnings(summary.get("warnings", []))
+    from .progress import ProgressView
+
+    with _interruptible(), ProgressView(err_console) as view:
+        summary = run_prepare(conf, workspace, out, overwrite=overwrite, progress=view)
     console.print(prepare_summary_table(summary))
     console.print(f"MVSNet scene: {out}")
 
@@ -68,19 +96,18 @@ def sfm_command(
 ) -> None:
     """Camera poses and sparse points from photos (pycolmap SfM), undistorted into a COLMAP dense
     workspace, then depth ranges and source views in MVSNet format."""
-    from mvsrecon.pipeline.sfm_stage import run_sfm, sfm_summary_table, stage_summary
     from mvsrecon.scene.prepare import PrepareConfig
-    from mvsrecon.sfm import SfMConfig
+    from mvsrecon.sfm import SfMConfig, run_sfm
+
+    from .progress import ProgressView
 
     conf = SfMConfig(camera_model=camera_model, single_camera=single_camera, camera_params=camera_params,
                      max_image_size=max_image_size, max_num_features=max_features, matcher=matcher,
                      sequential_overlap=overlap, mapper=mapper, undistort_max_image_size=undistort_max_size,
                      seed=seed, num_threads=threads)
-    with _interruptible():
-        run_sfm(conf, images, out, overwrite=overwrite, console=err_console)
-    summary = stage_summary(out)
-    _print_warnings(summary.get("warnings", []))
-    for hint in summary.get("hints", []):
+    with _interruptible(), ProgressView(err_console) as view:
+        summary = run_sfm(conf, images, out, overwrite=overwrite, progress=view)
+    for hint in summary.hints:
         err_console.print(f"[cyan]hint:[/] {hint}", highlight=False)
     console.print(sfm_summary_table(summary))
     if prepare:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .app import app, console
+from .app import app, console, err_console
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -32,29 +32,25 @@ def synthetic(
     OUT is a workspace later commands accept as it is: OUT/images, OUT/sparse (true cameras and
     visible sparse points); the ground truth lies in OUT/gt.
     """
-    import json
-    import time
-
     from rich.table import Table
 
-    from mvsrecon.stage import read_marker
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
+
+    from .progress import ProgressView
 
     w, h = _parse_size(size)
-    before = read_marker(out)
-    start = time.perf_counter()
-    path = render_synthetic(out, seed=seed, views=views, size=(w, h), kind=kind, overwrite=overwrite)
-    after = read_marker(path) or {}
-    if before is not None and before.get("finished_at") == after.get("finished_at"):
-        console.print(f"[green]up to date:[/] {path} (same options; pass --overwrite to redo)")
+    conf = SyntheticConfig(seed=seed, views=views, width=w, height=h, kind=kind)
+    with ProgressView(err_console) as view:
+        s = run_synthetic(conf, out, overwrite=overwrite, progress=view)
+    if "synthetic" in view.skipped:
+        console.print(f"[green]up to date:[/] {out} (same options; pass --overwrite to redo)")
         return
-    info = json.loads((path / "gt" / "scene.json").read_text())
-    table = Table(title=f"synthetic scene ({time.perf_counter() - start:.1f} s)", show_header=False)
-    table.add_row("kind / seed", f"{info['kind']} / {info['seed']}")
-    table.add_row("views", f"{info['views']} x {info['size'][0]}x{info['size'][1]}")
-    table.add_row("sparse points", f"{info['sparse']['points']} ({info['sparse']['observations']} observations)")
-    table.add_row("mesh", f"{info['mesh']['faces']} triangles")
-    table.add_row("extent", f"{info['extent']:.3f}")
-    table.add_row("images / sparse", f"{path / 'images'} / {path / 'sparse'}")
-    table.add_row("ground truth", str(path / "gt"))
+    table = Table(title=f"synthetic scene ({s.seconds:.1f} s)", show_header=False)
+    table.add_row("kind / seed", f"{kind} / {seed}")
+    table.add_row("views", f"{s.views} x {s.size}")
+    table.add_row("sparse points", f"{s.points} ({s.observations} observations)")
+    table.add_row("mesh", f"{s.faces} triangles")
+    table.add_row("extent", f"{s.extent:.3f}")
+    table.add_row("images / sparse", f"{out / 'images'} / {out / 'sparse'}")
+    table.add_row("ground truth", str(out / "gt"))
     console.print(table)

@@ -132,9 +132,9 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
 def test_backends_agree_on_a_rendered_scene(tmp_path):
     """Edges, occlusions and outliers of a rendered scene (the plane workspace has none)."""
     from mvsrecon.fusion.gt_workspace import gt_depth_workspace
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
-    render_synthetic(tmp_path / "scene", seed=2, views=5, size=(96, 72), progress=False)
+    run_synthetic(SyntheticConfig(seed=2, views=5, width=96, height=72), tmp_path / "scene")
     gt_depth_workspace(tmp_path / "scene", tmp_path / "ws", noise=5e-4, outliers=0.05, seed=1)
     scene = load_scene(tmp_path / "ws")
     a, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="kernels")

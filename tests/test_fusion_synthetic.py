@@ -21,10 +21,10 @@ NOISE = 3e-4  # relative; the dynamic check keeps ~92 % of the verifiable pixels
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
     root = tmp_path_factory.mktemp("synthetic")
-    render_synthetic(root / "scene", seed=0, views=6, size=(128, 96), progress=False)
+    run_synthetic(SyntheticConfig(seed=0, views=6, width=128, height=96), root / "scene")
     gt_depth_workspace(root / "scene", root / "exact")
     gt_depth_workspace(root / "scene", root / "noisy", noise=NOISE, outliers=0.05, seed=1)
     info = json.loads((root / "scene" / "gt" / "scene.json").read_text())

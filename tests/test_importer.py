@@ -14,10 +14,11 @@ from mvsrecon.scene.importer import detect_workspace, find_workspace, import_wor
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
     """A small rendered scene: images/ + sparse/ (true PINHOLE cameras and sparse points)."""
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
-    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=1, views=5, size=(160, 120),
-                            progress=False)
+    out = tmp_path_factory.mktemp("syn") / "scene"
+    run_synthetic(SyntheticConfig(seed=1, views=5, width=160, height=120), out)
+    return out
 
 
 def test_colmap_sparse_workspace(synthetic):
@@ -39,16 +40,17 @@ def test_sparse_n_layout_picks_a_model(synthetic, tmp_path):
 
 
 def test_dense_and_mvsnet_workspaces(synthetic, tmp_path):
-    from mvsrecon import sfm
-    from mvsrecon.pipeline.sfm_stage import run_prepare
+    from mvsrecon.scene.stage import run_prepare
+    from mvsrecon.sfm.colmap import undistort
     from mvsrecon.scene.prepare import PrepareConfig
 
-    dense = sfm.undistort(synthetic / "sparse", synthetic / "images", tmp_path / "dense")
+    dense = undistort(synthetic / "sparse", synthetic / "images", tmp_path / "dense")
     assert detect_workspace(dense) == "colmap_dense"
     scene = import_workspace(dense)
     assert len(scene.views) == 5 and scene.views[0].image_path.parent == dense / "images"
 
-    out = run_prepare(PrepareConfig(num_src=3), dense, tmp_path / "mvsnet")
+    out = tmp_path / "mvsnet"
+    run_prepare(PrepareConfig(num_src=3), dense, out)
     assert detect_workspace(out) == "mvsnet"
     mv = import_workspace(out)
     assert [v.name for v in mv.views] == [v.name for v in scene.views]
@@ -58,9 +60,9 @@ def test_dense_and_mvsnet_workspaces(synthetic, tmp_path):
 
 
 def test_sfm_stage_folder_reads_as_its_dense_workspace(synthetic, tmp_path):
-    from mvsrecon import sfm
+    from mvsrecon.sfm.colmap import undistort
 
-    sfm.undistort(synthetic / "sparse", synthetic / "images", tmp_path / "dense")
+    undistort(synthetic / "sparse", synthetic / "images", tmp_path / "dense")
     write_marker(tmp_path, "sfm", {"x": 1}, complete=False)
     with pytest.raises(WorkspaceError, match="unfinished"):
         find_workspace(tmp_path)

@@ -20,7 +20,7 @@ from mvsrecon.io.pfm import read_pfm, write_pfm
 from mvsrecon.pipeline.depth_stage import DepthConfig, output_paths, record_path, run_depth
 from mvsrecon.pipeline.infer import load_scene_for_depth
 from mvsrecon.stage import read_marker
-from mvsrecon.synthetic import render_synthetic
+from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
 SIZE = (160, 120)
 
@@ -31,7 +31,9 @@ def fast_estimator():
 
 @pytest.fixture(scope="module")
 def scene_dir(tmp_path_factory):
-    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=2, views=6, size=SIZE, progress=False)
+    out = tmp_path_factory.mktemp("syn") / "scene"
+    run_synthetic(SyntheticConfig(seed=2, views=6, width=SIZE[0], height=SIZE[1]), out)
+    return out
 
 
 @pytest.fixture(scope="module")

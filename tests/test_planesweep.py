@@ -287,7 +287,7 @@ def _synthetic_case(tmp_path_factory, seed: int):
     from mvsrecon.scene.prepare import prepare_scene
 
     out = tmp_path_factory.mktemp(f"objects{seed}")
-    synthetic.render_synthetic(out, seed=seed, views=6, size=(320, 240), progress=False)
+    synthetic.run_synthetic(synthetic.SyntheticConfig(seed=seed, views=6, width=320, height=240), out)
     scene = load_scene(out / "sparse", out / "images")
     prepare_scene(scene)
     views = [ViewData(image=read_image(v.image_path), K=v.K, T=v.T, name=v.name) for v in scene.views]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mvsrecon.io.ply import read_ply
-from mvsrecon.synthetic import render_synthetic
+from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -26,15 +26,17 @@ def mvsrecon(*args, check=True):
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=4, views=8, size=(320, 240),
-                            progress=False)
+    out = tmp_path_factory.mktemp("syn") / "scene"
+    run_synthetic(SyntheticConfig(seed=4, views=8, width=320, height=240), out)
+    return out
 
 
 @pytest.fixture(scope="module")
 def sample_like_scene(tmp_path_factory):
     """The bundled sample's setting (12 views around the objects, 480x360) with another seed."""
-    return render_synthetic(tmp_path_factory.mktemp("syn12") / "scene", seed=4, views=12, size=(480, 360),
-                            progress=False)
+    out = tmp_path_factory.mktemp("syn12") / "scene"
+    run_synthetic(SyntheticConfig(seed=4, views=12, width=480, height=360), out)
+    return out
 
 
 @pytest.mark.slow

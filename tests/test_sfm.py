@@ -1,6 +1,7 @@
 """The SfM stage on synthetic scenes: poses, depth ranges, caching, resume and bad inputs."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -9,12 +10,15 @@ import sys
 import numpy as np
 import pytest
 
-from mvsrecon import sfm
 from mvsrecon.errors import InputError, SfMError, StageConfigError
-from mvsrecon.pipeline.sfm_stage import run_prepare, run_sfm, stage_summary
-from mvsrecon.stage import read_marker
-from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.geometry.align import umeyama
+from mvsrecon.scene.prepare import PrepareConfig
+from mvsrecon.scene.stage import run_prepare
+from mvsrecon.sfm import SfMConfig, run_sfm
+from mvsrecon.sfm.colmap import (build_model, extract_features, match_features, read_database_report,
+                                 repair_database, undistort, write_model)
+from mvsrecon.sfm.intake import ImageSet, collect_images
+from mvsrecon.stage import read_marker
 
 THREADS = 2
 
@@ -36,16 +40,18 @@ def pose_errors(est_views, gt_views) -> tuple[float, np.ndarray, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
-    return render_synthetic(tmp_path_factory.mktemp("syn") / "scene", seed=0, views=10, size=(320, 240),
-                            progress=False)
+    out = tmp_path_factory.mktemp("syn") / "scene"
+    run_synthetic(SyntheticConfig(seed=0, views=10, width=320, height=240), out)
+    return out
 
 
 @pytest.fixture(scope="module")
 def sfm_out(synthetic, tmp_path_factory):
     out = tmp_path_factory.mktemp("sfm") / "out"
-    return run_sfm(sfm.SfMConfig(num_threads=THREADS), synthetic / "images", out)
+    run_sfm(SfMConfig(num_threads=THREADS), synthetic / "images", out)
+    return out
 
 
 def test_sfm_recovers_the_true_poses(synthetic, sfm_out):
@@ -60,7 +66,7 @@ def test_sfm_recovers_the_true_poses(synthetic, sfm_out):
     assert centre.max() < 0.01 * extent, centre / extent
 
 
-def test_layout_marker_and_summary(sfm_out):
+def test_layout_marker_and_summary(synthetic, sfm_out):
     assert (sfm_out / "database.db").is_file()
     assert all((sfm_out / "sparse" / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
     for sub in ("images", "sparse", "stereo"):
@@ -76,6 +82,10 @@ def test_layout_marker_and_summary(sfm_out):
                                                 "mapping (incremental)", "undistorting"]
     assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
     assert summary["versions"]["pycolmap"] and "COLMAP" in summary["versions"]["colmap"]
+    events = []
+    returned = run_sfm(SfMConfig(num_threads=THREADS), synthetic / "images", sfm_out, progress=events.append)
+    assert dataclasses.asdict(returned) == summary  # a skipped stage returns what its marker holds
+    assert [(e.kind, e.status) for e in events] == [("end", "skipped")]
 
 
 def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
@@ -83,10 +93,11 @@ def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
     from mvsrecon.io.pfm import read_pfm
     from mvsrecon.scene.importer import import_workspace
 
-    out = run_prepare(PrepareConfig(), sfm_out, tmp_path / "mvsnet")
+    out = tmp_path / "mvsnet"
+    ranges = run_prepare(PrepareConfig(), sfm_out, out).views
+    assert ranges == read_marker(out)["summary"]["views"]
     scene = load_mvsnet_scene(out)
     scale, _, _ = pose_errors(scene.views, import_workspace(synthetic).views)
-    ranges = read_marker(out)["summary"]["views"]
     assert [r["name"] for r in ranges] == [v.name for v in scene.views]
     for v in scene.views:
         depth = read_pfm(synthetic / "gt" / "depth" / f"{v.name}.pfm")
@@ -100,11 +111,12 @@ def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
 
 def test_same_config_skips_changed_config_is_refused(synthetic, sfm_out):
     stamp = (sfm_out / "stage.json").stat().st_mtime_ns
-    assert run_sfm(sfm.SfMConfig(num_threads=1), synthetic / "images", sfm_out) == sfm_out  # threads: no change
+    assert run_sfm(SfMConfig(num_threads=1), synthetic / "images", sfm_out).registered == 10  # threads: no change
     assert (sfm_out / "stage.json").stat().st_mtime_ns == stamp
     with pytest.raises(StageConfigError) as e:
-        run_sfm(sfm.SfMConfig(camera_model="PINHOLE", max_num_features=4000), synthetic / "images", sfm_out)
-    assert "camera_model" in str(e.value) and "max_num_features" in str(e.value) and "--overwrite" in str(e.value)
+        run_sfm(SfMConfig(camera_model="PINHOLE", max_num_features=4000), synthetic / "images", sfm_out)
+    text = str(e.value)
+    assert "--camera-model" in text and "--max-num-features" in text and "pass --overwrite" in text
 
 
 def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
@@ -113,11 +125,11 @@ def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
 
     images = tmp_path / "images"
     shutil.copytree(synthetic / "images", images)
-    full = sfm.collect_images(images, tmp_path)
-    part = sfm.ImageSet(source=images, folder=images, names=full.names[:3], sizes=full.sizes)
+    full = collect_images(images, tmp_path)
+    part = ImageSet(source=images, folder=images, names=full.names[:3], sizes=full.sizes)
     db = tmp_path / "database.db"
-    conf = sfm.SfMConfig(num_threads=THREADS)
-    sfm.extract_features(db, part, conf)
+    conf = SfMConfig(num_threads=THREADS)
+    extract_features(db, part, conf)
 
     def keypoints(name):
         d = pycolmap.Database.open(str(db))
@@ -129,34 +141,32 @@ def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
     before = keypoints(full.names[0])
     # change the first photo on disk: were it re-extracted, its keypoints would change
     Image.open(images / full.names[0]).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(images / full.names[0])
-    sfm.extract_features(db, full, conf)
+    extract_features(db, full, conf)
     assert np.array_equal(keypoints(full.names[0]), before)
     assert len(keypoints(full.names[-1])) > 100
-    assert set(sfm.read_database_report(db).num_features) == set(full.names)
+    assert set(read_database_report(db).num_features) == set(full.names)
 
 
-def _ctrl_c_when(monkeypatch, step: str, after: float) -> None:
-    """Deliver a Ctrl-C (KeyboardInterrupt) ``after`` seconds into the stage's step ``step``."""
+def _ctrl_c_when(step: str, after: float, events: list):
+    """A progress callback that records the events and delivers a Ctrl-C (KeyboardInterrupt)
+    ``after`` seconds into the stage's step ``step``."""
     import signal
-
-    from mvsrecon.pipeline import sfm_stage
 
     def ctrl_c(*_):
         signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
         raise KeyboardInterrupt
 
-    start = sfm_stage.Steps.start
-
-    def start_and_arm(self, name, total=None):
-        start(self, name, total)
-        if name == step:
+    def progress(event):
+        events.append(event)
+        if event.kind == "step" and event.name == step and event.status == "begin":
             signal.signal(signal.SIGALRM, ctrl_c)
             signal.setitimer(signal.ITIMER_REAL, after)
 
-    monkeypatch.setattr(sfm_stage.Steps, "start", start_and_arm)
+    return progress
 
 
-def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path, monkeypatch):
+def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path):
     import pycolmap
 
     images = tmp_path / "images"
@@ -166,12 +176,12 @@ def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path, monk
     shutil.copy(images / "0003.png", images / "0003_copy.png")
     (images / "raw").mkdir()
     out = tmp_path / "out"
-    conf = sfm.SfMConfig(num_threads=1, max_image_size=-1, max_num_features=20000)
+    conf = SfMConfig(num_threads=1, max_image_size=-1, max_num_features=20000)
 
-    _ctrl_c_when(monkeypatch, "extracting features", 0.6)
+    events = []
     with pytest.raises(KeyboardInterrupt):
-        run_sfm(conf, images, out)
-    monkeypatch.undo()
+        run_sfm(conf, images, out, progress=_ctrl_c_when("extracting features", 0.6, events))
+    assert (events[-1].kind, events[-1].name, events[-1].status) == ("step", "extracting features", "failed")
     marker = read_marker(out)
     assert marker is not None and marker["complete"] is False
     assert not (out / "sparse").exists() and not (out / "dense").exists()
@@ -182,30 +192,33 @@ def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path, monk
     (out / "dense").mkdir()  # a stale, half-written output must not survive the rerun
     (out / "dense" / "junk").write_text("x")
 
-    run_sfm(conf, images, out)  # repairs the killed extraction's database, then resumes
+    events = []
+    summary = run_sfm(conf, images, out, progress=events.append)  # repairs the killed extraction's database
     assert read_marker(out)["complete"] is True and not (out / "dense" / "junk").exists()
     log = "".join(p.read_text(errors="replace") for p in (out / "logs").glob("colmap.log*"))
     assert log.count("IMAGE_EXISTS") == len(extracted)  # finished images were not recomputed
-    summary = stage_summary(out)
-    assert summary["registered"] == 10
-    assert {s["name"] for s in summary["skipped"]} == {"notes.txt", "broken.jpg"}
-    assert summary["duplicates"] == [{"name": "0003_copy.png", "identical_to": "0003.png"}]
-    warnings = "\n".join(summary["warnings"])
+    assert summary.registered == 10 and summary.files == 13
+    assert {s["name"] for s in summary.skipped} == {"notes.txt", "broken.jpg"}
+    assert summary.duplicates == [{"name": "0003_copy.png", "identical_to": "0003.png"}]
+    assert [e.name for e in events if e.kind == "message" and e.status == "warning"] == summary.warnings
+    counted = [e for e in events if e.kind == "step" and e.name == "checking images"]
+    assert [(e.status, e.done) for e in counted] == [("begin", 0)] + [("running", i) for i in range(1, 13)] + \
+        [("end", 12)] and counted[0].total == 12  # every image-suffixed file, broken ones too
+    assert [e.name for e in events if e.kind == "step" and e.status == "end"] == [s for s, _ in summary.times]
+    assert (events[-1].kind, events[-1].info["summary"]) == ("end", summary)
+    warnings = "\n".join(summary.warnings)
     assert "broken.jpg" in warnings and "0003_copy.png: identical to 0003.png" in warnings
     assert "1 file(s) that are not photos mvsrecon reads: notes.txt" in warnings
     assert "sub-folders are not searched for photos: raw" in warnings
 
 
-def test_ctrl_c_during_matching_leaves_a_resumable_folder(synthetic, tmp_path, monkeypatch):
+def test_ctrl_c_during_matching_leaves_a_resumable_folder(synthetic, tmp_path):
     out = tmp_path / "out"
-    conf = sfm.SfMConfig(num_threads=1)
-    _ctrl_c_when(monkeypatch, "matching", 0.05)
+    conf = SfMConfig(num_threads=1)
     with pytest.raises(KeyboardInterrupt):
-        run_sfm(conf, synthetic / "images", out)
-    monkeypatch.undo()
+        run_sfm(conf, synthetic / "images", out, progress=_ctrl_c_when("matching", 0.05, []))
     assert read_marker(out)["complete"] is False and not (out / "sparse").exists()
-    run_sfm(conf, synthetic / "images", out)
-    assert stage_summary(out)["registered"] == 10
+    assert run_sfm(conf, synthetic / "images", out).registered == 10
 
 
 def test_collect_images_notes_every_bad_file(synthetic, tmp_path):
@@ -220,7 +233,7 @@ def test_collect_images_notes_every_bad_file(synthetic, tmp_path):
     Image.open(folder / "0001.png").convert("RGB").save(folder / "cut.jpg", quality=90)
     data = (folder / "cut.jpg").read_bytes()
     (folder / "cut.jpg").write_bytes(data[: len(data) // 2])  # a truncated JPEG
-    found = sfm.collect_images(folder, tmp_path)
+    found = collect_images(folder, tmp_path)
     assert found.names == ["0000.png", "0001.png"]
     reasons = dict(found.skipped)
     assert reasons["readme.md"] == "not an image file"
@@ -239,7 +252,7 @@ def test_exif_rotated_photos_are_written_upright(synthetic, tmp_path):
         exif = img.getexif()
         exif[0x0112] = 6  # rotate 90 degrees when displayed
         img.save(folder / "0001.jpg", exif=exif.tobytes(), quality=95)
-    found = sfm.collect_images(folder, tmp_path / "work")
+    found = collect_images(folder, tmp_path / "work")
     assert found.rotated == ["0001.jpg"] and found.folder == tmp_path / "work" / "images_upright"
     with Image.open(found.folder / "0001.jpg") as img:
         assert img.size == (240, 320) and img.getexif().get(0x0112, 1) == 1
@@ -247,7 +260,7 @@ def test_exif_rotated_photos_are_written_upright(synthetic, tmp_path):
 
 
 def test_bad_inputs_are_clear_errors(tmp_path, synthetic):
-    conf = sfm.SfMConfig(num_threads=THREADS)
+    conf = SfMConfig(num_threads=THREADS)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(InputError, match="no images"):
@@ -260,11 +273,11 @@ def test_bad_inputs_are_clear_errors(tmp_path, synthetic):
     with pytest.raises(InputError, match="at least 2"):
         run_sfm(conf, one, tmp_path / "o2")
     with pytest.raises(InputError, match="SIMPLE_RADIAL"):
-        run_sfm(sfm.SfMConfig(camera_model="FISHY"), one, tmp_path / "o3")
+        run_sfm(SfMConfig(camera_model="FISHY"), one, tmp_path / "o3")
     with pytest.raises(InputError, match="f, cx, cy, k"):
-        sfm.SfMConfig(camera_params="1,2").validate()
+        SfMConfig(camera_params="1,2").validate()
     with pytest.raises(InputError, match="sequential"):
-        sfm.SfMConfig(matcher="vocabtree").validate()
+        SfMConfig(matcher="vocabtree").validate()
 
 
 def test_single_camera_needs_one_image_size(synthetic, tmp_path):
@@ -275,7 +288,7 @@ def test_single_camera_needs_one_image_size(synthetic, tmp_path):
     shutil.copy(synthetic / "images" / "0000.png", folder)
     Image.open(synthetic / "images" / "0001.png").resize((160, 120)).save(folder / "small.png")
     with pytest.raises(InputError, match="one size"):
-        run_sfm(sfm.SfMConfig(single_camera=True, num_threads=THREADS), folder, tmp_path / "out")
+        run_sfm(SfMConfig(single_camera=True, num_threads=THREADS), folder, tmp_path / "out")
 
 
 def test_photos_that_do_not_overlap(tmp_path):
@@ -288,7 +301,7 @@ def test_photos_that_do_not_overlap(tmp_path):
         small = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
         Image.fromarray(small).resize((160, 120), Image.Resampling.BICUBIC).save(folder / f"{i}.png")
     with pytest.raises(SfMError) as e:
-        run_sfm(sfm.SfMConfig(num_threads=THREADS), folder, tmp_path / "out")
+        run_sfm(SfMConfig(num_threads=THREADS), folder, tmp_path / "out")
     text = str(e.value)
     assert "no 3D model could be built from the 4 photos" in text and "registered images: none" in text
     assert "overlap" in text  # the fix
@@ -307,14 +320,19 @@ def test_cli_reports_errors_without_traceback(tmp_path):
 
 
 def test_prepare_stage_caches_and_refuses_a_changed_config(sfm_out, tmp_path):
-    out = run_prepare(PrepareConfig(), sfm_out, tmp_path / "mvsnet")
+    out = tmp_path / "mvsnet"
+    events = []
+    first = run_prepare(PrepareConfig(), sfm_out, out, progress=events.append)
+    assert [e.name for e in events if e.kind == "step" and e.status == "end"] == [s for s, _ in first.times]
+    assert (events[-1].kind, events[-1].status, events[-1].info["summary"]) == ("end", "done", first)
     stamp = (out / "stage.json").stat().st_mtime_ns
-    run_prepare(PrepareConfig(), sfm_out, out)
-    assert (out / "stage.json").stat().st_mtime_ns == stamp
-    with pytest.raises(StageConfigError, match="num_src"):
+    events.clear()
+    assert dataclasses.asdict(run_prepare(PrepareConfig(), sfm_out, out, progress=events.append)) == \
+        read_marker(out)["summary"]
+    assert (out / "stage.json").stat().st_mtime_ns == stamp and [e.status for e in events] == ["skipped"]
+    with pytest.raises(StageConfigError, match="--num-src"):
         run_prepare(PrepareConfig(num_src=3), sfm_out, out)
-    run_prepare(PrepareConfig(num_src=3), sfm_out, out, overwrite=True)
-    views = read_marker(out)["summary"]["views"]
+    views = run_prepare(PrepareConfig(num_src=3), sfm_out, out, overwrite=True).views
     assert len(views) == 10 and all(1 <= len(v["sources"]) <= 3 for v in views)
     assert all(v["range_from"] == "own points" and v["near"] < v["far"] for v in views)
     with pytest.raises(InputError, match="cannot be written into the workspace"):
@@ -325,12 +343,12 @@ def test_global_mapper_on_the_same_matches(synthetic, sfm_out, tmp_path):
     from mvsrecon.scene.importer import import_workspace
 
     shutil.copy(sfm_out / "database.db", tmp_path / "database.db")
-    result = sfm.build_model(tmp_path / "database.db", synthetic / "images", tmp_path / "map",
-                             sfm.SfMConfig(mapper="global", num_threads=THREADS), num_images=10)
+    result = build_model(tmp_path / "database.db", synthetic / "images", tmp_path / "map",
+                         SfMConfig(mapper="global", num_threads=THREADS), num_images=10)
     rec = result.reconstruction
     assert rec.num_reg_images() == 10 and result.attempts[0]["mapper"] == "global"
-    sfm.write_model(rec, tmp_path / "sparse")
-    est = import_workspace(sfm.undistort(tmp_path / "sparse", synthetic / "images", tmp_path / "dense"))
+    write_model(rec, tmp_path / "sparse")
+    est = import_workspace(undistort(tmp_path / "sparse", synthetic / "images", tmp_path / "dense"))
     extent = json.loads((synthetic / "gt" / "scene.json").read_text())["extent"]
     _, rot, centre = pose_errors(est.views, import_workspace(synthetic).views)
     assert rot.max() < 1.0 and centre.max() < 0.01 * extent
@@ -358,10 +376,10 @@ def test_exif_focal_length_becomes_the_prior(synthetic, tmp_path):
         exif.get_ifd(0x8769)[0xA405] = 28  # focal length in 35 mm film: 28 mm
         Image.open(synthetic / "images" / name).convert("RGB").save(
             folder / name.replace(".png", ".jpg"), exif=exif.tobytes(), quality=95)
-    found = sfm.collect_images(folder, tmp_path)
+    found = collect_images(folder, tmp_path)
     db = tmp_path / "database.db"
-    sfm.extract_features(db, found, sfm.SfMConfig(num_threads=THREADS))
-    report = sfm.read_database_report(db)
+    extract_features(db, found, SfMConfig(num_threads=THREADS))
+    report = read_database_report(db)
     assert report.cameras_with_prior == report.num_cameras >= 1
     d = pycolmap.Database.open(str(db))
     focal = d.read_all_cameras()[0].params[0]
@@ -378,8 +396,8 @@ def test_sequential_matcher_matches_only_nearby_frames(sfm_out, tmp_path):
     d.clear_matches()
     d.clear_two_view_geometries()
     d.close()
-    sfm.match_features(db, sfm.SfMConfig(matcher="sequential", sequential_overlap=2, num_threads=THREADS))
-    pairs = sfm.read_database_report(db).verified_pairs
+    match_features(db, SfMConfig(matcher="sequential", sequential_overlap=2, num_threads=THREADS))
+    pairs = read_database_report(db).verified_pairs
     order = {f"{i:04d}.png": i for i in range(10)}
     gaps = {abs(order[a] - order[b]) for a, b, _ in pairs}
     assert gaps == {1, 2}, gaps  # overlap 2 (quadratic overlap adds i + 2^k, k < 2: the same)
@@ -411,13 +429,13 @@ def test_repair_database_drops_half_written_photos(synthetic, sfm_out, tmp_path)
         finally:
             c.close()
 
-    with_0004 = sum("0004.png" in p[:2] for p in sfm.read_database_report(db).verified_pairs)
+    with_0004 = sum("0004.png" in p[:2] for p in read_database_report(db).verified_pairs)
     before = geometries()
     assert counts() == [10, 11, 10] and with_0004 > 0
-    assert sfm.repair_database(db) == ["0004.png"]
+    assert repair_database(db) == ["0004.png"]
     assert counts() == [9, 9, 9] and geometries() <= before - with_0004  # its matches went too
-    sfm.extract_features(db, sfm.collect_images(synthetic / "images", tmp_path), sfm.SfMConfig(num_threads=THREADS))
-    assert counts() == [10, 10, 10] and min(sfm.read_database_report(db).num_features.values()) > 100
+    extract_features(db, collect_images(synthetic / "images", tmp_path), SfMConfig(num_threads=THREADS))
+    assert counts() == [10, 10, 10] and min(read_database_report(db).num_features.values()) > 100
 
 
 def test_cli_ctrl_c_exits_130_with_a_resume_note(synthetic, tmp_path):

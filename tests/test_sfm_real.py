@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from mvsrecon.pipeline.sfm_stage import run_sfm, stage_summary
-from mvsrecon.sfm import SfMConfig
+from mvsrecon.sfm import SfMConfig, run_sfm
 
 pytestmark = pytest.mark.slow
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "sfm.py"
@@ -31,9 +30,8 @@ def _scene(shared_dir: Path, name: str) -> Path:
 def test_temple_poses_match_the_ground_truth(shared_dir, tmp_path):
     folder = _scene(shared_dir, "temple_sparse_ring")
     bench = _bench()
-    out = run_sfm(SfMConfig(single_camera=True, num_threads=2), folder / "images", tmp_path / "out")
-    summary = stage_summary(out)
-    assert summary["registered"] == 16
+    out = tmp_path / "out"
+    assert run_sfm(SfMConfig(single_camera=True, num_threads=2), folder / "images", out).registered == 16
     agreement = bench.pose_agreement(bench.model_poses(out / "sparse"), bench.temple_poses(folder))
     assert agreement["compared"] == 16
     # COLMAP keeps the principal point at the image centre; the true one is 18 px off (~0.7 deg)
@@ -45,8 +43,8 @@ def test_temple_poses_match_the_ground_truth(shared_dir, tmp_path):
 def test_real_photo_sets_register(shared_dir, tmp_path, name, max_size, at_least):
     folder = _scene(shared_dir, name)
     bench = _bench()
-    out = run_sfm(SfMConfig(max_image_size=max_size, num_threads=2), folder / "images", tmp_path / "out")
-    summary = stage_summary(out)
-    assert summary["registered"] >= at_least and summary["mean_reprojection_error"] < 1.5
+    out = tmp_path / "out"
+    summary = run_sfm(SfMConfig(max_image_size=max_size, num_threads=2), folder / "images", out)
+    assert summary.registered >= at_least and summary.mean_reprojection_error < 1.5
     agreement = bench.pose_agreement(bench.model_poses(out / "sparse"), bench.REFERENCE[name](folder))
     assert agreement["centre_median_pct"] < 2.0

@@ -6,6 +6,7 @@ holds the depth surfaces, sparse points are seen where the GT depth says they ar
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from mvsrecon.errors import InputError, StageConfigError, WorkspaceError
 from mvsrecon.io.images import read_image
 from mvsrecon.io.pfm import read_pfm
 from mvsrecon.io.ply import read_ply
-from mvsrecon.synthetic import build_scene, render_synthetic
+from mvsrecon.synthetic import SyntheticConfig, build_scene, run_synthetic
 from mvsrecon.synthetic.primitives import Box, Cylinder, Quad, Sphere
 from mvsrecon.synthetic.render import cast_pixels, render_view
 
@@ -24,10 +25,14 @@ SIZE = (200, 150)
 VIEWS = 6
 
 
+def _render(out: Path, size=(48, 32), overwrite=False, **options) -> Path:
+    run_synthetic(SyntheticConfig(width=size[0], height=size[1], **options), out, overwrite=overwrite)
+    return out
+
+
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory) -> Path:
-    return render_synthetic(tmp_path_factory.mktemp("syn") / "objects", seed=0, views=VIEWS, size=SIZE,
-                            progress=False)
+    return _render(tmp_path_factory.mktemp("syn") / "objects", seed=0, views=VIEWS, size=SIZE)
 
 
 @pytest.fixture(scope="module")
@@ -145,9 +150,9 @@ def _files(root: Path) -> dict[str, bytes]:
 
 
 def test_same_seed_same_bytes_and_other_seed_differs(tmp_path):
-    a = _files(render_synthetic(tmp_path / "a", seed=5, views=3, size=(96, 72), progress=False))
-    b = _files(render_synthetic(tmp_path / "b", seed=5, views=3, size=(96, 72), progress=False))
-    c = _files(render_synthetic(tmp_path / "c", seed=6, views=3, size=(96, 72), progress=False))
+    a = _files(_render(tmp_path / "a", seed=5, views=3, size=(96, 72)))
+    b = _files(_render(tmp_path / "b", seed=5, views=3, size=(96, 72)))
+    c = _files(_render(tmp_path / "c", seed=6, views=3, size=(96, 72)))
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
     assert {"images/0000.png", "gt/depth/0000.png.pfm", "gt/normal/0000.png.pfm", "gt/mesh.ply",
             "gt/scene.json", "sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin"} <= a.keys()
@@ -180,6 +185,9 @@ def test_layout_and_scene_json(ws, gt):
     assert info["extent"] == pytest.approx(np.linalg.norm(pts.max(0) - pts.min(0)), rel=1e-9)
     marker = json.loads((ws / "stage.json").read_text())
     assert marker["stage"] == "synthetic" and marker["complete"] is True
+    summary = marker["summary"]
+    assert summary["points"] == info["sparse"]["points"] and summary["faces"] == info["mesh"]["faces"]
+    assert summary["observations"] == info["sparse"]["observations"] and summary["size"] == "200x150"
 
 
 def test_depth_reprojection_closes_between_views(gt):
@@ -396,27 +404,32 @@ def test_other_kinds_render(kind):
 
 def test_stage_skips_refuses_and_overwrites(tmp_path):
     out = tmp_path / "s"
-    render_synthetic(out, seed=1, views=2, size=(48, 32), progress=False)
+    events = []
+    first = run_synthetic(SyntheticConfig(seed=1, views=2, width=48, height=32), out, progress=events.append)
+    assert [e.kind for e in events] == ["start", "item", "item", "end"] and events[-1].info["summary"] == first
     marker = (out / "stage.json").read_text()
-    render_synthetic(out, seed=1, views=2, size=(48, 32), progress=False)
-    assert (out / "stage.json").read_text() == marker  # same config: skipped
+    assert json.loads(marker)["summary"] == dataclasses.asdict(first)
+    events.clear()
+    again = run_synthetic(SyntheticConfig(seed=1, views=2, width=48, height=32), out, progress=events.append)
+    assert (out / "stage.json").read_text() == marker and again == first  # same config: skipped
+    assert [(e.kind, e.status) for e in events] == [("end", "skipped")]
     with pytest.raises(StageConfigError, match="views"):
-        render_synthetic(out, seed=1, views=3, size=(48, 32), progress=False)
-    render_synthetic(out, seed=1, views=3, size=(48, 32), overwrite=True, progress=False)
+        _render(out, seed=1, views=3)
+    _render(out, seed=1, views=3, overwrite=True)
     assert len(list((out / "images").glob("*.png"))) == 3
-    render_synthetic(out, seed=1, views=2, size=(48, 32), overwrite=True, progress=False)
+    _render(out, seed=1, views=2, overwrite=True)
     assert sorted(p.name for p in (out / "images").iterdir()) == ["0000.png", "0001.png"]  # no stale views
     assert sorted(p.name for p in (out / "gt" / "depth").iterdir()) == ["0000.png.pfm", "0001.png.pfm"]
     other = tmp_path / "photos"
     other.mkdir()
     (other / "mine.jpg").write_bytes(b"x")
     with pytest.raises(WorkspaceError):
-        render_synthetic(other, views=2, size=(48, 32), progress=False)
+        _render(other, views=2)
     assert (other / "mine.jpg").exists()
-    with pytest.raises(InputError):
-        render_synthetic(tmp_path / "k", kind="moon", progress=False)
-    with pytest.raises(InputError):
-        render_synthetic(tmp_path / "k", views=1, progress=False)
+    with pytest.raises(InputError, match="moon"):
+        _render(tmp_path / "k", kind="moon")
+    with pytest.raises(InputError, match="at least 2 views"):
+        _render(tmp_path / "k", views=1)
 
 
 def _exit_code(argv) -> int:
@@ -430,9 +443,15 @@ def _exit_code(argv) -> int:
 
 
 def test_cli_synthetic(tmp_path, capsys):
-    assert _exit_code(["synthetic", str(tmp_path / "c"), "--seed", "2", "--views", "2", "--size", "64x48"]) == 0
+    args = ["synthetic", str(tmp_path / "c"), "--seed", "2", "--views", "2", "--size", "64x48"]
+    assert _exit_code(args) == 0
     assert len(list((tmp_path / "c" / "images").glob("*.png"))) == 2
     assert json.loads((tmp_path / "c" / "gt" / "scene.json").read_text())["size"] == [64, 48]
-    assert _exit_code(["synthetic", str(tmp_path / "c"), "--seed", "3", "--views", "2", "--size", "64x48"]) == 2
+    out = capsys.readouterr().out
+    assert "synthetic scene" in out and "2 x 64x48" in out and "triangles" in out
+    assert _exit_code(args) == 0 and "up to date" in capsys.readouterr().out
+    assert _exit_code(args[:3] + ["3"] + args[4:]) == 2
+    err = capsys.readouterr().err
+    assert "--seed" in err and "pass --overwrite" in err  # the changed option and the fix
     assert _exit_code(["synthetic", str(tmp_path / "d"), "--size", "64by48"]) == 2
     assert "WIDTHxHEIGHT" in capsys.readouterr().err

@@ -12,10 +12,11 @@ from mvsrecon.errors import InputError
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
-    return render_synthetic(tmp_path_factory.mktemp("cli") / "scene", seed=1, views=4, size=(128, 96),
-                            progress=False)
+    out = tmp_path_factory.mktemp("cli") / "scene"
+    run_synthetic(SyntheticConfig(seed=1, views=4, width=128, height=96), out)
+    return out
 
 
 def test_split_specs():

@@ -26,10 +26,11 @@ OPTS = TrainOptions(threads=1, progress=False)
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    from mvsrecon.synthetic import render_synthetic
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
-    return render_synthetic(tmp_path_factory.mktemp("train") / "scene", seed=0, views=5, size=(128, 96),
-                            progress=False)
+    out = tmp_path_factory.mktemp("train") / "scene"
+    run_synthetic(SyntheticConfig(seed=0, views=5, width=128, height=96), out)
+    return out
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

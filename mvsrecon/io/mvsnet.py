@@ -45,6 +45,8 @@ import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
+
 import numpy as np
 
 from ..errors import FormatError, InputError, WorkspaceError
@@ -327,24 +329,24 @@ def _export_image(view: View, target: Path) -> None:
 
 
 def save_mvsnet_scene(scene: Scene, folder: str | Path, *, depth_num: int = DEFAULT_DEPTH_NUM,
-                      image_ext: str = ".jpg", progress=None) -> Path:
+                      image_ext: str = ".jpg", on_view: Callable[[], None] | None = None) -> Path:
     """Write ``scene`` as an MVSNet folder: images, cams, pair.txt and names.json.
 
     View i becomes id i (``images/%08d<image_ext>``, ``cams/%08d_cam.txt``). Images are copied
     when already in the target format with no EXIF rotation, else decoded (EXIF applied) and
-    re-encoded. Every view needs a depth range. ``progress``, if given, wraps the view loop
-    (e.g. ``rich.progress.track``). Returns the folder.
+    re-encoded. Every view needs a depth range. ``on_view()`` is called after each view is
+    written (for a progress bar). Returns the folder.
     """
     folder = Path(folder)
     image_ext = image_ext if image_ext.startswith(".") else "." + image_ext
     if image_ext.lower() not in (".jpg", ".jpeg", ".png"):
         raise InputError(f"cannot export images as {image_ext!r}", folder, "use .jpg or .png")
     cams = [MvsnetCam.from_view(v, depth_num) for v in scene.views]  # fail before writing
-    loop = range(len(scene.views))
-    for i in (progress(loop, description="Writing MVSNet views") if progress else loop):
-        view = scene.views[i]
+    for i, view in enumerate(scene.views):
         _export_image(view, folder / "images" / f"{i:08d}{image_ext}")
         write_cam_file(folder / "cams" / f"{i:08d}_cam.txt", cams[i])
+        if on_view is not None:
+            on_view()
     write_pair_file(folder / "pair.txt", scene_pairs(scene))
     write_json_atomic(folder / "names.json", {f"{i:08d}": v.name for i, v in enumerate(scene.views)})
     return folder

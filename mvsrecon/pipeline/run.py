@@ -2,7 +2,7 @@
 
 Layout of OUT (each stage in its own folder with its own ``stage.json``)::
 
-    OUT/stage.json, database.db, sparse/      the SfM stage (mvsrecon.pipeline.sfm_stage)
+    OUT/stage.json, database.db, sparse/      the SfM stage (mvsrecon.sfm)
     OUT/dense/                                COLMAP dense workspace (undistorted images, PINHOLE model)
     OUT/dense/stage.json, depth/, stereo/...  the depth stage fills the same workspace
     OUT/fusion/stage.json, fused.ply(.vis)    the fusion stage
@@ -25,7 +25,7 @@ from ..errors import InputError
 from ..io.atomic import atomic_path
 from .depth_stage import DepthConfig
 from .infer import InferOptions, infer_workspace
-from ..stage import read_marker
+from ..stage import Progress, read_marker
 
 UNTIL = ("sfm", "infer", "fuse")
 
@@ -69,13 +69,12 @@ def publish_copy(src: Path, dst: Path) -> bool:
 
 
 def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until: str = "fuse",
-                 overwrite: bool = False, options: InferOptions | None = None, console=None,
+                 overwrite: bool = False, options: InferOptions | None = None, progress: Progress | None = None,
                  depth_progress: Callable[..., Any] | None = None,
                  fusion_progress: Callable[..., Any] | None = None) -> RunResult:
     """Run the stages up to ``until`` (sfm, infer or fuse) on the photos in ``images``."""
     from ..fusion import FusionConfig, run_fusion, vis_path
-    from ..sfm import SfMConfig
-    from .sfm_stage import run_sfm
+    from ..sfm import SfMConfig, run_sfm
 
     if until not in UNTIL:
         raise InputError(f"unknown --until '{until}'", fix=f"use one of: {', '.join(UNTIL)}")
@@ -90,12 +89,11 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
     result = RunResult(out=out)
 
     t0 = time.perf_counter()
-    run_sfm(sfm_conf, images, out, overwrite=overwrite, console=console)
+    sfm_summary = run_sfm(sfm_conf, images, out, overwrite=overwrite, progress=progress)
     result.seconds["sfm"] = time.perf_counter() - t0
-    sfm_summary = (read_marker(out) or {}).get("summary", {})
-    result.registered = int(sfm_summary.get("registered", 0))
-    result.images = int(sfm_summary.get("images", 0))
-    result.warnings += sfm_summary.get("warnings", [])
+    result.registered = sfm_summary.registered
+    result.images = sfm_summary.images
+    result.warnings += sfm_summary.warnings
     result.workspace = out / "dense"
     if until == "sfm":
         return result

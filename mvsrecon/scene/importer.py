@@ -20,7 +20,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import InputError, WorkspaceError
+from ..errors import InputError, SfMError, WorkspaceError
 from .model import Scene
 
 KINDS = ("colmap_dense", "colmap_sparse", "mvsnet")
@@ -156,8 +156,9 @@ def workspace_fingerprint(ws: Workspace) -> str:
 
 def undistorted_workspace(ws: Workspace, target: Path, *, num_threads: int = -1) -> Path:
     """Undistort ``ws``'s model and images into the dense workspace ``target`` (reused when done)."""
-    from .. import sfm  # noqa: PLC0415
+    from ..sfm.colmap import undistort_job  # noqa: PLC0415
     from ..stage import check_stage, write_marker  # noqa: PLC0415
+    from ..utils.isolated import run_isolated  # noqa: PLC0415
 
     conf = {"model": _model_fingerprint(ws.model_dir), "images": str(ws.image_dir.resolve())}
     state = check_stage(target, UNDISTORT_STAGE, conf, overwrite=True)
@@ -169,8 +170,8 @@ def undistorted_workspace(ws: Workspace, target: Path, *, num_threads: int = -1)
         if target.exists():
             shutil.rmtree(target)
         tmp.parent.mkdir(parents=True, exist_ok=True)
-        sfm.run_isolated(sfm.undistort_job, ws.model_dir, ws.image_dir, tmp, num_threads=num_threads,
-                         stderr_file=tmp.parent / f"{tmp.name}.stderr")
+        run_isolated(undistort_job, ws.model_dir, ws.image_dir, tmp, num_threads=num_threads, label="pycolmap",
+                     error=SfMError, stderr_file=tmp.parent / f"{tmp.name}.stderr")
         tmp.rename(target)
         (tmp.parent / f"{tmp.name}.stderr").unlink(missing_ok=True)
     except OSError as e:
@@ -204,16 +205,16 @@ def import_workspace(path: str | Path, *, undistort_dir: str | Path | None = Non
     COLMAP scenes carry the sparse points (for :func:`mvsrecon.scene.prepare.prepare_scene`),
     MVSNet scenes their depth ranges and source views.
     """
-    from .. import sfm  # noqa: PLC0415
     from ..io.colmap_model import read_colmap_model, scene_from_reconstruction  # noqa: PLC0415
     from ..io.mvsnet import load_mvsnet_scene  # noqa: PLC0415
+    from ..sfm.colmap import needs_undistortion  # noqa: PLC0415
 
     ws = find_workspace(path)
     if ws.kind == "mvsnet":
         return load_mvsnet_scene(ws.root)
     rec = read_colmap_model(ws.model_dir)
     image_dir = ws.image_dir
-    if sfm.needs_undistortion(rec):
+    if needs_undistortion(rec):
         target = Path(undistort_dir) if undistort_dir is not None else ws.root / "undistorted"
         undistorted_workspace(ws, target, num_threads=num_threads)
         rec = read_colmap_model(target / "sparse")

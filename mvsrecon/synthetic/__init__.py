@@ -1,13 +1,13 @@
 """Synthetic scenes with exact ground truth: the reference for every quality test.
 
-``render_synthetic(out, seed=0, views=10, size=(320, 240), kind="objects")`` ray casts a
-deterministic, richly textured scene of analytic primitives (planes, boxes, spheres,
-cylinders) into a workspace that later stages accept as it is (``images/``, ``sparse/``)
-plus the ground truth under ``gt/`` (depth, normals, mesh, scene.json). See
+``run_synthetic(SyntheticConfig(seed=0, views=10, width=320, height=240, kind="objects"), out)``
+ray casts a deterministic, richly textured scene of analytic primitives (planes, boxes,
+spheres, cylinders) into a workspace that later stages accept as it is (``images/``,
+``sparse/``) plus the ground truth under ``gt/`` (depth, normals, mesh, scene.json). See
 :mod:`mvsrecon.synthetic.workspace` for the layout.
 """
 from .scene import KINDS, SyntheticScene, build_scene
-from .workspace import EXTENT_DEFINITION, STAGE, SyntheticConfig, render_synthetic
+from .workspace import EXTENT_DEFINITION, STAGE, SyntheticConfig, SyntheticSummary, run_synthetic
 
-__all__ = ["KINDS", "EXTENT_DEFINITION", "STAGE", "SyntheticConfig", "SyntheticScene", "build_scene",
-           "render_synthetic"]
+__all__ = ["KINDS", "EXTENT_DEFINITION", "STAGE", "SyntheticConfig", "SyntheticScene", "SyntheticSummary",
+           "build_scene", "run_synthetic"]

@@ -20,12 +20,10 @@ from __future__ import annotations
 import re
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ..errors import InputError, WorkspaceError
 from ..io.atomic import write_json_atomic
@@ -33,7 +31,7 @@ from ..io.colmap_model import write_colmap_model
 from ..io.images import write_image
 from ..io.pfm import write_pfm
 from ..io.ply import write_mesh_ply
-from ..stage import MARKER, check_stage, write_marker
+from ..stage import MARKER, Progress, check_stage, emit, write_marker
 from ..scene.model import Scene
 from .mesh import scene_mesh
 from .render import render_view
@@ -67,6 +65,24 @@ class SyntheticConfig:
     points_per_view: int = 400
     """Sparse points sampled from each view (kept if seen by two or more views)."""
     version: int = GENERATOR_VERSION
+
+
+@dataclass
+class SyntheticSummary:
+    """What the synthetic stage rendered (also the ``summary`` of its ``stage.json``)."""
+
+    views: int = 0
+    size: str = ""
+    """WIDTHxHEIGHT in pixels."""
+    points: int = 0
+    """Sparse points in ``sparse/``."""
+    observations: int = 0
+    """Their observations (point seen by view) in ``sparse/``."""
+    faces: int = 0
+    """Triangles of ``gt/mesh.ply``."""
+    extent: float = 0.0
+    """The scene's size (module docstring), rounded to 4 decimals."""
+    seconds: float = 0.0
 
 
 def _check_folder(out: Path) -> None:
@@ -114,21 +130,22 @@ def _primitive_json(p) -> dict:
     return out
 
 
-def render_synthetic(out_dir: str | Path, *, seed: int = 0, views: int = 10, size: tuple[int, int] = (320, 240),
-                     kind: str = "objects", overwrite: bool = False, progress: bool = True,
-                     console: Console | None = None) -> Path:
-    """Render the synthetic scene ``(seed, views, size, kind)`` into the workspace ``out_dir``.
+def run_synthetic(conf: SyntheticConfig, out: str | Path, *, overwrite: bool = False,
+                  progress: Progress | None = None) -> SyntheticSummary:
+    """Render the synthetic scene ``conf`` into the workspace ``out`` (layout: module docstring).
 
     Same config already complete there: nothing is done. Another config: StageConfigError
-    unless ``overwrite``. A folder holding anything else: WorkspaceError. Returns ``out_dir``.
+    unless ``overwrite``. A folder holding anything else: WorkspaceError.
     """
-    out = Path(out_dir)
-    if kind not in KINDS:
-        raise InputError(f"unknown synthetic scene kind '{kind}'", fix=f"use one of: {', '.join(KINDS)}")
-    conf = SyntheticConfig(seed=int(seed), views=int(views), width=int(size[0]), height=int(size[1]), kind=kind)
+    out = Path(out)
+    if conf.kind not in KINDS:
+        raise InputError(f"unknown synthetic scene kind '{conf.kind}'", fix=f"use one of: {', '.join(KINDS)}")
     state = check_stage(out, STAGE, conf, overwrite=overwrite)
     if state.done:
-        return out
+        stored = state.previous.get("summary", {})
+        summary = SyntheticSummary(**{f.name: stored[f.name] for f in fields(SyntheticSummary) if f.name in stored})
+        emit(progress, STAGE, "end", status="skipped", summary=summary)
+        return summary
     _check_folder(out)
     scene = build_scene(conf.seed, conf.views, (conf.width, conf.height), conf.kind)
     start = time.perf_counter()
@@ -138,21 +155,18 @@ def render_synthetic(out_dir: str | Path, *, seed: int = 0, views: int = 10, siz
     write_marker(out, STAGE, conf, complete=False)
 
     images, depths = [], []
-    console = console or Console(stderr=True)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, disable=not progress, transient=False) as bar:
-        task = bar.add_task(f"rendering {conf.kind} (seed {conf.seed})", total=len(scene.views))
-        for v in scene.views:
-            rgb, depth, normal = render_view(scene, v, ss=conf.supersample)
-            v.image_path = out / "images" / v.name
-            write_image(v.image_path, rgb)
-            write_pfm(out / "gt" / "depth" / f"{v.name}.pfm", depth)
-            write_pfm(out / "gt" / "normal" / f"{v.name}.pfm", normal)
-            valid = depth[depth > 0]
-            v.depth_range = (float(valid.min()), float(valid.max())) if len(valid) else None
-            images.append(rgb)
-            depths.append(depth)
-            bar.advance(task)
+    emit(progress, STAGE, "start", f"{conf.kind} views", total=len(scene.views))
+    for v in scene.views:
+        rgb, depth, normal = render_view(scene, v, ss=conf.supersample)
+        v.image_path = out / "images" / v.name
+        write_image(v.image_path, rgb)
+        write_pfm(out / "gt" / "depth" / f"{v.name}.pfm", depth)
+        write_pfm(out / "gt" / "normal" / f"{v.name}.pfm", normal)
+        valid = depth[depth > 0]
+        v.depth_range = (float(valid.min()), float(valid.max())) if len(valid) else None
+        images.append(rgb)
+        depths.append(depth)
+        emit(progress, STAGE, "item", v.name, "done")
 
     lo, hi = _seen_extent(depths, scene.views)
     extent = float(np.linalg.norm(hi - lo))
@@ -183,7 +197,9 @@ def render_synthetic(out_dir: str | Path, *, seed: int = 0, views: int = 10, siz
         "primitives": [_primitive_json(p) for p in scene.primitives],
     }
     write_json_atomic(out / "gt" / "scene.json", info)
-    summary = {"views": conf.views, "size": f"{conf.width}x{conf.height}", "points": len(points),
-               "extent": round(extent, 4), "seconds": round(time.perf_counter() - start, 2)}
+    summary = SyntheticSummary(views=conf.views, size=f"{conf.width}x{conf.height}", points=len(points),
+                               observations=int(obs.sum()), faces=len(faces), extent=round(extent, 4),
+                               seconds=round(time.perf_counter() - start, 2))
     write_marker(out, STAGE, conf, summary=summary)
-    return out
+    emit(progress, STAGE, "end", status="done", summary=summary)
+    return summary

@@ -1,0 +1,99 @@
+"""The options of the SfM stage."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..config import to_dict
+from ..errors import InputError
+
+MATCHERS = ("exhaustive", "sequential")
+MAPPERS = ("incremental", "global")
+RUNTIME_FIELDS = ("num_threads",)
+"""SfMConfig fields that change how fast the stage runs, not what it produces."""
+
+
+def load_pycolmap():
+    """The pycolmap module, imported on first use (keeps `import mvsrecon` and `mvsrecon --help` fast)."""
+    import pycolmap  # noqa: PLC0415
+
+    return pycolmap
+
+
+def camera_model_names() -> list[str]:
+    """Names of the camera models the installed pycolmap knows (``SIMPLE_RADIAL``, ``OPENCV``...)."""
+    return [n for n in load_pycolmap().CameraModelId.__members__ if n != "INVALID"]
+
+
+@dataclass
+class SfMConfig:
+    """Options of the SfM stage. All but ``num_threads`` are hashed into ``stage.json``."""
+
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model fitted to each camera (SIMPLE_RADIAL, RADIAL, OPENCV, PINHOLE, ...)."""
+    single_camera: bool = False
+    """All photos come from one camera with fixed zoom: share one set of intrinsics."""
+    camera_params: str = ""
+    """Known intrinsics as COLMAP's comma-separated parameter list of ``camera_model``
+    (e.g. "f,cx,cy,k" for SIMPLE_RADIAL); empty = estimate them (EXIF focal length as prior)."""
+    max_image_size: int = 3200
+    """SIFT runs on images downscaled to this longer side (COLMAP's default); -1 = full size."""
+    max_num_features: int = 8192
+    """Most SIFT features kept per image."""
+    matcher: str = "exhaustive"
+    """exhaustive (every pair; up to a few hundred photos) or sequential (video frames in name order)."""
+    sequential_overlap: int = 10
+    """Sequential matching: each frame is matched with this many following frames."""
+    mapper: str = "incremental"
+    """incremental (COLMAP's mapper) or global (GLOMAP-style global SfM)."""
+    relaxed_retry: bool = True
+    """When some images fail to register, retry incremental mapping once with relaxed
+    registration thresholds (15 inliers, 10% inlier ratio) and keep the better model."""
+    undistort_max_image_size: int = -1
+    """Longer side of the undistorted images of the dense workspace; -1 = as large as the photos."""
+    seed: int = 0
+    """Random seed of RANSAC and mapping, for repeatable models."""
+    num_threads: int = -1
+    """CPU threads for every step; -1 = all cores. Not part of the config hash."""
+
+    def validate(self) -> None:
+        """Raise InputError for option values that cannot work."""
+        models = camera_model_names()
+        if self.camera_model not in models:
+            raise InputError(f"unknown camera model {self.camera_model!r}",
+                             fix=f"choose one of: {', '.join(models)}")
+        if self.matcher not in MATCHERS:
+            raise InputError(f"unknown matcher {self.matcher!r}", fix=f"choose one of: {', '.join(MATCHERS)}")
+        if self.mapper not in MAPPERS:
+            raise InputError(f"unknown mapper {self.mapper!r}", fix=f"choose one of: {', '.join(MAPPERS)}")
+        if self.mapper == "global" and not hasattr(load_pycolmap(), "global_mapping"):
+            raise InputError("the installed pycolmap has no global mapper",
+                             fix="use --mapper incremental, or install pycolmap >= 3.12")
+        if self.camera_params:
+            camera = load_pycolmap().Camera.create_from_model_name(0, self.camera_model, 1.0, 100, 100)
+            try:
+                values = [float(v) for v in self.camera_params.split(",")]
+            except ValueError:
+                values = []
+            if len(values) != len(camera.params):
+                raise InputError(f"--camera-params needs {len(camera.params)} comma-separated numbers for "
+                                 f"{self.camera_model} ({camera.params_info}), got {self.camera_params!r}")
+        for name in ("max_num_features", "sequential_overlap"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("max_image_size", "undistort_max_image_size"):
+            value = getattr(self, name)
+            if value != -1 and value < 64:
+                raise InputError(f"{name} must be -1 (full size) or at least 64, got {value}")
+
+    @property
+    def threads(self) -> int:
+        """``num_threads`` as pycolmap takes it (-1 = all cores)."""
+        return self.num_threads if self.num_threads > 0 else -1
+
+
+def hashed_config(conf: SfMConfig) -> dict:
+    """The part of ``conf`` that identifies the stage's outputs (``num_threads`` removed)."""
+    data = to_dict(conf)
+    for name in RUNTIME_FIELDS:
+        data.pop(name, None)
+    return data

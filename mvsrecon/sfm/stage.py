@@ -1,0 +1,179 @@
+"""The SfM stage: ``run_sfm(conf, images, out)`` turns a folder of photos into::
+
+    out/
+      database.db        COLMAP database (features, matches): reused to resume
+      sparse/            the kept model, COLMAP binary (distorted cameras)
+      dense/             COLMAP dense workspace: images/ (undistorted), sparse/ (PINHOLE), stereo/
+      logs/              COLMAP's log files
+      stage.json         the marker: config, its hash, inputs, versions, summary (written last)
+
+Resume: ``stage.json`` is written with ``complete: false`` before any work, so a rerun with
+the same config resumes (COLMAP skips images and pairs already in the database) and a rerun
+with another config is refused until ``--overwrite``. ``sparse/`` and ``dense/`` appear by
+renaming finished temporary folders, and a rerun of an unfinished stage deletes any left over.
+"""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from ..errors import SfMError, StageConfigError
+from ..io.images import is_image_file
+from ..stage import Progress, check_stage, emit, write_marker
+from ..utils.isolated import run_isolated
+from ..utils.steps import Steps
+from .colmap import colmap_steps
+from .config import SfMConfig, hashed_config
+from .intake import ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
+
+STAGE = "sfm"
+EXHAUSTIVE_WARN_IMAGES = 300
+"""Above this many images exhaustive matching gets slow (n²/2 pairs): the stage warns."""
+_OUTPUTS = ("database.db", "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp", ".dense.tmp")
+
+
+@dataclass
+class SfMSummary:
+    """What the SfM stage made of the photos (also the ``summary`` of its ``stage.json``)."""
+
+    images: int = 0
+    """Usable photos (after skipping other files, unreadable photos and duplicates)."""
+    registered: int = 0
+    """Photos with a pose in the kept model."""
+    unregistered_names: list[str] = field(default_factory=list)
+    points: int = 0
+    """3D points of the kept model."""
+    mean_reprojection_error: float = 0.0
+    """Pixels."""
+    mean_track_length: float = 0.0
+    cameras: int = 0
+    files: int = 0
+    """Files in the photo folder."""
+    skipped: list[dict] = field(default_factory=list)
+    """{"name", "reason"} of every file left out."""
+    duplicates: list[dict] = field(default_factory=list)
+    """{"name", "identical_to"} of every byte-identical copy left out."""
+    rotated: list[str] = field(default_factory=list)
+    """Photos written upright (EXIF rotation)."""
+    verified_pairs: int = 0
+    cameras_with_exif_focal: int = 0
+    mapping_attempts: list[dict] = field(default_factory=list)
+    """One entry per mapping run: mapper, models, registered images of its largest model."""
+    models: int = 0
+    """Models the mapper produced (disconnected groups of photos give several); the largest is kept."""
+    times: list[tuple[str, float]] = field(default_factory=list)
+    """(step, seconds) of every step, in order."""
+    warnings: list[str] = field(default_factory=list)
+    hints: list[str] = field(default_factory=list)
+    """Advice on the camera options, from what the photos and their EXIF say."""
+    dense: str = ""
+    """The dense workspace (the next stages' input)."""
+    versions: dict[str, str] = field(default_factory=dict)
+    """pycolmap and COLMAP versions that made the model."""
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: bool = False,
+            progress: Progress | None = None) -> SfMSummary:
+    """Structure from motion on the photos in ``images`` into ``out`` (layout: module docstring).
+
+    Skips when ``out`` holds a finished run with the same config and photos; resumes an
+    unfinished one; raises StageConfigError when the config or photos changed (unless
+    ``overwrite``), InputError for unusable photo folders, SfMError when no model results.
+    """
+    conf.validate()
+    images, out = Path(images), Path(out)
+    stage_conf = {**hashed_config(conf), "input_images": images_fingerprint(images)}  # InputError: no photos
+    state = check_stage(out, STAGE, stage_conf, overwrite=overwrite)
+    if state.done and (out / "dense" / "sparse").is_dir() and (out / "sparse").is_dir():
+        stored = state.previous.get("summary", {})
+        summary = SfMSummary(**{f.name: stored[f.name] for f in fields(SfMSummary) if f.name in stored})
+        emit(progress, STAGE, "end", status="skipped", summary=summary)
+        return summary
+    if state.previous is None:
+        leftovers = [n for n in _OUTPUTS if (out / n).exists()]
+        if leftovers and not overwrite:
+            raise StageConfigError(f"the folder holds SfM outputs ({', '.join(leftovers)}) without a "
+                                   "stage marker, so their config is unknown", out,
+                                   "pass --overwrite to replace them, or choose another output folder")
+        for n in leftovers:
+            _remove(out / n)
+    # an unfinished run: keep the database (resume), drop every later output
+    for n in ("sparse", "dense", ".mapping", ".sparse.tmp", ".dense.tmp"):
+        _remove(out / n)
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {"images": images.resolve()}
+    write_marker(out, STAGE, stage_conf, inputs=inputs, complete=False)
+
+    warnings: list[str] = []
+
+    def warn(text: str) -> None:
+        warnings.append(text)
+        emit(progress, STAGE, "message", text, "warning")
+
+    with Steps(progress, STAGE) as steps:
+        files = [p for p in images.iterdir() if p.is_file()]
+        steps.begin("checking images", total=sum(map(is_image_file, files)))
+        image_set = collect_images(images, out, on_image=steps.advance)
+        steps.end()
+        for text in intake_warnings(image_set, out):
+            warn(text)
+        if conf.matcher == "exhaustive" and len(image_set.names) > EXHAUSTIVE_WARN_IMAGES:
+            warn(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
+                 "for video frames --matcher sequential is much faster")
+        result = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
+                              on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
+                              stderr_file=out / "logs" / "pycolmap.stderr")
+
+    featureless = [n for n in image_set.names if result["features"].get(n, 0) == 0]
+    if featureless:
+        warn(f"no features found in {len(featureless)} photo(s): {name_list(featureless)}")
+    stats = result["stats"]
+    if stats["unregistered_names"]:
+        warn(f"{len(stats['unregistered_names'])} of {stats['images']} photos did not register: "
+             f"{name_list(stats['unregistered_names'])}")
+    if result["num_models"] > 1:
+        warn(f"the photos form {result['num_models']} separate models; kept the largest "
+             f"({stats['registered']} photos)")
+    (out / ".sparse.tmp").rename(out / "sparse")
+    (out / ".dense.tmp").rename(out / "dense")
+
+    summary = SfMSummary(
+        **stats,
+        files=len(files),
+        skipped=[{"name": n, "reason": r} for n, r in image_set.skipped],
+        duplicates=[{"name": n, "identical_to": o} for n, o in image_set.duplicates],
+        rotated=image_set.rotated,
+        verified_pairs=result["verified_pairs"],
+        cameras_with_exif_focal=result["cameras_with_prior"],
+        mapping_attempts=result["attempts"],
+        models=result["num_models"],
+        times=steps.times,
+        warnings=warnings,
+        hints=_camera_hints(conf, image_set, result),
+        dense=str(out / "dense"),
+        versions=result["versions"],
+    )
+    write_marker(out, STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
+    emit(progress, STAGE, "end", status="done", summary=summary)
+    return summary
+
+
+def _camera_hints(conf: SfMConfig, image_set: ImageSet, result: dict) -> list[str]:
+    """Advice on the camera options, from what the photos and their EXIF say."""
+    hints = []
+    one_size = len(set(image_set.sizes.values())) == 1
+    if not conf.single_camera and result["num_cameras"] > 1 and result["cameras_with_prior"] == 0 and one_size:
+        hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
+                     "camera with a fixed zoom took them, --single-camera gives more accurate poses")
+        if conf.mapper == "global":
+            hints.append("global mapping with one unknown focal length per photo can fail silently: "
+                         "prefer --single-camera or --mapper incremental")
+    return hints

@@ -1,0 +1,117 @@
+"""Run a function in a fresh Python process that Ctrl-C kills outright.
+
+Native libraries (pycolmap) run threads that neither Python signals nor their own cancellation
+tokens stop: a cancelled call returns while its threads go on writing, and a second call on the
+same files then aborts the process. In a child process, Ctrl-C ends them all at once, and a
+native crash becomes an error instead of taking the caller down.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import select
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from .. import errors
+
+
+def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[..., None] | None = None,
+                 stderr_file: str | Path | None = None, label: str = "the child process",
+                 error: type[errors.MvsreconError] = errors.MvsreconError, **kwargs: Any) -> Any:
+    """Run ``target(*args, emit=..., **kwargs)`` in a fresh Python process; return its result.
+
+    ``target`` is a module-level function taking ``emit``; each ``emit(*event)`` in the child
+    calls ``on_event(*event)`` here. Arguments are pickled; events and the result must be JSON
+    values. MvsreconErrors raised in the child are re-raised here with their message, path and
+    fix. The child's stdout and stderr (native logs, crash dumps) go to ``stderr_file``; a child
+    that dies without a result raises ``error`` naming ``label``. On Ctrl-C (or any exception
+    here) the child is killed and the exception propagates: what it wrote is left as a kill
+    leaves it. The child is started with ``python -m``, so scripts need no ``__main__`` guard.
+    """
+    if stderr_file is not None:
+        Path(stderr_file).parent.mkdir(parents=True, exist_ok=True)
+    read_fd, write_fd = os.pipe()
+    log = open(stderr_file, "ab") if stderr_file is not None else subprocess.DEVNULL  # noqa: SIM115
+    try:
+        child = subprocess.Popen([sys.executable, "-m", __name__, "--child", str(write_fd)],
+                                 stdin=subprocess.PIPE, stdout=log, stderr=log, pass_fds=(write_fd,))
+    finally:
+        os.close(write_fd)
+        if log is not subprocess.DEVNULL:
+            log.close()
+    buffer = b""
+    try:
+        child.stdin.write(pickle.dumps((target.__module__, target.__name__, args, kwargs)))
+        child.stdin.close()
+        while True:
+            ready, _, _ = select.select([read_fd], [], [], 0.2)
+            if not ready:
+                continue
+            chunk = os.read(read_fd, 1 << 16)
+            if not chunk:  # the child closed its end without a result: it died
+                child.wait()
+                raise error(f"{label} stopped unexpectedly (exit code {child.returncode})", stderr_file,
+                            "rerun the same command to resume; if it fails again, this file and the "
+                            "log beside it say where it stopped")
+            buffer += chunk
+            while b"\n" in buffer:
+                line, buffer = buffer.split(b"\n", 1)
+                kind, *payload = json.loads(line)
+                if kind == "event":
+                    if on_event is not None:
+                        on_event(*payload)
+                elif kind == "result":
+                    return payload[0]
+                elif kind == "error":
+                    name, message, path, fix = payload
+                    raise getattr(errors, name, error)(message, path, fix)
+                else:  # "crash": an unexpected Python exception in the child
+                    raise RuntimeError(f"in {label}: {payload[0]}")
+    finally:
+        os.close(read_fd)
+        if child.poll() is None:
+            child.kill()
+        child.wait()
+
+
+def _child_main(fd: int) -> None:
+    """Body of a :func:`run_isolated` child: read the job from stdin, report on pipe ``fd``."""
+    import importlib  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches us too: the parent decides
+    parent = os.getppid()
+
+    def watch_parent() -> None:  # never outlive a parent that was killed (-9) or crashed
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(3)
+
+    threading.Thread(target=watch_parent, daemon=True).start()
+    channel = os.fdopen(fd, "w", buffering=1)
+
+    def send(*message: Any) -> None:
+        channel.write(json.dumps(list(message)) + "\n")
+        channel.flush()
+
+    module, name, args, kwargs = pickle.load(sys.stdin.buffer)
+    try:
+        target = getattr(importlib.import_module(module), name)
+        send("result", target(*args, emit=lambda *event: send("event", *event), **kwargs))
+    except errors.MvsreconError as e:
+        send("error", type(e).__name__, e.message, None if e.path is None else str(e.path), e.fix)
+    except BaseException as e:  # noqa: BLE001 - reported to the parent
+        send("crash", f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--child":
+    from mvsrecon.utils.isolated import _child_main as _main  # the importable copy, not this __main__ one
+
+    _main(int(sys.argv[2]))
