@@ -312,11 +312,12 @@ def test_cli_reports_errors_without_traceback(tmp_path):
     (tmp_path / "empty").mkdir()
     r = subprocess.run([sys.executable, "-m", "cli.main", "sfm", str(tmp_path / "empty"), str(tmp_path / "out")],
                        capture_output=True, text=True)
-    assert r.returncode == 2
-    assert "no images in the folder" in r.stderr and "Traceback" not in r.stderr + r.stdout
+    assert r.returncode == 2 and "Traceback" not in r.stderr + r.stdout
+    assert "no images in the folder" in r.stderr and "fix: put the photos directly in this folder" in r.stderr
     r = subprocess.run([sys.executable, "-m", "cli.main", "prepare", str(tmp_path / "empty")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "not a workspace" in r.stderr and "Traceback" not in r.stderr
+    assert "run `mvsrecon sfm` on" in r.stderr  # the fix
 
 
 def test_prepare_stage_caches_and_refuses_a_changed_config(sfm_out, tmp_path):

@@ -1,11 +1,9 @@
 """Structure from motion with pycolmap: photos in, camera poses and a COLMAP dense workspace out.
 
-One job per module: :mod:`.intake` collects and checks the photos (EXIF upright copies, the
-folder's fingerprint), :mod:`.colmap` drives pycolmap (features, matching, mapping,
-undistortion), :mod:`.config` holds the options and :mod:`.stage` runs it all as the cached,
-resumable ``sfm`` stage (:func:`run_sfm`), pycolmap in a child process that Ctrl-C kills.
+One job per module: :mod:`.intake` checks the photos, :mod:`.colmap` drives pycolmap,
+:mod:`.config` holds the options, :mod:`.stage` runs them as the cached, resumable ``sfm`` stage.
 """
 from .config import SfMConfig
-from .stage import STAGE, SfMSummary, run_sfm
+from .stage import SfMSummary, run_sfm
 
-__all__ = ["STAGE", "SfMConfig", "SfMSummary", "run_sfm"]
+__all__ = ["SfMConfig", "SfMSummary", "run_sfm"]

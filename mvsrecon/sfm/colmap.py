@@ -207,15 +207,8 @@ class MappingResult:
     """One entry per mapping run: options used, registered images of its largest model."""
 
 
-def _relax(options: Any) -> None:
-    options.mapper.abs_pose_min_num_inliers = 15
-    options.mapper.abs_pose_min_inlier_ratio = 0.1
-
-
-def _largest(models: dict) -> Any:
-    if not models:
-        return None
-    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+def _size(rec: Any) -> tuple[int, int]:
+    return rec.num_reg_images(), rec.num_points3D()
 
 
 def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Path, conf: SfMConfig,
@@ -225,41 +218,34 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
     Raises SfMError (saying which images matched) when no model of at least two images results.
     """
     pycolmap = load_pycolmap()
-    work_dir = Path(work_dir)
     attempts: list[dict] = []
     best, num_models = None, 0
 
-    def consider(models: dict, label: str) -> None:
+    def options(kind: Any) -> Any:
+        opts = kind()
+        opts.num_threads, opts.random_seed, opts.min_model_size = conf.threads, conf.seed, 2
+        return opts
+
+    def run(mapping: Callable, opts: Any, folder: str, label: str) -> None:
         nonlocal best, num_models
-        rec = _largest(models)
+        out = Path(work_dir) / folder
+        out.mkdir(parents=True, exist_ok=True)
+        models = mapping(Path(database), Path(image_dir), out, options=opts)
+        rec = max(models.values(), key=_size, default=None)
         attempts.append({"mapper": label, "models": len(models),
                          "registered": 0 if rec is None else int(rec.num_reg_images())})
-        if rec is not None and (best is None or (rec.num_reg_images(), rec.num_points3D())
-                                > (best.num_reg_images(), best.num_points3D())):
+        if rec is not None and (best is None or _size(rec) > _size(best)):
             best, num_models = rec, len(models)
 
     if conf.mapper == "global":
-        options = pycolmap.GlobalPipelineOptions()
-        options.num_threads = conf.threads
-        options.random_seed = conf.seed
-        options.min_model_size = 2
-        out = work_dir / "global"
-        out.mkdir(parents=True, exist_ok=True)
-        consider(pycolmap.global_mapping(Path(database), Path(image_dir), out, options=options), "global")
+        run(pycolmap.global_mapping, options(pycolmap.GlobalPipelineOptions), "global", "global")
     else:
-        for relaxed in (False, True):
-            if relaxed and (not conf.relaxed_retry or best is None or best.num_reg_images() >= num_images):
-                break
-            options = pycolmap.IncrementalPipelineOptions()
-            options.num_threads = conf.threads
-            options.random_seed = conf.seed
-            options.min_model_size = 2
-            if relaxed:
-                _relax(options)
-            out = work_dir / ("incremental_relaxed" if relaxed else "incremental")
-            out.mkdir(parents=True, exist_ok=True)
-            consider(pycolmap.incremental_mapping(Path(database), Path(image_dir), out, options=options),
-                     "incremental (relaxed)" if relaxed else "incremental")
+        run(pycolmap.incremental_mapping, options(pycolmap.IncrementalPipelineOptions), "incremental", "incremental")
+        if conf.relaxed_retry and best is not None and best.num_reg_images() < num_images:
+            relaxed = options(pycolmap.IncrementalPipelineOptions)
+            relaxed.mapper.abs_pose_min_num_inliers = 15
+            relaxed.mapper.abs_pose_min_inlier_ratio = 0.1
+            run(pycolmap.incremental_mapping, relaxed, "incremental_relaxed", "incremental (relaxed)")
     if best is None or best.num_reg_images() < 2:
         raise no_model_error(read_database_report(database), num_images, Path(database).parent)
     return MappingResult(best, num_models, attempts)

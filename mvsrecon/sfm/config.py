@@ -8,8 +8,6 @@ from ..errors import InputError
 
 MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
-RUNTIME_FIELDS = ("num_threads",)
-"""SfMConfig fields that change how fast the stage runs, not what it produces."""
 
 
 def load_pycolmap():
@@ -17,11 +15,6 @@ def load_pycolmap():
     import pycolmap  # noqa: PLC0415
 
     return pycolmap
-
-
-def camera_model_names() -> list[str]:
-    """Names of the camera models the installed pycolmap knows (``SIMPLE_RADIAL``, ``OPENCV``...)."""
-    return [n for n in load_pycolmap().CameraModelId.__members__ if n != "INVALID"]
 
 
 @dataclass
@@ -57,7 +50,7 @@ class SfMConfig:
 
     def validate(self) -> None:
         """Raise InputError for option values that cannot work."""
-        models = camera_model_names()
+        models = [n for n in load_pycolmap().CameraModelId.__members__ if n != "INVALID"]
         if self.camera_model not in models:
             raise InputError(f"unknown camera model {self.camera_model!r}",
                              fix=f"choose one of: {', '.join(models)}")
@@ -92,8 +85,5 @@ class SfMConfig:
 
 
 def hashed_config(conf: SfMConfig) -> dict:
-    """The part of ``conf`` that identifies the stage's outputs (``num_threads`` removed)."""
-    data = to_dict(conf)
-    for name in RUNTIME_FIELDS:
-        data.pop(name, None)
-    return data
+    """The part of ``conf`` that identifies the stage's outputs: all but ``num_threads``."""
+    return {k: v for k, v in to_dict(conf).items() if k != "num_threads"}

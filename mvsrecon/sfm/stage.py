@@ -38,12 +38,10 @@ class SfMSummary:
     """What the SfM stage made of the photos (also the ``summary`` of its ``stage.json``)."""
 
     images: int = 0
-    """Usable photos (after skipping other files, unreadable photos and duplicates)."""
+    """Usable photos: not other files, unreadable photos or duplicates (``skipped``, ``duplicates``)."""
     registered: int = 0
-    """Photos with a pose in the kept model."""
     unregistered_names: list[str] = field(default_factory=list)
     points: int = 0
-    """3D points of the kept model."""
     mean_reprojection_error: float = 0.0
     """Pixels."""
     mean_track_length: float = 0.0
@@ -51,15 +49,12 @@ class SfMSummary:
     files: int = 0
     """Files in the photo folder."""
     skipped: list[dict] = field(default_factory=list)
-    """{"name", "reason"} of every file left out."""
     duplicates: list[dict] = field(default_factory=list)
-    """{"name", "identical_to"} of every byte-identical copy left out."""
     rotated: list[str] = field(default_factory=list)
     """Photos written upright (EXIF rotation)."""
     verified_pairs: int = 0
     cameras_with_exif_focal: int = 0
     mapping_attempts: list[dict] = field(default_factory=list)
-    """One entry per mapping run: mapper, models, registered images of its largest model."""
     models: int = 0
     """Models the mapper produced (disconnected groups of photos give several); the largest is kept."""
     times: list[tuple[str, float]] = field(default_factory=list)
@@ -70,7 +65,6 @@ class SfMSummary:
     dense: str = ""
     """The dense workspace (the next stages' input)."""
     versions: dict[str, str] = field(default_factory=dict)
-    """pycolmap and COLMAP versions that made the model."""
 
 
 def _remove(path: Path) -> None:

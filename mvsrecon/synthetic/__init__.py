@@ -6,8 +6,7 @@ spheres, cylinders) into a workspace that later stages accept as it is (``images
 ``sparse/``) plus the ground truth under ``gt/`` (depth, normals, mesh, scene.json). See
 :mod:`mvsrecon.synthetic.workspace` for the layout.
 """
-from .scene import KINDS, SyntheticScene, build_scene
-from .workspace import EXTENT_DEFINITION, STAGE, SyntheticConfig, SyntheticSummary, run_synthetic
+from .scene import build_scene
+from .workspace import SyntheticConfig, SyntheticSummary, run_synthetic
 
-__all__ = ["KINDS", "EXTENT_DEFINITION", "STAGE", "SyntheticConfig", "SyntheticScene", "SyntheticSummary",
-           "build_scene", "run_synthetic"]
+__all__ = ["SyntheticConfig", "SyntheticSummary", "build_scene", "run_synthetic"]

@@ -75,13 +75,11 @@ class SyntheticSummary:
     size: str = ""
     """WIDTHxHEIGHT in pixels."""
     points: int = 0
-    """Sparse points in ``sparse/``."""
+    """Sparse points in ``sparse/``, seen ``observations`` times in all."""
     observations: int = 0
-    """Their observations (point seen by view) in ``sparse/``."""
     faces: int = 0
     """Triangles of ``gt/mesh.ply``."""
     extent: float = 0.0
-    """The scene's size (module docstring), rounded to 4 decimals."""
     seconds: float = 0.0
 
 

@@ -2,8 +2,9 @@
 
 Native libraries (pycolmap) run threads that neither Python signals nor their own cancellation
 tokens stop: a cancelled call returns while its threads go on writing, and a second call on the
-same files then aborts the process. In a child process, Ctrl-C ends them all at once, and a
-native crash becomes an error instead of taking the caller down.
+same files then aborts the process. In a child process, Ctrl-C ends them all at once (what they
+wrote is left as a kill leaves it), and a native crash becomes an error instead of taking the
+caller down.
 """
 from __future__ import annotations
 
@@ -31,9 +32,8 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
     calls ``on_event(*event)`` here. Arguments are pickled; events and the result must be JSON
     values. MvsreconErrors raised in the child are re-raised here with their message, path and
     fix. The child's stdout and stderr (native logs, crash dumps) go to ``stderr_file``; a child
-    that dies without a result raises ``error`` naming ``label``. On Ctrl-C (or any exception
-    here) the child is killed and the exception propagates: what it wrote is left as a kill
-    leaves it. The child is started with ``python -m``, so scripts need no ``__main__`` guard.
+    that dies without a result raises ``error`` naming ``label``. On Ctrl-C the child is killed.
+    It is started with ``python -m``, so scripts need no ``__main__`` guard.
     """
     if stderr_file is not None:
         Path(stderr_file).parent.mkdir(parents=True, exist_ok=True)

@@ -18,25 +18,26 @@ class Steps:
         self._open: tuple[str, float, int | None] | None = None
         self._done = 0
 
+    def _emit(self, status: str) -> None:
+        name, _, total = self._open
+        emit(self.progress, self.stage, "step", name, status, total=total, done=self._done if total else None)
+
     def begin(self, name: str, total: int | None = None) -> None:
         self.end()
         self._open, self._done = (name, time.perf_counter(), total), 0
-        emit(self.progress, self.stage, "step", name, "begin", total=total, done=0 if total else None)
+        self._emit("begin")
 
     def advance(self, *_: Any) -> None:
         """One more item of the open counted step done."""
-        if self._open is not None:
-            self._done += 1
-            emit(self.progress, self.stage, "step", self._open[0], "running", total=self._open[2], done=self._done)
+        self._done += 1
+        self._emit("running")
 
     def end(self, status: str = "end") -> None:
-        """End the open step (``status`` end or failed); nothing when none is open."""
-        if self._open is None:
-            return
-        name, start, total = self._open
-        self._open = None
-        self.times.append((name, round(time.perf_counter() - start, 3)))
-        emit(self.progress, self.stage, "step", name, status, total=total, done=self._done if total else None)
+        """End the open step (``status`` end or failed), if any."""
+        if self._open is not None:
+            self.times.append((self._open[0], round(time.perf_counter() - self._open[1], 3)))
+            self._emit(status)
+            self._open = None
 
     def __enter__(self) -> "Steps":
         return self
