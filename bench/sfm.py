@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from mvsrecon.geometry.align import umeyama  # noqa: E402
+from mvsrecon.sfm import SfMConfig, run_sfm
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SCENES = ("temple_sparse_ring", "fox", "socketed_axe")
@@ -111,8 +112,6 @@ def model_poses(sparse: Path) -> dict[str, np.ndarray]:
 
 
 def run_scene(name: str, out: Path, conf) -> dict:
-    from mvsrecon.sfm import run_sfm
-
     shutil.rmtree(out, ignore_errors=True)  # time a full run, not a cache hit
     start = time.perf_counter()
     summary = run_sfm(conf, SHARED / name / "images", out)
@@ -124,8 +123,6 @@ def run_scene(name: str, out: Path, conf) -> dict:
 def main() -> None:
     from rich.console import Console
     from rich.table import Table
-
-    from mvsrecon.sfm import SfMConfig
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")

@@ -23,38 +23,34 @@ def _interruptible():
         sys.exit(130)
 
 
-def sfm_summary_table(s) -> Table:
-    """A table of an :class:`mvsrecon.sfm.SfMSummary`."""
-    table = Table(title="structure from motion", show_header=False)
+def _table(title: str, rows: list[tuple[str, str]]) -> Table:
+    table = Table(title=title, show_header=False)
     table.add_column("", style="bold")
     table.add_column("")
-    table.add_row("images", f"{s.images} used of {s.files} files")
-    table.add_row("registered", f"{s.registered} / {s.images}")
-    table.add_row("3D points", str(s.points))
-    table.add_row("mean reprojection error", f"{s.mean_reprojection_error:.3f} px")
-    table.add_row("mean track length", f"{s.mean_track_length:.2f}")
-    table.add_row("verified image pairs", str(s.verified_pairs))
-    for step, seconds in s.times:
-        table.add_row(f"time: {step}", f"{seconds:.1f} s")
-    table.add_row("dense workspace", s.dense)
+    for row in rows:
+        table.add_row(*row)
     return table
+
+
+def sfm_summary_table(s) -> Table:
+    """A table of an :class:`mvsrecon.sfm.SfMSummary`."""
+    return _table("structure from motion", [
+        ("images", f"{s.images} used of {s.files} files"), ("registered", f"{s.registered} / {s.images}"),
+        ("3D points", str(s.points)), ("mean reprojection error", f"{s.mean_reprojection_error:.3f} px"),
+        ("mean track length", f"{s.mean_track_length:.2f}"), ("verified image pairs", str(s.verified_pairs)),
+        *[(f"time: {step}", f"{seconds:.1f} s") for step, seconds in s.times], ("dense workspace", s.dense)])
 
 
 def prepare_summary_table(s) -> Table:
     """A table of an :class:`mvsrecon.scene.stage.PrepareSummary`."""
-    table = Table(title="scene preparation", show_header=False)
-    table.add_column("", style="bold")
-    table.add_column("")
-    table.add_row("views", str(len(s.views)))
+    rows = [("views", str(len(s.views)))]
     if s.views:
-        table.add_row("depth range", f"near {min(v['near'] for v in s.views):.4g} .. "
-                                     f"far {max(v['far'] for v in s.views):.4g}")
+        near, far = min(v["near"] for v in s.views), max(v["far"] for v in s.views)
         counts = [len(v["sources"]) for v in s.views]
-        table.add_row("source views", f"{min(counts)} .. {max(counts)} per view")
-    table.add_row("fallback ranges", str(sum(1 for v in s.views if v.get("range_from") != "own points")))
-    for step, seconds in s.times:
-        table.add_row(f"time: {step}", f"{seconds:.1f} s")
-    return table
+        rows += [("depth range", f"near {near:.4g} .. far {far:.4g}"),
+                 ("source views", f"{min(counts)} .. {max(counts)} per view")]
+    rows.append(("fallback ranges", str(sum(1 for v in s.views if v.get("range_from") != "own points"))))
+    return _table("scene preparation", rows + [(f"time: {step}", f"{seconds:.1f} s") for step, seconds in s.times])
 
 
 def _prepare(workspace: Path, out: Path, conf, overwrite: bool) -> None:

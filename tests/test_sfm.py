@@ -66,7 +66,7 @@ def test_sfm_recovers_the_true_poses(synthetic, sfm_out):
     assert centre.max() < 0.01 * extent, centre / extent
 
 
-def test_layout_marker_and_summary(synthetic, sfm_out):
+def test_layout_marker_and_summary(sfm_out):
     assert (sfm_out / "database.db").is_file()
     assert all((sfm_out / "sparse" / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
     for sub in ("images", "sparse", "stereo"):
@@ -82,10 +82,6 @@ def test_layout_marker_and_summary(synthetic, sfm_out):
                                                 "mapping (incremental)", "undistorting"]
     assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
     assert summary["versions"]["pycolmap"] and "COLMAP" in summary["versions"]["colmap"]
-    events = []
-    returned = run_sfm(SfMConfig(num_threads=THREADS), synthetic / "images", sfm_out, progress=events.append)
-    assert dataclasses.asdict(returned) == summary  # a skipped stage returns what its marker holds
-    assert [(e.kind, e.status) for e in events] == [("end", "skipped")]
 
 
 def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
@@ -111,8 +107,10 @@ def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
 
 def test_same_config_skips_changed_config_is_refused(synthetic, sfm_out):
     stamp = (sfm_out / "stage.json").stat().st_mtime_ns
-    assert run_sfm(SfMConfig(num_threads=1), synthetic / "images", sfm_out).registered == 10  # threads: no change
-    assert (sfm_out / "stage.json").stat().st_mtime_ns == stamp
+    events = []
+    skipped = run_sfm(SfMConfig(num_threads=1), synthetic / "images", sfm_out, progress=events.append)  # threads
+    assert (sfm_out / "stage.json").stat().st_mtime_ns == stamp and [e.status for e in events] == ["skipped"]
+    assert dataclasses.asdict(skipped) == read_marker(sfm_out)["summary"]  # a skipped stage returns its marker's
     with pytest.raises(StageConfigError) as e:
         run_sfm(SfMConfig(camera_model="PINHOLE", max_num_features=4000), synthetic / "images", sfm_out)
     text = str(e.value)

@@ -403,16 +403,13 @@ def test_other_kinds_render(kind):
 
 
 def test_stage_skips_refuses_and_overwrites(tmp_path):
-    out = tmp_path / "s"
-    events = []
-    first = run_synthetic(SyntheticConfig(seed=1, views=2, width=48, height=32), out, progress=events.append)
+    out, conf, events = tmp_path / "s", SyntheticConfig(seed=1, views=2, width=48, height=32), []
+    first = run_synthetic(conf, out, progress=events.append)
     assert [e.kind for e in events] == ["start", "item", "item", "end"] and events[-1].info["summary"] == first
     marker = (out / "stage.json").read_text()
     assert json.loads(marker)["summary"] == dataclasses.asdict(first)
-    events.clear()
-    again = run_synthetic(SyntheticConfig(seed=1, views=2, width=48, height=32), out, progress=events.append)
-    assert (out / "stage.json").read_text() == marker and again == first  # same config: skipped
-    assert [(e.kind, e.status) for e in events] == [("end", "skipped")]
+    assert run_synthetic(conf, out, progress=events.append) == first  # same config: skipped, same summary
+    assert (out / "stage.json").read_text() == marker and (events[-1].kind, events[-1].status) == ("end", "skipped")
     with pytest.raises(StageConfigError, match="views"):
         _render(out, seed=1, views=3)
     _render(out, seed=1, views=3, overwrite=True)

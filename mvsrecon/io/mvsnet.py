@@ -105,8 +105,8 @@ def _number(x: float) -> str:
     return repr(float(x))
 
 
-def format_cam_file(cam: MvsnetCam) -> str:
-    """The text of a cam file (matrices at the fixed line positions MVSNet readers expect)."""
+def write_cam_file(path: str | Path, cam: MvsnetCam) -> Path:
+    """Write a cam file atomically (matrices at the fixed line positions MVSNet readers expect)."""
     lines = ["extrinsic"]
     lines += [" ".join(_number(v) for v in row) for row in cam.T]
     lines += ["", "intrinsic"]
@@ -120,12 +120,7 @@ def format_cam_file(cam: MvsnetCam) -> str:
     elif cam.depth_max is not None:
         raise ValueError("an MVSNet cam file cannot hold DEPTH_MAX without DEPTH_NUM")
     lines.append(" ".join(depth))
-    return "\n".join(lines) + "\n"
-
-
-def write_cam_file(path: str | Path, cam: MvsnetCam) -> Path:
-    """Write a cam file atomically; returns the path."""
-    return write_text_atomic(path, format_cam_file(cam))
+    return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def _read_text(path: Path, what: str) -> str:
@@ -205,17 +200,13 @@ Pairs = list[tuple[int, list[tuple[int, float]]]]
 """[(reference view id, [(source view id, score), ...best first]), ...] in file order."""
 
 
-def format_pair_file(pairs: Pairs) -> str:
+def write_pair_file(path: str | Path, pairs: Pairs) -> Path:
+    """Write ``pair.txt`` atomically; returns the path."""
     lines = [str(len(pairs))]
     for ref, sources in pairs:
         lines.append(str(int(ref)))
         lines.append(" ".join([str(len(sources))] + [f"{int(s)} {_number(score)}" for s, score in sources]))
-    return "\n".join(lines) + "\n"
-
-
-def write_pair_file(path: str | Path, pairs: Pairs) -> Path:
-    """Write ``pair.txt`` atomically; returns the path."""
-    return write_text_atomic(path, format_pair_file(pairs))
+    return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def read_pair_file(path: str | Path) -> Pairs:
@@ -347,11 +338,6 @@ def save_mvsnet_scene(scene: Scene, folder: str | Path, *, depth_num: int = DEFA
         write_cam_file(folder / "cams" / f"{i:08d}_cam.txt", cams[i])
         if on_view is not None:
             on_view()
-    write_pair_file(folder / "pair.txt", scene_pairs(scene))
+    write_pair_file(folder / "pair.txt", [(i, list(v.sources)) for i, v in enumerate(scene.views)])
     write_json_atomic(folder / "names.json", {f"{i:08d}": v.name for i, v in enumerate(scene.views)})
     return folder
-
-
-def scene_pairs(scene: Scene) -> Pairs:
-    """The pair list of a scene, view index as view id."""
-    return [(i, list(v.sources)) for i, v in enumerate(scene.views)]

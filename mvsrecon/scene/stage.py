@@ -1,11 +1,9 @@
 """The scene-preparation stage: depth ranges and source views of a workspace, cached and hashed.
 
-``run_prepare(conf, workspace, out)`` reads any workspace the importer accepts (an SfM stage
-folder included), computes per-view depth ranges and source views
-(:func:`mvsrecon.scene.prepare.prepare_scene`) and writes the scene in MVSNet format
-(``cams/``, ``pair.txt``, ``images/``, ``names.json``) plus ``stage.json``, whose summary lists
-every view's depth range and sources. The hash covers the options and the workspace's model
-files, so a redone reconstruction is prepared again.
+``run_prepare(conf, workspace, out)`` reads any workspace the importer accepts, prepares it
+(:func:`mvsrecon.scene.prepare.prepare_scene`) and writes it in MVSNet format (``cams/``,
+``pair.txt``, ``images/``, ``names.json``) plus ``stage.json``. The hash covers the options and
+the workspace's model files, so a redone reconstruction is prepared again.
 """
 from __future__ import annotations
 
@@ -27,15 +25,13 @@ STAGE = "prepare"
 
 @dataclass
 class PrepareSummary:
-    """What scene preparation found (also the ``summary`` of its ``stage.json``)."""
+    """What scene preparation found (also the ``summary`` of its ``stage.json``): the fields of
+    :class:`~mvsrecon.scene.prepare.PrepareReport`, and ``times``, (step, seconds) of each step."""
 
     views: list[dict[str, Any]] = field(default_factory=list)
-    """One entry per view: name, near, far, num_points, range_from, sources [[name, score]]."""
     warnings: list[str] = field(default_factory=list)
     pairs_scored: int = 0
-    """View pairs that share at least one sparse point."""
     times: list[tuple[str, float]] = field(default_factory=list)
-    """(step, seconds) of every step, in order."""
 
 
 def run_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path, *, overwrite: bool = False,

@@ -323,7 +323,7 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
     Writes ``out/database.db``, the kept model to ``out/.sparse.tmp`` and the dense workspace
     to ``out/.dense.tmp`` (the stage renames them when it accepts them), COLMAP's log to
     ``out/logs``. Emits ``(step, "begin")`` and ``(step, "end")`` for each step. Returns the
-    facts the stage summary needs (JSON values).
+    summary fields it knows, plus ``features`` (keypoints per image) and ``num_cameras`` (JSON values).
     """
     out = Path(out)
     database = out / "database.db"
@@ -351,11 +351,11 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
         emit("undistorting", "end")
         report = read_database_report(database)
     pycolmap = load_pycolmap()
-    return {"features": features, "stats": stats, "num_models": mapping.num_models,
+    return {**stats, "verified_pairs": len(report.verified_pairs), "cameras_with_exif_focal": report.cameras_with_prior,
+            "mapping_attempts": mapping.attempts, "models": mapping.num_models,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
                          "colmap_build": str(pycolmap.COLMAP_build)},
-            "attempts": mapping.attempts, "verified_pairs": len(report.verified_pairs),
-            "cameras_with_prior": report.cameras_with_prior, "num_cameras": report.num_cameras}
+            "features": features, "num_cameras": report.num_cameras}
 
 
 def undistort_job(sparse_dir: str | Path, image_dir: str | Path, out_dir: str | Path, *,

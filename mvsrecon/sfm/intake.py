@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..errors import ImageReadError, InputError
+from ..io.atomic import atomic_path
 from ..io.images import IMAGE_EXTENSIONS, exif_orientation, image_size, list_images
 
 NOT_AN_IMAGE = "not an image file"
@@ -89,8 +90,6 @@ def _file_digest(path: Path) -> str:
 def _write_upright(src: Path, dst: Path) -> None:
     """Write ``src`` with its EXIF orientation applied and the orientation tag removed."""
     from PIL import Image, ImageOps  # noqa: PLC0415
-
-    from ..io.atomic import atomic_path  # noqa: PLC0415
 
     with Image.open(src) as img:
         exif = img.getexif()

@@ -122,49 +122,36 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
         if conf.matcher == "exhaustive" and len(image_set.names) > EXHAUSTIVE_WARN_IMAGES:
             warn(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
                  "for video frames --matcher sequential is much faster")
-        result = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
-                              on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
-                              stderr_file=out / "logs" / "pycolmap.stderr")
+        facts = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
+                             on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
+                             stderr_file=out / "logs" / "pycolmap.stderr")
+    features, num_cameras = facts.pop("features"), facts.pop("num_cameras")
 
-    featureless = [n for n in image_set.names if result["features"].get(n, 0) == 0]
+    featureless = [n for n in image_set.names if features.get(n, 0) == 0]
     if featureless:
         warn(f"no features found in {len(featureless)} photo(s): {name_list(featureless)}")
-    stats = result["stats"]
-    if stats["unregistered_names"]:
-        warn(f"{len(stats['unregistered_names'])} of {stats['images']} photos did not register: "
-             f"{name_list(stats['unregistered_names'])}")
-    if result["num_models"] > 1:
-        warn(f"the photos form {result['num_models']} separate models; kept the largest "
-             f"({stats['registered']} photos)")
+    if facts["unregistered_names"]:
+        warn(f"{len(facts['unregistered_names'])} of {facts['images']} photos did not register: "
+             f"{name_list(facts['unregistered_names'])}")
+    if facts["models"] > 1:
+        warn(f"the photos form {facts['models']} separate models; kept the largest ({facts['registered']} photos)")
     (out / ".sparse.tmp").rename(out / "sparse")
     (out / ".dense.tmp").rename(out / "dense")
-
-    summary = SfMSummary(
-        **stats,
-        files=len(files),
-        skipped=[{"name": n, "reason": r} for n, r in image_set.skipped],
-        duplicates=[{"name": n, "identical_to": o} for n, o in image_set.duplicates],
-        rotated=image_set.rotated,
-        verified_pairs=result["verified_pairs"],
-        cameras_with_exif_focal=result["cameras_with_prior"],
-        mapping_attempts=result["attempts"],
-        models=result["num_models"],
-        times=steps.times,
-        warnings=warnings,
-        hints=_camera_hints(conf, image_set, result),
-        dense=str(out / "dense"),
-        versions=result["versions"],
-    )
+    summary = SfMSummary(**facts, files=len(files), skipped=[{"name": n, "reason": r} for n, r in image_set.skipped],
+                         duplicates=[{"name": n, "identical_to": o} for n, o in image_set.duplicates],
+                         rotated=image_set.rotated, times=steps.times, warnings=warnings,
+                         hints=_camera_hints(conf, image_set, num_cameras, facts["cameras_with_exif_focal"]),
+                         dense=str(out / "dense"))
     write_marker(out, STAGE, stage_conf, inputs=inputs, summary=summary, complete=True)
     emit(progress, STAGE, "end", status="done", summary=summary)
     return summary
 
 
-def _camera_hints(conf: SfMConfig, image_set: ImageSet, result: dict) -> list[str]:
+def _camera_hints(conf: SfMConfig, image_set: ImageSet, num_cameras: int, with_prior: int) -> list[str]:
     """Advice on the camera options, from what the photos and their EXIF say."""
     hints = []
     one_size = len(set(image_set.sizes.values())) == 1
-    if not conf.single_camera and result["num_cameras"] > 1 and result["cameras_with_prior"] == 0 and one_size:
+    if not conf.single_camera and num_cameras > 1 and with_prior == 0 and one_size:
         hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
                      "camera with a fixed zoom took them, --single-camera gives more accurate poses")
         if conf.mapper == "global":

@@ -35,10 +35,11 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
     that dies without a result raises ``error`` naming ``label``. On Ctrl-C the child is killed.
     It is started with ``python -m``, so scripts need no ``__main__`` guard.
     """
+    log = subprocess.DEVNULL
     if stderr_file is not None:
         Path(stderr_file).parent.mkdir(parents=True, exist_ok=True)
+        log = open(stderr_file, "ab")  # noqa: SIM115
     read_fd, write_fd = os.pipe()
-    log = open(stderr_file, "ab") if stderr_file is not None else subprocess.DEVNULL  # noqa: SIM115
     try:
         child = subprocess.Popen([sys.executable, "-m", __name__, "--child", str(write_fd)],
                                  stdin=subprocess.PIPE, stdout=log, stderr=log, pass_fds=(write_fd,))
