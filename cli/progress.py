@@ -33,6 +33,13 @@ class _StatusColumn(SpinnerColumn):
         return super().render(task)
 
 
+class _CountColumn(MofNCompleteColumn):
+    """done/total where the total is known (a loop, a counted step); nothing for an opaque step."""
+
+    def render(self, task):  # noqa: ANN001
+        return super().render(task) if task.total is not None and not task.fields.get("opaque") else Text("")
+
+
 def _item_text(ev: Event, points: int) -> str:
     """What a finished item shows beside the bar: its time, the running point count, or its status."""
     if ev.status not in ("", "done"):
@@ -86,7 +93,7 @@ class ProgressView:
             return
         bar = self._ensure_bar()
         self._loop["task"] = bar.add_task(f"[bold]{ev.stage}[/] {self._loop['what']}", total=ev.total, last="",
-                                          failed=False)
+                                          failed=False, opaque=False)
 
     def _on_item(self, ev: Event) -> None:
         loop = self._loop
@@ -119,7 +126,7 @@ class ProgressView:
             return
         bar = self._ensure_bar()
         if ev.status == "begin":
-            self._steps[key] = bar.add_task(ev.name, total=ev.total, last="", failed=False)
+            self._steps[key] = bar.add_task(ev.name, total=ev.total, last="", failed=False, opaque=ev.total is None)
         elif key in self._steps:
             task = self._steps[key]
             if ev.status == "end":
@@ -129,8 +136,7 @@ class ProgressView:
                 bar.update(task, description=f"[red]{ev.name}[/]", failed=True)
                 bar.stop_task(task)
             else:
-                bar.update(task, total=ev.total, completed=ev.done or 0,
-                           last=f"{ev.done or 0}/{ev.total}" if ev.total else "")
+                bar.update(task, total=ev.total, completed=ev.done or 0, opaque=ev.total is None)
 
     def _on_message(self, ev: Event) -> None:
         style = "yellow" if ev.status == "warning" else "dim"
@@ -151,7 +157,7 @@ class ProgressView:
 
     def _ensure_bar(self) -> Progress:
         if self._bar is None:
-            self._bar = Progress(_StatusColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            self._bar = Progress(_StatusColumn(), TextColumn("{task.description}"), BarColumn(), _CountColumn(),
                                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                                  console=self.console)
             self._bar.start()

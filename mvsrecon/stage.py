@@ -120,8 +120,8 @@ class Event:
     * ``"start"``: a loop over ``total`` items begins (``name``: what is counted, e.g. "views");
     * ``"item"``: one item finished; ``name`` is the item, ``status`` done / reused / skipped /
       failed, ``info`` what to show beside it (``seconds``, ``points``, ``reason``, ...);
-    * ``"step"``: a named step (``name``) changes ``status``: begin / end / failed, with an
-      optional ``total`` and ``done`` for steps that count;
+    * ``"step"``: a named step (``name``) changes ``status``: begin / running (one more of its
+      ``total`` items ``done``) / end / failed;
     * ``"message"``: a warning or note (``status`` warning / info, the text in ``name``);
     * ``"end"``: the stage finished (``info["summary"]``: its summary dataclass).
     """
