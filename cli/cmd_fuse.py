@@ -43,7 +43,7 @@ def fuse_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Output PLY (default WORKSPACE/fusion/fused.ply); "
                                                            "its .vis is written beside it."),
     voxel: Optional[float] = typer.Option(None, "--voxel", help="Merge the points inside each voxel of this size."),
-    num_sources: int = typer.Option(10, "--num-sources", help="Source views checked per reference."),
+    num_src: int = typer.Option(10, "--num-src", help="Source views checked per reference."),
     pix_base: float = typer.Option(4.0, "--pix-base", help="dynamic: level-n reprojection threshold is n/pix-base px."),
     depth_base: float = typer.Option(1300.0, "--depth-base",
                                      help="dynamic: level-n relative depth threshold is n/depth-base."),
@@ -68,7 +68,7 @@ def fuse_cmd(
     from mvsrecon.fusion import FusionConfig, default_output, run_fusion
     from mvsrecon.stage import read_marker
 
-    config = FusionConfig(method=method, conf=conf, num_sources=num_sources, pix_base=pix_base,
+    config = FusionConfig(method=method, conf=conf, num_src=num_src, pix_base=pix_base,
                           depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
                           min_views=min_views, voxel=voxel, mark_fused=not no_mark,
                           mark_radius=mark_radius, max_spread=max_spread)

@@ -45,7 +45,7 @@ def run_cmd(
     sfm_conf = SfMConfig(camera_model=camera_model, single_camera=single_camera, matcher=matcher, mapper=mapper,
                          max_image_size=max_image_size)
     run_conf = RunConfig(sfm=sfm_conf, depth=DepthConfig(estimator=estimator, num_src=num_src, max_size=max_size),
-                         fusion=FusionConfig(method=method, conf=conf, num_sources=num_src, voxel=voxel))
+                         fusion=FusionConfig(method=method, conf=conf, num_src=num_src, voxel=voxel))
     depth_prog, fusion_prog = DepthProgress(console), FusionProgress(console)
     result = run_pipeline(run_conf, images, out, until=until, overwrite=overwrite,
                           options=InferOptions(device=device, threads=threads), console=err_console,

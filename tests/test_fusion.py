@@ -71,7 +71,7 @@ def test_marking_fused_pixels_removes_duplicates(tmp_path):
 
 
 def test_consumed_pixels_by_hand():
-    from mvsrecon.fusion.core import consumed_pixels
+    from mvsrecon.fusion.torch_backend import consumed_pixels
 
     xy = torch.tensor([[2.3, 3.0, 0.2, 9.6], [4.7, 4.0, 0.5, 1.5]])  # 2,4 in a 10 x 6 view (W x H)
     flat = lambda r: sorted(set(consumed_pixels(xy, (6, 10), r).tolist()))  # noqa: E731
@@ -155,7 +155,7 @@ def test_bad_options_are_input_errors():
 @pytest.mark.parametrize("backend", ["kernels", "torch"])
 def test_chunking_and_cache_size_do_not_change_the_result(tmp_path, backend):
     scene, _ = make_workspace(tmp_path, n=6, noise=1e-3, seed=3)
-    conf = FusionConfig(num_sources=2)
+    conf = FusionConfig(num_src=2)
     a, sa = fuse_scene(conf, scene, tmp_path, device="cpu", backend=backend)
     b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", chunk=3000, cache_size=2, backend=backend)
     assert len(a) == len(b) and np.allclose(a.xyz, b.xyz) and (a.vis_indices == b.vis_indices).all()
@@ -163,7 +163,7 @@ def test_chunking_and_cache_size_do_not_change_the_result(tmp_path, backend):
     # and 7 attributes in float32, as a source its inverse depth and smooth-block mask); the
     # kernels' bank a reference and its 2 sources however small cache_size is (depth, signed
     # inverse depth, confidence and normal in float32, colour in uint8). The default holds
-    # num_sources + 2 = 4.
+    # num_src + 2 = 4.
     per_view, held = (64 * 48 * (6 * 4 + 3), 3) if backend == "kernels" else (64 * 48 * (9 * 4 + 4 + 1), 2)
     assert sb.peak_cache_bytes <= held * per_view < sa.peak_cache_bytes <= 4 * per_view
 

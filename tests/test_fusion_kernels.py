@@ -12,7 +12,8 @@ import torch
 from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.fusion import FusionConfig, fuse_scene
 from mvsrecon.fusion import kernels
-from mvsrecon.fusion.core import FusedPixels, _relative_maps
+from mvsrecon.fusion.kernel_backend import relative_maps
+from mvsrecon.fusion.types import FusedPixels
 from mvsrecon.fusion.workspace import ViewBank, load_scene
 from mvsrecon.geometry.consistency import MAX_SPREAD, depth_lookup, reproject
 from mvsrecon.scene.model import View
@@ -52,13 +53,12 @@ def test_round_trip_matches_reproject():
     rep = reproject(t64(d), t64(np.stack([xx, yy])), t64(ref.K), t64(ref.T), t64(d_src)[None], t64(src.K)[None],
                     t64(src.T)[None], src_lookup=lookup)
     # kernel, float64
-    fwd, ft, back, bt, kinv, _ = _relative_maps(ref, [src])
+    maps, _ = relative_maps(ref, [src])
     N = d.size
     at, pt = np.empty((2, N)), np.empty((3, N))
     err, dd = np.empty(N), np.empty(N)
-    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, fwd[0], ft[0], back[0], bt[0], kinv,
-                       lookup.inv[0].numpy(), lookup.smooth[0].numpy(), MAX_SPREAD, float(np.finfo(np.float64).tiny),
-                       at, pt, err, dd)
+    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, maps, lookup.inv[0].numpy(),
+                       lookup.smooth[0].numpy(), MAX_SPREAD, float(np.finfo(np.float64).tiny), at, pt, err, dd)
     valid = rep.valid[0].numpy()
     assert 0.3 < valid.mean() < 0.95  # both valid and invalid pairs are exercised
     assert (np.isfinite(err) == valid).all()
@@ -225,7 +225,7 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
 
 
 def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
-    from mvsrecon.fusion.core import FusedPoints
+    from mvsrecon.fusion import FusedPoints
     from mvsrecon.fusion.output import vis_path, write_fused, write_vis
     from mvsrecon.io.ply import write_ply
 

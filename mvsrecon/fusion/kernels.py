@@ -1,34 +1,85 @@
 """Compiled CPU kernels of depth-map fusion (numba).
 
-The torch path of fusion (:func:`mvsrecon.geometry.consistency.reproject`, the checks and the
-means in :mod:`mvsrecon.fusion.core`) evaluates each formula over every (pixel, source) pair of
-a chunk, one tensor operation at a time: some fifty passes over arrays of ~1M elements, each at
-memory bandwidth. :func:`fuse_pixels` does the same arithmetic (in float64 registers) in one
-pass: per reference pixel, the round trip through every source, the dynamic or static check,
-and for a kept pixel the means of position, colour, confidence and normal and the marks on the
-source pixels it consumed; parallel over blocks of reference pixels. The sources are read from
-slot banks (:class:`mvsrecon.fusion.workspace.ViewBank`), so nothing is stacked per reference.
+The torch backend (:func:`mvsrecon.geometry.consistency.reproject`, the checks and the means in
+:mod:`.torch_backend`) evaluates each formula over every (pixel, source) pair of a chunk, one
+tensor operation (one pass over memory) at a time. :func:`fuse_pixels` does the same arithmetic
+(in float64 registers) in one pass: per reference pixel, the round trip through every source, the
+dynamic or static check, and for a kept pixel the means of position, colour, confidence and
+normal and the marks on the source pixels it consumed; parallel over blocks of reference pixels.
+The sources are read from slot banks (:class:`mvsrecon.fusion.workspace.ViewBank`), so nothing is
+stacked per reference. Its inputs and outputs come as named tuples (:class:`Reference`,
+:class:`Sources`, :class:`RoundTrip`, :class:`Options`, :class:`Outputs`), so that a swapped
+argument fails to compile or reads the wrong field by name, never silently by position.
 
 :func:`round_trip` exposes the per-pair round trip on its own (for tests against ``reproject``).
-Compiled on first use and cached on disk (``cache=True``); the first call in a process still
-pays numba's start-up (about half a second), which :func:`warm_up` lets a caller pay up front.
+Compiled on first use and cached on disk (``cache=True``); :func:`warm_up` lets a caller pay
+numba's start-up up front. :func:`threading_layer` scopes the threading-layer choice.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+from collections import namedtuple
 
 import numba
 import numpy as np
 from numba import njit, prange
 
 # IEEE semantics but for the order of operations: fused multiply-adds, reassociation, reciprocal
-# multiplication (no 'nnan'/'ninf': the kernels rely on +inf for "no agreement"). ~10 % faster.
+# multiplication (no 'nnan'/'ninf': the kernels rely on +inf for "no agreement").
 _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
-if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
-    # OpenMP, else numba's own pool; not TBB, whose too-old copies on many machines only warn
+# The kernels' arguments, by name (numba types each field; a namedtuple class is part of the type)
+Reference = namedtuple("Reference", "depth rgb attr rot t")
+Reference.__doc__ = """The reference view: depth (H,W), rgb (H,W,3) uint8, attr (H,W,A) (confidence,
+and with A = 4 the normal), rot (3,3) its camera-to-world rotation, t (3,) its world-to-camera translation."""
+
+Sources = namedtuple("Sources", "slots sizes rot inv rgb attr")
+Sources.__doc__ = """S sources in banks of B slots: source j is slot slots[j] (S,), of size sizes[j] =
+(H_j, W_j) (S,2), camera-to-world rotation rot[j] (S,3,3); the banks inv (B,Hm,Wm) signed inverse
+depth (:func:`signed_inverse`), rgb (B,Hm,Wm,3) uint8, attr (B,Hm,Wm,A) as in :class:`Reference`."""
+
+RoundTrip = namedtuple("RoundTrip", "fwd ft back bt kinv")
+RoundTrip.__doc__ = """``geometry.consistency.round_trip_maps`` (float64) of S sources: fwd (S,3,3), ft
+(S,3) a reference homogeneous pixel times its depth to the source's homogeneous pixel (``K_src R
+K_ref^-1``, ``K_src t``); back (S,3,3), bt (S,3) the way back; kinv (3,3) the reference's K^-1."""
+
+Options = namedtuple("Options", "dynamic thr_a thr_b min_views max_spread tiny average mark_radius")
+Options.__doc__ = """The check: dynamic (a source agrees at level m when ``max(err * thr_a, dd * thr_b)
+< m``; kept when for some m in 2..S at least m sources agree at level m) or static (agrees when
+``err < thr_a`` and ``dd < thr_b``; kept when at least min_views agree); max_spread as in
+``sample_depth``; tiny the smallest normal float of the banks' dtype; average: a point at the mean
+of the reference's and the agreeing sources' points (else the reference's); mark_radius (px): see
+:func:`fuse_pixels`."""
+
+Outputs = namedtuple("Outputs", "keep agree xyz attr ref_normal mark")
+Outputs.__doc__ = """What :func:`fuse_pixels` writes for N pixels: keep (N,) bool and, for the kept ones,
+agree (N,S) bool (dynamic: at level S); xyz (N,3) the point in the reference camera frame; attr
+(N,3+A) the means of rgb, confidence and with A = 4 the normal (in world); ref_normal (N,3) the
+reference's own world normal (A = 4); mark (S,Hm*Wm) uint8: 1 at the source pixels consumed, or
+shape (0, 1) for no marking (threads may set the same byte, always to 1)."""
+
+Records = namedtuple("Records", "xyz rgb normal confidence counts vis pixel")
+Records.__doc__ = """The K points :func:`emit_points` writes: xyz (K,3) world, rgb (K,3) uint8, normal
+(K,3) or (0,3) for none, confidence (K,), counts (K,) views per point, vis (V,) their view indices
+point after point, pixel (K,) the flat reference pixel."""
+
+
+@contextlib.contextmanager
+def threading_layer():
+    """Context: numba's threading-layer priority OpenMP, then its own pool, then TBB (too-old TBB
+    copies on many machines only warn), unless the environment chooses. numba picks the layer at
+    the first parallel launch and keeps it; ``numba.config`` is restored on exit."""
+    if "NUMBA_THREADING_LAYER" in os.environ or "NUMBA_THREADING_LAYER_PRIORITY" in os.environ:
+        yield
+        return
+    previous = numba.config.THREADING_LAYER_PRIORITY
     numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+    try:
+        yield
+    finally:
+        numba.config.THREADING_LAYER_PRIORITY = previous
 
 
 @njit(cache=True, inline="always")
@@ -42,13 +93,9 @@ def _round_half_even(v):
 
 @njit(cache=True, inline="always", fastmath=_FAST)
 def _round_trip_one(xr, yr, z, fwd, ft, back, bt, j, kinv, inv, b, H, W, max_spread, tiny):
-    """One reference pixel (xr, yr) with z-depth z through source b of the banks and back.
-
-    fwd[j] (3,3), ft[j] (3,): reference homogeneous pixel * depth -> source homogeneous pixel
-    (``K_src R K_ref^-1``, ``K_src t``); back[j] (3,3), bt[j] (3,): the way back (indexed in
-    place: a slice per pair would cost an atomic reference count); kinv (3,3) the
-    reference's K^-1; inv (B,Hm,Wm) the signed inverse depths (:func:`signed_inverse`) of B
-    views, of which source b is H x W. Returns
+    """One reference pixel (xr, yr) with z-depth z through source j (the fields of a
+    :class:`RoundTrip`, indexed in place: a slice per pair would cost an atomic reference count),
+    slot b of the signed inverse depths inv (B,Hm,Wm), of size H x W, and back. Returns
     (err, dd, ax, ay, X0, X1, X2): reprojection error (pixels) and relative depth difference
     (both +inf where the round trip is invalid: behind a camera, outside the source, no depth
     there), the source position the depth was read at, and the source's point in the reference
@@ -122,14 +169,14 @@ def _round_trip_one(xr, yr, z, fwd, ft, back, bt, j, kinv, inv, b, H, W, max_spr
 
 
 @njit(cache=True, parallel=True)
-def round_trip(px, py, d, fwd, ft, back, bt, kinv, inv, smooth, max_spread, tiny, at_out, pt_out, err_out, dd_out):
+def round_trip(px, py, d, maps, inv, smooth, max_spread, tiny, at_out, pt_out, err_out, dd_out):
     """Reference pixels (px, py) (N,) with z-depths d (N,) through one source and back (what
     :func:`fuse_pixels` does per pair, with the same outputs as ``geometry.consistency.reproject``).
 
-    fwd, ft, back, bt, kinv as in :func:`_round_trip_one`; inv (H,W), smooth (H-1,W-1) the
-    source's inverse depth and smooth blocks. Writes at_out (2,N), pt_out (3,N), err_out (N,),
-    dd_out (N,).
+    maps: a :class:`RoundTrip` of that one source; inv (H,W), smooth (H-1,W-1) the source's
+    inverse depth and smooth blocks. Writes at_out (2,N), pt_out (3,N), err_out (N,), dd_out (N,).
     """
+    fwd, ft, back, bt, kinv = maps
     H, W = inv.shape
     inv3 = np.empty((1, H, W), inv.dtype)
     inv3[0] = inv
@@ -139,42 +186,29 @@ def round_trip(px, py, d, fwd, ft, back, bt, kinv, inv, smooth, max_spread, tiny
                 inv3[0, y, x] = -inv[y, x]
     inv3[0, :, W - 1] = -inv[:, W - 1]
     inv3[0, H - 1, :] = -inv[H - 1, :]
-    fwd3, back3 = fwd.reshape((1, 3, 3)), back.reshape((1, 3, 3))
-    ft2, bt2 = ft.reshape((1, 3)), bt.reshape((1, 3))
     for n in prange(d.shape[0]):
-        e, q, ax, ay, X0, X1, X2 = _round_trip_one(np.float64(px[n]), np.float64(py[n]), np.float64(d[n]), fwd3, ft2,
-                                                   back3, bt2, 0, kinv, inv3, 0, H, W, max_spread, tiny)
+        e, q, ax, ay, X0, X1, X2 = _round_trip_one(np.float64(px[n]), np.float64(py[n]), np.float64(d[n]), fwd, ft,
+                                                   back, bt, 0, kinv, inv3, 0, H, W, max_spread, tiny)
         err_out[n], dd_out[n] = e, q
         at_out[0, n], at_out[1, n] = ax, ay
         pt_out[0, n], pt_out[1, n], pt_out[2, n] = X0, X1, X2
 
 
 @njit(cache=True, parallel=True, fastmath=_FAST)
-def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, fwd, ft, back, bt, rot_src,
-                inv, rgb, attr, dynamic, thr_a, thr_b, min_views, max_spread, tiny, average,
-                mark, mark_radius, keep, agree, xyz, attr_out, ref_normal):
+def fuse_pixels(idx, ref, src, maps, opt, out):
     """Check and fuse N reference pixels against S sources in one pass per (pixel, source) pair.
 
-    idx (N,) flat reference pixels (y * W + x) with depth ref_depth (H,W), colour ref_rgb
-    (H,W,3) uint8 and attributes ref_attr (H,W,A) (confidence, and with A = 4 the normal);
-    rot_ref (3,3) the reference's camera-to-world rotation, kinv (3,3) its K^-1. Source j is
-    slot slots[j] of the banks inv (B,Hm,Wm) (signed inverse depth, see :func:`signed_inverse`),
-    rgb (B,Hm,Wm,3) and attr (B,Hm,Wm,A), of size sizes[j] = (H_j, W_j), with maps fwd, ft,
-    back, bt (S,...) as in :func:`_round_trip_one` and camera-to-world rotation
-    rot_src[j]. The check is dynamic
-    (a source agrees at level m when ``max(err * thr_a, dd * thr_b) < m``; kept when for some m
-    in 2..S at least m sources agree at level m; ``agree``: at level S) or static (agrees when
-    ``err < thr_a`` and ``dd < thr_b``; kept when at least min_views agree).
-
-    Writes keep (N,) bool and, for the kept pixels: agree (N,S) bool; xyz (N,3) the point in
-    the reference camera frame (mean over the reference and the agreeing sources when
-    ``average``); attr_out (N,3+A) the means of rgb, confidence and with A = 4 the normal (in
-    world); ref_normal (N,3) the reference's own world normal (A = 4). mark (S,Hm*Wm)
-    uint8: 1 at the source pixels an agreeing source of a kept pixel consumed: the nearest to
-    where its depth was read and, with mark_radius > 0.5, every pixel less than mark_radius from
-    there along both axes (1: the four pixels it was interpolated from); mark.shape[0] == 0: no
-    marking; threads may set the same byte, always to 1).
+    idx (N,) flat pixels (y * W + x) of the :class:`Reference` ``ref``; ``src`` the
+    :class:`Sources`, ``maps`` their :class:`RoundTrip`, ``opt`` the :class:`Options`; writes the
+    :class:`Outputs` ``out``. A kept pixel's agreeing sources consume the source pixel nearest to
+    where their depth was read and, with mark_radius > 0.5, every pixel less than mark_radius from
+    there along both axes (1: the four pixels it was interpolated from).
     """
+    ref_depth, ref_rgb, ref_attr, rot_ref = ref.depth, ref.rgb, ref.attr, ref.rot
+    slots, sizes, rot_src, inv, rgb, attr = src
+    fwd, ft, back, bt, kinv = maps
+    dynamic, thr_a, thr_b, min_views, max_spread, tiny, average, mark_radius = opt
+    keep, agree, xyz, attr_out, ref_normal, mark = out
     N = idx.shape[0]
     S = slots.shape[0]
     A = ref_attr.shape[2]
@@ -282,18 +316,16 @@ def fuse_pixels(idx, ref_depth, ref_rgb, ref_attr, rot_ref, kinv, slots, sizes, 
 
 
 @njit(cache=True)
-def emit_points(keep, idx, xyz, attr, ref_normal, agree, rot_ref, t_ref, view_ids, out_xyz, out_rgb, out_normal,
-                out_conf, out_counts, out_vis, out_pixel):
-    """Compact the kept pixels of :func:`fuse_pixels` into point records, in one serial pass.
-
-    keep (N,), idx (N,), xyz (N,3) (reference camera frame), attr (N,C), ref_normal (N,3),
-    agree (N,S) as fuse_pixels wrote them; rot_ref (3,3) camera-to-world, t_ref (3,) the
-    world-to-camera translation; view_ids (1+S,) the reference's and the sources' view indices.
-    Writes K = keep.sum() records: out_xyz (K,3) world, out_rgb (K,3) uint8 (rounded half to
-    even, clipped), out_normal (K,3) (C = 7: the unit mean normal, or the reference's where the
-    views cancel out), out_conf (K,), out_counts (K,) views per point, out_vis (V,) their ids
-    point after point (the reference first), out_pixel (K,) the flat reference pixel.
+def emit_points(idx, fused, ref, view_ids, rec):
+    """Compact the kept pixels of :func:`fuse_pixels` (its :class:`Outputs` ``fused`` for the
+    pixels idx (N,) of the :class:`Reference` ``ref``) into the :class:`Records` ``rec``, in one
+    serial pass; view_ids (1+S,) the reference's and the sources' view indices. Writes
+    K = keep.sum() records: rgb rounded half to even and clipped; normal (C = 7) the unit mean
+    normal, or the reference's where the views cancel out; vis the reference first.
     """
+    keep, agree, xyz, attr, ref_normal = fused.keep, fused.agree, fused.xyz, fused.attr, fused.ref_normal
+    rot_ref, t_ref = ref.rot, ref.t
+    out_xyz, out_rgb, out_normal, out_conf, out_counts, out_vis, out_pixel = rec
     N, S = agree.shape
     C = attr.shape[1]
     k = 0

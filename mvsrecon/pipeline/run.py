@@ -38,7 +38,7 @@ class RunConfig:
     """mvsrecon.sfm.SfMConfig (default options when None)."""
     depth: DepthConfig = field(default_factory=DepthConfig)
     fusion: Any = None
-    """mvsrecon.fusion.FusionConfig (default options, with num_sources = depth.num_src, when None)."""
+    """mvsrecon.fusion.FusionConfig (default options, with num_src = depth.num_src, when None)."""
 
 
 @dataclass
@@ -111,7 +111,7 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
         return result
 
     t0 = time.perf_counter()
-    fusion_conf = conf.fusion or FusionConfig(num_sources=conf.depth.num_src)
+    fusion_conf = conf.fusion or FusionConfig(num_src=conf.depth.num_src)
     cloud = run_fusion(fusion_conf, dense, out / "fusion" / "fused.ply", overwrite=overwrite,
                        device=options.device, progress=fusion_progress)
     final = out / "fused.ply"

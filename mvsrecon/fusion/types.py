@@ -1,0 +1,203 @@
+"""Fusion's types: its options (:class:`FusionConfig`), the fused cloud (:class:`FusedPoints`),
+what a run did (:class:`FusionSummary`) and the fused-pixel marks kept across references
+(:class:`FusedPixels`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.consistency import MAX_SPREAD
+from ..scene.model import Scene
+
+METHODS = ("dynamic", "static")
+MARK_SLACK = 1e-3
+"""px: a pixel at exactly ``mark_radius`` from a read position (common: the slow read path
+lands on pixel centres) is not consumed, whatever the rounding of float32 or float64 says."""
+
+
+@dataclass
+class FusionConfig:
+    """Options of the fusion stage (every field is hashed into stage.json)."""
+
+    method: str = "dynamic"
+    """Consistency check: 'dynamic' (Yan et al. 2020, MVSFormer's Tanks-and-Temples setting) or
+    'static' (fixed thresholds, MVSFormer's DTU setting)."""
+    conf: float = 0.5
+    """Minimum confidence of a reference pixel (static also drops source pixels below it)."""
+    num_src: int = 10
+    """Number of ranked source views each reference is checked against."""
+    pix_base: float = 4.0
+    """dynamic: a source agrees at level n when its reprojection error is below n / pix_base px."""
+    depth_base: float = 1300.0
+    """dynamic: ... and its relative depth difference is below n / depth_base."""
+    max_reproj: float = 1.0
+    """static: largest reprojection error (pixels) of an agreeing source."""
+    max_depth_diff: float = 0.01
+    """static: largest relative depth difference of an agreeing source."""
+    min_views: int = 2
+    """static: number of agreeing sources needed (the reference itself not counted)."""
+    voxel: float | None = None
+    """Merge the points inside each voxel of this size (world units); None = no merging."""
+    max_spread: float = MAX_SPREAD
+    """Relative spread of inverse depth within which the four source pixels around a read position
+    count as one surface (read bilinearly); beyond it only those that agree with the nearest pixel
+    are read (depth edges, outliers; see ``geometry.consistency.sample_depth``)."""
+    mark_fused: bool = True
+    """Mark the source pixels that a point was fused from, so they are not emitted again."""
+    mark_radius: float = 1.0
+    """Which source pixels a point consumes: the nearest to where each agreeing source's depth
+    was read and every pixel less than this (px, along both axes) from there. 1: the pixels the
+    depth was interpolated from (a surface sample is emitted about once); 0.5: the nearest only
+    (a denser cloud where views see the surface at different scales)."""
+    average: bool = True
+    """Place a point at the mean of the reference's and the agreeing sources' 3D points (False:
+    at the reference pixel's own point; colour, normal and confidence are averaged either way)."""
+
+    def validate(self) -> None:
+        """Raise InputError for values no run can use."""
+        if self.method not in METHODS:
+            raise InputError(f"unknown fusion method '{self.method}'", fix=f"use one of: {', '.join(METHODS)}")
+        if not 0.0 <= self.conf <= 1.0:
+            raise InputError(f"--conf must be in [0, 1], got {self.conf}", fix="confidences are in [0, 1]; try 0.5")
+        if self.num_src < 1:
+            raise InputError(f"--num-src must be at least 1, got {self.num_src}")
+        if self.pix_base <= 0 or self.depth_base <= 0 or self.max_reproj <= 0 or self.max_depth_diff <= 0:
+            raise InputError("consistency thresholds must be positive")
+        if self.min_views < 1:
+            raise InputError(f"--min-views must be at least 1, got {self.min_views}")
+        if not self.max_spread >= 0:
+            raise InputError(f"--max-spread must be non-negative, got {self.max_spread}",
+                             fix=f"the default is {MAX_SPREAD}")
+        if not 0.0 < self.mark_radius <= 2.0:
+            raise InputError(f"--mark-radius must be in (0, 2] pixels, got {self.mark_radius}",
+                             fix="1 marks the pixels a depth was read from; 0.5 the nearest only")
+        if self.voxel is not None and not self.voxel > 0:
+            raise InputError(f"--voxel must be positive, got {self.voxel}")
+
+
+@dataclass
+class FusedPoints:
+    """A fused cloud; P points, V visibility entries."""
+
+    xyz: np.ndarray
+    """(P,3) float32 world coordinates."""
+    rgb: np.ndarray
+    """(P,3) uint8 colours (mean over the views a point was fused from)."""
+    normals: np.ndarray | None
+    """(P,3) float32 unit normals in world coordinates, or None when the workspace has no normal maps."""
+    confidence: np.ndarray
+    """(P,) float32 mean confidence over the views a point was fused from."""
+    vis_counts: np.ndarray
+    """(P,) uint32 number of views a point was fused from (the reference and the agreeing sources)."""
+    vis_indices: np.ndarray
+    """(V,) uint32 those views' indices into ``Scene.views``, point after point (V = vis_counts.sum())."""
+    origin: np.ndarray | None = None
+    """(P,2) int64 (reference view index, flat pixel index y * W + x) each point was made from;
+    None after voxel merging."""
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+    @classmethod
+    def empty(cls, with_normals: bool) -> "FusedPoints":
+        return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                   np.zeros((0, 3), np.float32) if with_normals else None, np.zeros(0, np.float32),
+                   np.zeros(0, np.uint32), np.zeros(0, np.uint32), np.zeros((0, 2), np.int64))
+
+    @classmethod
+    def concatenate(cls, parts: list["FusedPoints"], with_normals: bool) -> "FusedPoints":
+        if not parts:
+            return cls.empty(with_normals)
+
+        def cat(name):  # np.concatenate allocates with np.empty: see ViewBank for why np.zeros
+            arrays = [getattr(p, name) for p in parts]
+            out = np.zeros((sum(a.shape[0] for a in arrays), *arrays[0].shape[1:]), arrays[0].dtype)
+            at = 0
+            for a in arrays:
+                out[at:at + a.shape[0]] = a
+                at += a.shape[0]
+            return out
+
+        origin = cat("origin") if all(p.origin is not None for p in parts) else None
+        return cls(cat("xyz"), cat("rgb"), cat("normals") if with_normals else None, cat("confidence"),
+                   cat("vis_counts"), cat("vis_indices"), origin)
+
+
+@dataclass
+class FusionSummary:
+    """What a fusion run did (pixel counts are over all reference views)."""
+
+    views: int = 0
+    """Reference views fused."""
+    views_without_depth: int = 0
+    pixels: int = 0
+    """Reference pixels with a depth."""
+    low_confidence: int = 0
+    """... of which below ``conf``."""
+    already_fused: int = 0
+    """... of which already fused into a point of an earlier reference."""
+    inconsistent: int = 0
+    """... of which failed the consistency check."""
+    kept: int = 0
+    """... of which became points."""
+    points: int = 0
+    """Points written (after voxel merging)."""
+    seconds: float = 0.0
+    device: str = "cpu"
+    backend: str = "kernels"
+    """What did the work: 'kernels' (compiled CPU kernels) or 'torch' (tensor operations on ``device``)."""
+    peak_cache_bytes: int = 0
+    per_view: list[dict[str, Any]] = field(default_factory=list)
+
+    def fractions(self) -> dict[str, float]:
+        """Fraction of the depth pixels removed by each test, and kept."""
+        n = max(1, self.pixels)
+        return {"low_confidence": self.low_confidence / n, "already_fused": self.already_fused / n,
+                "inconsistent": self.inconsistent / n, "kept": self.kept / n}
+
+
+class FusedPixels:
+    """1 bit per pixel of each view not yet used as reference: set when the pixel was fused."""
+
+    def __init__(self, scene: Scene):
+        self._shape = {i: (v.height, v.width) for i, v in enumerate(scene.views)}
+        self._bits: dict[int, np.ndarray] = {}
+        self._done: set[int] = set()
+
+    def alive(self, index: int) -> bool:
+        return index not in self._done
+
+    def get(self, index: int) -> np.ndarray:
+        """(H,W) bool mask of the fused pixels of view ``index``."""
+        h, w = self._shape[index]
+        if index not in self._bits:
+            return np.zeros((h, w), bool)
+        return np.unpackbits(self._bits[index], count=h * w).astype(bool).reshape(h, w)
+
+    def mark(self, index: int, flat: np.ndarray) -> None:
+        """Set the bits of the flat pixel indices ``flat`` (M,) of view ``index``."""
+        if not self.alive(index) or flat.size == 0:
+            return
+        from .kernels import set_bits
+
+        if index not in self._bits:
+            h, w = self._shape[index]
+            self._bits[index] = np.zeros((h * w + 7) // 8, np.uint8)
+        set_bits(self._bits[index], np.ascontiguousarray(flat, dtype=np.int64))
+
+    def merge(self, index: int, mask: np.ndarray) -> None:
+        """Set the pixels where ``mask`` (H*W,) uint8 or bool is non-zero."""
+        if not self.alive(index) or not mask.any():
+            return
+        packed = np.packbits(mask.astype(bool, copy=False))
+        if index in self._bits:
+            np.bitwise_or(self._bits[index], packed, out=self._bits[index])
+        else:
+            self._bits[index] = packed
+
+    def drop(self, index: int) -> None:
+        self._bits.pop(index, None)
+        self._done.add(index)
