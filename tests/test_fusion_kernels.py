@@ -241,3 +241,35 @@ def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
     assert vis_path(tmp_path / "a.ply").read_bytes() == vis_path(tmp_path / "b.ply").read_bytes()
+
+
+def test_importing_and_fusing_leave_the_process_settings_as_they_were(tmp_path):
+    """numba's threading-layer priority, numpy's huge-page advice and the thread counts, before
+    importing fusion, after, and after a run of each backend with ``threads`` (in a fresh
+    interpreter: this one has imported fusion already)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tests = Path(__file__).resolve().parent
+    code = f"""if True:
+        import json, pathlib, sys
+        sys.path[:0] = [{str(tests.parent)!r}, {str(tests)!r}]
+        import numba, torch
+        from numpy._core import multiarray
+        state = lambda: [list(numba.config.THREADING_LAYER_PRIORITY), multiarray._get_madvise_hugepage(),
+                         torch.get_num_threads()]
+        before = state()
+        from fusion_scene import make_workspace
+        from mvsrecon.fusion import FusionConfig, fuse_scene
+        from mvsrecon.fusion import kernels
+        imported = state()
+        scene, _ = make_workspace(pathlib.Path(sys.argv[1]), n=3)
+        for backend in ("kernels", "torch"):
+            fuse_scene(FusionConfig(), scene, sys.argv[1], device="cpu", backend=backend, threads=1)
+        print(json.dumps([before, imported, state(), numba.get_num_threads(), numba.config.NUMBA_NUM_THREADS]))
+    """
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    before, imported, after, numba_threads, numba_default = json.loads(r.stdout.splitlines()[-1])
+    assert before == imported == after and numba_threads == numba_default
