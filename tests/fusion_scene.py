@@ -16,24 +16,9 @@ import pytest
 from mvsrecon.io.images import write_image
 from mvsrecon.io.pfm import write_pfm
 from mvsrecon.scene.model import Scene, View
+from mvsrecon.synthetic.scene import look_at
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 60.0
-
-
-def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """World-to-camera (4,4) of a camera at ``center`` looking at ``target`` (x right, y down, z forward)."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    if np.linalg.norm(x) < 1e-9:
-        x = np.cross(z, [1.0, 0.0, 0.0])
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ center
-    return T
 
 
 def plane_views(n: int = 8, radius: float = 0.8, height: float = 3.0) -> list[View]:
@@ -43,7 +28,7 @@ def plane_views(n: int = 8, radius: float = 0.8, height: float = 3.0) -> list[Vi
         a = 2 * np.pi * i / n
         c = np.array([radius * np.cos(a), radius * np.sin(a), height])
         views.append(View(name=f"{i:04d}.png", image_path=Path("images") / f"{i:04d}.png", width=WIDTH,
-                          height=HEIGHT, K=K, T=look_at(c, np.zeros(3))))
+                          height=HEIGHT, K=K, T=look_at(c, np.zeros(3), np.array([0.0, 1.0, 0.0]))))
     for i, v in enumerate(views):  # every other view is a source, nearest first
         d = [np.linalg.norm(v.center - w.center) for w in views]
         v.sources = [(j, 1.0 / (1e-9 + d[j])) for j in np.argsort(d) if j != i]

@@ -4,14 +4,15 @@ small pieces (signed inverse depth, bit marks, the view bank) by hand."""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
-from mvsrecon.fusion import FusionConfig, fuse_scene
-from mvsrecon.fusion import kernels
+from mvsrecon.fusion import FusionConfig, fuse_scene, kernels
 from mvsrecon.fusion.kernel_backend import relative_maps
 from mvsrecon.fusion.types import FusedPixels
 from mvsrecon.fusion.workspace import ViewBank, load_scene
@@ -27,6 +28,12 @@ def _view(cx: float, *, yaw: float = 0.0, w: int = 40, h: int = 30, name: str = 
     T[:3, :3] = R
     T[:3, 3] = -R @ np.array([cx, 0.0, 0.0])
     return View(name=name, image_path=f"{name}.png", width=w, height=h, K=K, T=T)
+
+
+def _matched(a, b):
+    """(common keys, indices into a, into b) of the points of clouds a and b made from one reference pixel."""
+    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
+    return np.intersect1d(key(a), key(b), return_indices=True)
 
 
 def _rough_depth(h: int, w: int, seed: int) -> np.ndarray:
@@ -57,8 +64,9 @@ def test_round_trip_matches_reproject():
     N = d.size
     at, pt = np.empty((2, N)), np.empty((3, N))
     err, dd = np.empty(N), np.empty(N)
-    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, maps, lookup.inv[0].numpy(),
-                       lookup.smooth[0].numpy(), MAX_SPREAD, float(np.finfo(np.float64).tiny), at, pt, err, dd)
+    inv = kernels.signed_inverse(lookup.inv[0].numpy(), lookup.smooth[0].numpy())[None]  # 1,H,W
+    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, maps, inv, MAX_SPREAD,
+                       float(np.finfo(np.float64).tiny), at, pt, err, dd)
     valid = rep.valid[0].numpy()
     assert 0.3 < valid.mean() < 0.95  # both valid and invalid pairs are exercised
     assert (np.isfinite(err) == valid).all()
@@ -114,9 +122,7 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
     b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", backend="torch")
     assert len(a) > 1000 and sa.pixels == sb.pixels and sa.low_confidence == sb.low_confidence
     # the same pixels are kept, up to float rounding at a threshold (float64 kernel vs float32 torch)
-    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
-    ka, kb = key(a), key(b)
-    common, ia, ib = np.intersect1d(ka, kb, return_indices=True)
+    common, ia, ib = _matched(a, b)
     assert len(common) >= 0.999 * max(len(a), len(b))
     # ... from the same views (a source at a threshold may differ), and then the same means
     # (but for a pixel read across a rounding tie: the nearest source pixel of a position at .5)
@@ -139,8 +145,7 @@ def test_backends_agree_on_a_rendered_scene(tmp_path):
     scene = load_scene(tmp_path / "ws")
     a, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="kernels")
     b, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="torch")
-    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
-    common, ia, ib = np.intersect1d(key(a), key(b), return_indices=True)
+    common, ia, ib = _matched(a, b)
     assert len(a) > 2000 and len(common) >= 0.995 * max(len(a), len(b))
     assert np.median(np.abs(a.xyz[ia] - b.xyz[ib])) < 1e-5
 
@@ -213,10 +218,10 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
         write_image(tmp_path / v.image_path, read_image(tmp_path / v.image_path)[:v.height, :v.width])
     a, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", backend="kernels")
     b, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", backend="torch")
-    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
-    common, ia, ib = np.intersect1d(key(a), key(b), return_indices=True)
+    common, ia, ib = _matched(a, b)
     assert len(a) > 1000 and len(common) >= 0.999 * max(len(a), len(b))
     assert np.allclose(a.xyz[ia], b.xyz[ib], atol=1e-4)
+    assert len(kernels.fuse_pixels.signatures) == 1  # one compiled variant whatever the view sizes
     # the cropped views' points come from inside them
     for i in (1, 3, 4):
         v = scene.views[i]
@@ -244,32 +249,29 @@ def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
 
 
 def test_importing_and_fusing_leave_the_process_settings_as_they_were(tmp_path):
-    """numba's threading-layer priority, numpy's huge-page advice and the thread counts, before
+    """numba's threading-layer priority, numpy's huge-page advice and the thread counts before
     importing fusion, after, and after a run of each backend with ``threads`` (in a fresh
     interpreter: this one has imported fusion already)."""
     import subprocess
     import sys
-    from pathlib import Path
 
-    tests = Path(__file__).resolve().parent
     code = f"""if True:
         import json, pathlib, sys
-        sys.path[:0] = [{str(tests.parent)!r}, {str(tests)!r}]
         import numba, torch
         from numpy._core import multiarray
-        state = lambda: [list(numba.config.THREADING_LAYER_PRIORITY), multiarray._get_madvise_hugepage(),
+        state = lambda: [numba.config.THREADING_LAYER_PRIORITY, multiarray._get_madvise_hugepage(),
                          torch.get_num_threads()]
         before = state()
         from fusion_scene import make_workspace
-        from mvsrecon.fusion import FusionConfig, fuse_scene
-        from mvsrecon.fusion import kernels
+        from mvsrecon.fusion import FusionConfig, fuse_scene, kernels
         imported = state()
-        scene, _ = make_workspace(pathlib.Path(sys.argv[1]), n=3)
+        scene, _ = make_workspace(pathlib.Path({str(tmp_path)!r}), n=3)
         for backend in ("kernels", "torch"):
-            fuse_scene(FusionConfig(), scene, sys.argv[1], device="cpu", backend=backend, threads=1)
+            fuse_scene(FusionConfig(), scene, {str(tmp_path)!r}, device="cpu", backend=backend, threads=1)
         print(json.dumps([before, imported, state(), numba.get_num_threads(), numba.config.NUMBA_NUM_THREADS]))
     """
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), str(Path(__file__).parent)])}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     before, imported, after, numba_threads, numba_default = json.loads(r.stdout.splitlines()[-1])
     assert before == imported == after and numba_threads == numba_default

@@ -50,7 +50,7 @@ def test_exact_depth_lands_on_the_gt_surface(synthetic):
 
 def test_exact_depth_the_dynamic_check_keeps_what_the_static_check_keeps(synthetic):
     """On exact maps every verifiable pixel should pass both checks: the robust depth read must
-    not take steep surfaces for depth edges (at this size, with a 1 % spread, dynamic kept 68 %)."""
+    not take steep surfaces for depth edges."""
     root, _, _ = synthetic
     scene = load_scene(root / "exact")
     keys = lambda p: {(int(v), int(q)) for v, q in p.origin}  # noqa: E731

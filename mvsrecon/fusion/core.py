@@ -23,6 +23,7 @@ with the number of views. ``voxel`` additionally merges the points falling in on
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -92,17 +93,27 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
 
 @contextlib.contextmanager
 def _run_settings(threads: int | None, kernels: bool):
-    """Context: the process-wide settings of a run, each restored on exit: numpy's page advice
-    (:func:`small_pages`), with ``kernels`` numba's threading layer (chosen before numba starts
-    its threads), and with ``threads`` the CPU threads of torch (and of numba with ``kernels``)."""
+    """Context: the process-wide settings of a run, each restored on exit. numpy's huge-page advice
+    off (where the OS backs advised memory by compacting on the fault, the first touches of a large
+    view bank stall); with ``kernels`` numba's threading-layer priority (read when numba starts its
+    threads, so first) unless the environment sets one; with ``threads`` torch's (and with
+    ``kernels`` numba's) CPU threads."""
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray  # type: ignore[no-redef]
     with contextlib.ExitStack() as stack:
-        stack.enter_context(small_pages())
+        if hasattr(multiarray, "_set_madvise_hugepage"):
+            stack.callback(multiarray._set_madvise_hugepage, multiarray._set_madvise_hugepage(False))
         if kernels:
             import numba
 
-            from .kernels import threading_layer
+            from .kernels import THREADING_LAYER_PRIORITY
 
-            stack.enter_context(threading_layer())
+            if not {"NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY"} & set(os.environ):
+                stack.callback(setattr, numba.config, "THREADING_LAYER_PRIORITY",
+                               numba.config.THREADING_LAYER_PRIORITY)
+                numba.config.THREADING_LAYER_PRIORITY = THREADING_LAYER_PRIORITY
             if threads is not None:
                 stack.callback(numba.set_num_threads, numba.get_num_threads())
                 numba.set_num_threads(min(max(1, int(threads)), numba.config.NUMBA_NUM_THREADS))
@@ -110,26 +121,6 @@ def _run_settings(threads: int | None, kernels: bool):
             stack.callback(torch.set_num_threads, torch.get_num_threads())
             torch.set_num_threads(max(1, int(threads)))
         yield
-
-
-@contextlib.contextmanager
-def small_pages():
-    """Context: numpy's large arrays without transparent huge pages (numpy advises them by
-    default, ``NUMPY_MADVISE_HUGEPAGE``): where the kernel backs advised memory by compacting on
-    the fault, the first touches of a large view bank stall. Restores numpy's setting on exit."""
-    try:
-        from numpy._core import multiarray
-    except ImportError:  # numpy < 2
-        from numpy.core import multiarray  # type: ignore[no-redef]
-    setter = getattr(multiarray, "_set_madvise_hugepage", None)
-    if setter is None:
-        yield
-        return
-    previous = setter(False)
-    try:
-        yield
-    finally:
-        setter(previous)
 
 
 def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device, chunk: int,
@@ -178,10 +169,7 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
         summary.already_fused += n_conf - n_cand
         summary.inconsistent += n_cand - kept_here
         summary.kept += kept_here
-        seconds = time.perf_counter() - tv
-        summary.per_view.append({"name": view.name, "sources": len(sources), "pixels": n_valid,
-                                 "kept": kept_here, "seconds": round(seconds, 4)})
         if progress:
-            progress("view", name=view.name, kept=kept_here, seconds=seconds)
+            progress("view", name=view.name, kept=kept_here, seconds=time.perf_counter() - tv)
     summary.peak_cache_bytes = store.peak_bytes
     return parts, summary, want_normals

@@ -76,12 +76,9 @@ def fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int],
                           normals=np.zeros((K, 3), np.float32) if C == 7 else None,
                           confidence=np.zeros(K, np.float32), vis_counts=np.zeros(K, np.uint32),
                           vis_indices=np.zeros(V, np.uint32), origin=np.zeros((K, 2), np.int64))
-        pts.origin[:, 0] = r
-        pixel = np.zeros(K, np.int64)
         kernels.emit_points(idx, out, ref, view_ids, kernels.Records(
             xyz=pts.xyz, rgb=pts.rgb, normal=pts.normals if C == 7 else np.empty((0, 3), np.float32),
-            confidence=pts.confidence, counts=pts.vis_counts, vis=pts.vis_indices, pixel=pixel))
-        pts.origin[:, 1] = pixel
+            confidence=pts.confidence, counts=pts.vis_counts, vis=pts.vis_indices, origin=pts.origin))
         parts.append(pts)
         kept_total += K
     for j, s in enumerate(sources):

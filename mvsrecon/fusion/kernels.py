@@ -1,36 +1,30 @@
 """Compiled CPU kernels of depth-map fusion (numba).
 
-The torch backend (:func:`mvsrecon.geometry.consistency.reproject`, the checks and the means in
-:mod:`.torch_backend`) evaluates each formula over every (pixel, source) pair of a chunk, one
-tensor operation (one pass over memory) at a time. :func:`fuse_pixels` does the same arithmetic
-(in float64 registers) in one pass: per reference pixel, the round trip through every source, the
-dynamic or static check, and for a kept pixel the means of position, colour, confidence and
-normal and the marks on the source pixels it consumed; parallel over blocks of reference pixels.
-The sources are read from slot banks (:class:`mvsrecon.fusion.workspace.ViewBank`), so nothing is
-stacked per reference. Its inputs and outputs come as named tuples (:class:`Reference`,
-:class:`Sources`, :class:`RoundTrip`, :class:`Options`, :class:`Outputs`), so that a swapped
-argument fails to compile or reads the wrong field by name, never silently by position.
-
-:func:`round_trip` exposes the per-pair round trip on its own (for tests against ``reproject``).
-Compiled on first use and cached on disk (``cache=True``); :func:`warm_up` lets a caller pay
-numba's start-up up front. :func:`threading_layer` scopes the threading-layer choice.
+:func:`fuse_pixels` does in one pass what the torch backend (:mod:`.torch_backend`) does one
+tensor operation (one pass over memory) at a time, with the same arithmetic in float64 registers:
+per reference pixel, the round trip through every source, the dynamic or static check, and for a
+kept pixel the means of position, colour, confidence and normal and the marks on the source
+pixels it consumed; parallel over blocks of reference pixels, the sources read in place from the
+slot banks of a :class:`~mvsrecon.fusion.workspace.ViewBank`. Arguments come in named tuples, so
+that a swapped one fails to compile or reads by name, never silently by position.
+:func:`round_trip` exposes the per-pair round trip (for tests against ``reproject``). Compiled on
+first use and cached on disk; :func:`warm_up` pays numba's start-up up front.
 """
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 from collections import namedtuple
 
-import numba
 import numpy as np
 from numba import njit, prange
 
 # IEEE semantics but for the order of operations: fused multiply-adds, reassociation, reciprocal
 # multiplication (no 'nnan'/'ninf': the kernels rely on +inf for "no agreement").
 _FAST = {"nsz", "arcp", "contract", "reassoc"}
+# numba's threading layers, preferred first (for a fusion run): OpenMP, else numba's own pool;
+# TBB last, as the too-old copies on many machines only warn
+THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
-# The kernels' arguments, by name (numba types each field; a namedtuple class is part of the type)
 Reference = namedtuple("Reference", "depth rgb attr rot t")
 Reference.__doc__ = """The reference view: depth (H,W), rgb (H,W,3) uint8, attr (H,W,A) (confidence,
 and with A = 4 the normal), rot (3,3) its camera-to-world rotation, t (3,) its world-to-camera translation."""
@@ -60,26 +54,10 @@ agree (N,S) bool (dynamic: at level S); xyz (N,3) the point in the reference cam
 reference's own world normal (A = 4); mark (S,Hm*Wm) uint8: 1 at the source pixels consumed, or
 shape (0, 1) for no marking (threads may set the same byte, always to 1)."""
 
-Records = namedtuple("Records", "xyz rgb normal confidence counts vis pixel")
+Records = namedtuple("Records", "xyz rgb normal confidence counts vis origin")
 Records.__doc__ = """The K points :func:`emit_points` writes: xyz (K,3) world, rgb (K,3) uint8, normal
 (K,3) or (0,3) for none, confidence (K,), counts (K,) views per point, vis (V,) their view indices
-point after point, pixel (K,) the flat reference pixel."""
-
-
-@contextlib.contextmanager
-def threading_layer():
-    """Context: numba's threading-layer priority OpenMP, then its own pool, then TBB (too-old TBB
-    copies on many machines only warn), unless the environment chooses. numba picks the layer at
-    the first parallel launch and keeps it; ``numba.config`` is restored on exit."""
-    if "NUMBA_THREADING_LAYER" in os.environ or "NUMBA_THREADING_LAYER_PRIORITY" in os.environ:
-        yield
-        return
-    previous = numba.config.THREADING_LAYER_PRIORITY
-    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
-    try:
-        yield
-    finally:
-        numba.config.THREADING_LAYER_PRIORITY = previous
+point after point, origin (K,2) the reference view (view_ids[0]) and flat pixel of each."""
 
 
 @njit(cache=True, inline="always")
@@ -169,26 +147,18 @@ def _round_trip_one(xr, yr, z, fwd, ft, back, bt, j, kinv, inv, b, H, W, max_spr
 
 
 @njit(cache=True, parallel=True)
-def round_trip(px, py, d, maps, inv, smooth, max_spread, tiny, at_out, pt_out, err_out, dd_out):
+def round_trip(px, py, d, maps, inv, max_spread, tiny, at_out, pt_out, err_out, dd_out):
     """Reference pixels (px, py) (N,) with z-depths d (N,) through one source and back (what
     :func:`fuse_pixels` does per pair, with the same outputs as ``geometry.consistency.reproject``).
 
-    maps: a :class:`RoundTrip` of that one source; inv (H,W), smooth (H-1,W-1) the source's
-    inverse depth and smooth blocks. Writes at_out (2,N), pt_out (3,N), err_out (N,), dd_out (N,).
+    maps: a :class:`RoundTrip` of that one source; inv (1,H,W) its signed inverse depth
+    (:func:`signed_inverse`). Writes at_out (2,N), pt_out (3,N), err_out (N,), dd_out (N,).
     """
     fwd, ft, back, bt, kinv = maps
-    H, W = inv.shape
-    inv3 = np.empty((1, H, W), inv.dtype)
-    inv3[0] = inv
-    for y in range(smooth.shape[0]):
-        for x in range(smooth.shape[1]):
-            if not smooth[y, x]:
-                inv3[0, y, x] = -inv[y, x]
-    inv3[0, :, W - 1] = -inv[:, W - 1]
-    inv3[0, H - 1, :] = -inv[H - 1, :]
     for n in prange(d.shape[0]):
         e, q, ax, ay, X0, X1, X2 = _round_trip_one(np.float64(px[n]), np.float64(py[n]), np.float64(d[n]), fwd, ft,
-                                                   back, bt, 0, kinv, inv3, 0, H, W, max_spread, tiny)
+                                                   back, bt, 0, kinv, inv, 0, inv.shape[1], inv.shape[2], max_spread,
+                                                   tiny)
         err_out[n], dd_out[n] = e, q
         at_out[0, n], at_out[1, n] = ax, ay
         pt_out[0, n], pt_out[1, n], pt_out[2, n] = X0, X1, X2
@@ -325,7 +295,7 @@ def emit_points(idx, fused, ref, view_ids, rec):
     """
     keep, agree, xyz, attr, ref_normal = fused.keep, fused.agree, fused.xyz, fused.attr, fused.ref_normal
     rot_ref, t_ref = ref.rot, ref.t
-    out_xyz, out_rgb, out_normal, out_conf, out_counts, out_vis, out_pixel = rec
+    out_xyz, out_rgb, out_normal, out_conf, out_counts, out_vis, out_origin = rec
     N, S = agree.shape
     C = attr.shape[1]
     k = 0
@@ -353,7 +323,7 @@ def emit_points(idx, fused, ref, view_ids, rec):
                 out_vis[v] = view_ids[1 + j]
                 v += 1
         out_counts[k] = 1 + agree[n].sum()
-        out_pixel[k] = idx[n]
+        out_origin[k, 0], out_origin[k, 1] = view_ids[0], idx[n]
         k += 1
 
 

@@ -76,8 +76,8 @@ def _masked_mean(ref: torch.Tensor, src: torch.Tensor, agree: torch.Tensor, coun
 
 
 def fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int], cache: MapCache,
-                    marks: FusedPixels, dev, dtype, want_normals: bool,
-                    chunk: int) -> tuple[list[FusedPoints], tuple[int, int, int, int]]:
+                   marks: FusedPixels, dev, dtype, want_normals: bool,
+                   chunk: int) -> tuple[list[FusedPoints], tuple[int, int, int, int]]:
     """The points of reference view ``r`` (its candidate pixels checked against ``sources``) with
     torch operations, one part per chunk, and the pixel counts (with depth, confident,
     candidates, kept)."""

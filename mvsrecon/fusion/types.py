@@ -3,8 +3,7 @@ what a run did (:class:`FusionSummary`) and the fused-pixel marks kept across re
 (:class:`FusedPixels`)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -150,7 +149,6 @@ class FusionSummary:
     backend: str = "kernels"
     """What did the work: 'kernels' (compiled CPU kernels) or 'torch' (tensor operations on ``device``)."""
     peak_cache_bytes: int = 0
-    per_view: list[dict[str, Any]] = field(default_factory=list)
 
     def fractions(self) -> dict[str, float]:
         """Fraction of the depth pixels removed by each test, and kept."""
