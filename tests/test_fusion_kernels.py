@@ -250,15 +250,16 @@ def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
 
 def test_importing_and_fusing_leave_the_process_settings_as_they_were(tmp_path):
     """numba's threading-layer priority, numpy's huge-page advice and the thread counts before
-    importing fusion, after, and after a run of each backend with ``threads`` (in a fresh
-    interpreter: this one has imported fusion already)."""
+    importing fusion, after, and after runs of each backend (in a fresh interpreter, where numba's
+    threads have not started yet: starting them resets torch's thread count)."""
     import subprocess
     import sys
 
     code = f"""if True:
-        import json, pathlib, sys
+        import json, pathlib
         import numba, torch
         from numpy._core import multiarray
+        torch.set_num_threads(1)
         state = lambda: [numba.config.THREADING_LAYER_PRIORITY, multiarray._get_madvise_hugepage(),
                          torch.get_num_threads()]
         before = state()
@@ -266,8 +267,8 @@ def test_importing_and_fusing_leave_the_process_settings_as_they_were(tmp_path):
         from mvsrecon.fusion import FusionConfig, fuse_scene, kernels
         imported = state()
         scene, _ = make_workspace(pathlib.Path({str(tmp_path)!r}), n=3)
-        for backend in ("kernels", "torch"):
-            fuse_scene(FusionConfig(), scene, {str(tmp_path)!r}, device="cpu", backend=backend, threads=1)
+        for backend, threads in (("kernels", None), ("kernels", 2), ("torch", 2)):
+            fuse_scene(FusionConfig(), scene, {str(tmp_path)!r}, device="cpu", backend=backend, threads=threads)
         print(json.dumps([before, imported, state(), numba.get_num_threads(), numba.config.NUMBA_NUM_THREADS]))
     """
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), str(Path(__file__).parent)])}

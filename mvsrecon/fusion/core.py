@@ -95,9 +95,9 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
 def _run_settings(threads: int | None, kernels: bool):
     """Context: the process-wide settings of a run, each restored on exit. numpy's huge-page advice
     off (where the OS backs advised memory by compacting on the fault, the first touches of a large
-    view bank stall); with ``kernels`` numba's threading-layer priority (read when numba starts its
-    threads, so first) unless the environment sets one; with ``threads`` torch's (and with
-    ``kernels`` numba's) CPU threads."""
+    view bank stall); torch's CPU threads (with ``threads`` set, as numba's with ``kernels``); with
+    ``kernels`` numba's threading-layer priority (read when numba starts its threads, so before
+    numba's thread count) unless the environment sets one."""
     try:
         from numpy._core import multiarray
     except ImportError:  # numpy < 2
@@ -105,6 +105,10 @@ def _run_settings(threads: int | None, kernels: bool):
     with contextlib.ExitStack() as stack:
         if hasattr(multiarray, "_set_madvise_hugepage"):
             stack.callback(multiarray._set_madvise_hugepage, multiarray._set_madvise_hugepage(False))
+        # restored last, and always: numba's OpenMP layer, when it starts, resets torch's thread count
+        stack.callback(torch.set_num_threads, torch.get_num_threads())
+        if threads is not None:
+            torch.set_num_threads(max(1, int(threads)))
         if kernels:
             import numba
 
@@ -117,9 +121,6 @@ def _run_settings(threads: int | None, kernels: bool):
             if threads is not None:
                 stack.callback(numba.set_num_threads, numba.get_num_threads())
                 numba.set_num_threads(min(max(1, int(threads)), numba.config.NUMBA_NUM_THREADS))
-        if threads is not None:
-            stack.callback(torch.set_num_threads, torch.get_num_threads())
-            torch.set_num_threads(max(1, int(threads)))
         yield
 
 
