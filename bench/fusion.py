@@ -15,9 +15,8 @@ pycolmap has no confidence input: the comparison is of the geometric checks alon
 
 Measured tables (with the machine) are in bench/README.md.
 
-On the GT maps precision is 100 % for all; recall is over the GT surface seen by at least one
-camera (``--min-views``), so surface seen by one or two views only (which our checks, needing two
-agreeing sources, never keep) bounds it.
+Recall is over the GT surface seen by at least ``--min-views`` cameras, so surface seen by one or
+two views only (which our checks, needing two agreeing sources, never keep) bounds it.
 """
 from __future__ import annotations
 
@@ -102,12 +101,6 @@ def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
     scene, _ = load_scene_for_depth(scene_dir, 10)
     run_depth(DepthConfig(estimator="planesweep", num_src=10), scene, ws, estimator=PlaneSweepEstimator())
     return ws
-
-
-def machine() -> str:
-    import pycolmap
-
-    return f"{machine_line()}, pycolmap {pycolmap.__version__}"
 
 
 def main() -> None:
@@ -217,7 +210,9 @@ def main() -> None:
                       *[f"{100 * s['precision']:.1f}/{100 * s['recall']:.1f}/{100 * s['fscore']:.1f}"
                         for s in row["scores"]])
     console.print(table)
-    info = machine()
+    import pycolmap
+
+    info = f"{machine_line()}, pycolmap {pycolmap.__version__}"
     seen = "any camera" if args.min_views == 1 else f"at least {args.min_views} cameras"
     console.print(f"extent {gt.extent:.3f} (tau = fraction of it); recall over the GT surface seen by {seen}; "
                   f"machine: {info}")

@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from mvsrecon.io.images import write_image
 from mvsrecon.io.pfm import write_pfm
@@ -54,17 +53,17 @@ def plane_depth(view: View) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_workspace(root: Path, n: int = 8, *, noise: float = 0.0, outliers: float = 0.0, seed: int = 0,
-                   confidence: str = "ones", normals: bool = True) -> tuple[Scene, dict]:
+                   confidence: str = "ones", normals: bool = True) -> tuple[Scene, list[np.ndarray]]:
     """Write an analytic depth workspace under ``root``.
 
     noise: relative Gaussian depth noise (sigma); outliers: fraction of pixels whose depth is
     replaced by a gross error (factor in [0.6, 0.93] or [1.07, 1.6]); confidence: 'ones', or
     'noise' (high where the depth error is small: exp(-|rel err| / (2 noise)), outliers ~0.1).
-    Returns the scene and facts about the corruption (outlier masks per view).
+    Returns the scene and the outlier masks (H,W) bool of its views.
     """
     rng = np.random.default_rng(seed)
     views = plane_views(n)
-    facts = {"outlier_masks": [], "rel_err": []}
+    outlier_masks = []
     for sub in ("depth", "confidence", "normal", "images"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     for v in views:
@@ -79,26 +78,13 @@ def make_workspace(root: Path, n: int = 8, *, noise: float = 0.0, outliers: floa
         noisy = (depth * (1.0 + rel)).astype(np.float32)
         write_pfm(root / "depth" / f"{v.name}.pfm", noisy)
         if confidence == "noise" and noise > 0:
-            conf = np.exp(-np.abs(rel) / (2 * noise))
-            conf = np.where(out, rng.uniform(0.0, 0.2, depth.shape), conf)
+            cmap = np.exp(-np.abs(rel) / (2 * noise))
+            cmap = np.where(out, rng.uniform(0.0, 0.2, depth.shape), cmap)
         else:
-            conf = np.ones(depth.shape)
-        write_pfm(root / "confidence" / f"{v.name}.pfm", conf.astype(np.float32))
+            cmap = np.ones(depth.shape)
+        write_pfm(root / "confidence" / f"{v.name}.pfm", cmap.astype(np.float32))
         if normals:
             n_cam = (v.R @ np.array([0.0, 0.0, 1.0])).astype(np.float32)
             write_pfm(root / "normal" / f"{v.name}.pfm", np.broadcast_to(n_cam, (*depth.shape, 3)).copy())
-        facts["outlier_masks"].append(out)
-        facts["rel_err"].append(rel)
-    return Scene(views=views, root=root), facts
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Fusion's tensor ops are small: on a shared CPU one thread is faster than several (and
-    steadier); restored afterwards. Import this fixture into a test module to apply it there."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+        outlier_masks.append(out)
+    return Scene(views=views, root=root), outlier_masks

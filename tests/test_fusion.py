@@ -5,10 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from fusion_scene import colour, make_workspace, one_torch_thread  # noqa: F401 (autouse)
+from fusion_scene import colour, make_workspace
 from mvsrecon.errors import FormatError, InputError, WorkspaceError
-from mvsrecon.fusion import FusionConfig, fuse_scene, voxel_merge
+from mvsrecon.fusion import FusedPoints, FusionConfig, fuse_scene, voxel_merge
+from mvsrecon.fusion.torch_backend import consumed_pixels
 from mvsrecon.io.pfm import write_pfm
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # fusion's tensor ops are small
 
 
 def test_exact_depth_fuses_onto_the_surface(tmp_path):
@@ -31,11 +34,11 @@ def test_exact_depth_fuses_onto_the_surface(tmp_path):
 @pytest.mark.parametrize("method", ["dynamic", "static"])
 def test_outliers_removed_inliers_kept(tmp_path, method):
     noise = 1e-3
-    scene, facts = make_workspace(tmp_path, n=8, noise=noise, outliers=0.05, seed=1)
+    scene, outliers = make_workspace(tmp_path, n=8, noise=noise, outliers=0.05, seed=1)
     conf = FusionConfig(method=method, conf=0.0, mark_fused=False)
     pts, summary = fuse_scene(conf, scene, tmp_path, device="cpu")
     dist = np.abs(pts.xyz[:, 2].astype(float))
-    n_out = int(sum(m.sum() for m in facts["outlier_masks"]))
+    n_out = int(sum(m.sum() for m in outliers))
     n_in = summary.pixels - n_out
     # a gross outlier is >= 7 % of the depth (~3.4) off: > 0.1 from the plane along the ray
     far = dist > 0.05
@@ -71,8 +74,6 @@ def test_marking_fused_pixels_removes_duplicates(tmp_path):
 
 
 def test_consumed_pixels_by_hand():
-    from mvsrecon.fusion.torch_backend import consumed_pixels
-
     xy = torch.tensor([[2.3, 3.0, 0.2, 9.6], [4.7, 4.0, 0.5, 1.5]])  # 2,4 in a 10 x 6 view (W x H)
     flat = lambda r: sorted(set(consumed_pixels(xy, (6, 10), r).tolist()))  # noqa: E731
     # nearest (half to even): (2, 5), (3, 4), (0, 0), (10 -> outside, 2)
@@ -94,8 +95,6 @@ def test_voxel_merge_averages_and_unions(tmp_path):
     assert merged.vis_counts.sum() == merged.vis_indices.size
     assert merged.vis_counts.max() <= 4  # a union of view indices, not a sum
     # hand case: two points in one voxel, one in another
-    from mvsrecon.fusion import FusedPoints
-
     p = FusedPoints(xyz=np.array([[0.01, 0, 0], [0.03, 0, 0], [0.5, 0, 0]], np.float32),
                     rgb=np.array([[10, 0, 0], [20, 0, 0], [0, 0, 0]], np.uint8), normals=None,
                     confidence=np.array([0.2, 0.4, 1.0], np.float32), vis_counts=np.array([2, 2, 1], np.uint32),

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
+from fusion_scene import make_workspace
 from mvsrecon.io.ply import read_ply, write_mesh_ply
 from mvsrecon.scene.io import save_scene_json
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # fusion's tensor ops are small
 
 
 @pytest.fixture

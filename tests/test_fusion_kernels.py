@@ -5,19 +5,27 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
-from mvsrecon.fusion import FusionConfig, fuse_scene, kernels
+from fusion_scene import make_workspace
+from mvsrecon.fusion import FusedPoints, FusionConfig, fuse_scene, kernels
 from mvsrecon.fusion.kernel_backend import relative_maps
 from mvsrecon.fusion.types import FusedPixels
 from mvsrecon.fusion.workspace import ViewBank, load_scene
 from mvsrecon.geometry.consistency import MAX_SPREAD, depth_lookup, reproject
-from mvsrecon.scene.model import View
+from mvsrecon.io.images import read_image, write_image
+from mvsrecon.io.pfm import read_pfm, write_pfm
+from mvsrecon.io.ply import write_ply
+from mvsrecon.scene.model import Scene, View
+from mvsrecon.synthetic import render_synthetic
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # fusion's tensor ops are small
 
 
 def _view(cx: float, *, yaw: float = 0.0, w: int = 40, h: int = 30, name: str = "v") -> View:
@@ -61,9 +69,7 @@ def test_round_trip_matches_reproject():
                     t64(src.T)[None], src_lookup=lookup)
     # kernel, float64
     maps, _ = relative_maps(ref, [src])
-    N = d.size
-    at, pt = np.empty((2, N)), np.empty((3, N))
-    err, dd = np.empty(N), np.empty(N)
+    at, pt, err, dd = np.empty((2, d.size)), np.empty((3, d.size)), np.empty(d.size), np.empty(d.size)
     inv = kernels.signed_inverse(lookup.inv[0].numpy(), lookup.smooth[0].numpy())[None]  # 1,H,W
     kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, maps, inv, MAX_SPREAD,
                        float(np.finfo(np.float64).tiny), at, pt, err, dd)
@@ -88,28 +94,19 @@ def test_signed_inverse_by_hand():
     assert got.tolist() == [[1.0, -1.0, -0.0], [-1.0, 1.0, -1.0], [-2.0, -1.0, -1.0]]
 
 
-def test_set_bits_matches_packbits():
-    rng = np.random.default_rng(0)
-    flat = rng.choice(1001, 300, replace=False)
-    bits = np.zeros((1001 + 7) // 8, np.uint8)
-    kernels.set_bits(bits, flat.astype(np.int64))
-    mask = np.zeros(1001, bool)
-    mask[flat] = True
-    assert (bits == np.packbits(mask)).all()
-
-
 def test_fused_pixels_mark_and_merge():
-    views = [_view(0.0, w=5, h=3, name="a"), _view(1.0, w=5, h=3, name="b")]
-    from mvsrecon.scene.model import Scene
-
-    marks = FusedPixels(Scene(views=views))
-    marks.mark(0, np.array([0, 7]))
-    m = np.zeros(15, np.uint8)
-    m[[7, 14]] = 1
+    marks = FusedPixels(Scene(views=[_view(0.0, w=50, h=30, name="a"), _view(1.0, w=50, h=30, name="b")]))
+    flat = np.random.default_rng(0).choice(1500, 300, replace=False)  # set_bits in np.packbits's bit order
+    marks.mark(0, flat)
+    m = np.zeros(1500, np.uint8)
+    m[[7, 1499]] = 1
     marks.merge(0, m)
-    assert np.flatnonzero(marks.get(0)).tolist() == [0, 7, 14]
+    want = np.zeros(1500, bool)
+    want[[*flat, 7, 1499]] = True
+    assert np.array_equal(marks.get(0).reshape(-1), want)
     marks.drop(1)
     marks.merge(1, m)  # a view already used as reference takes no marks
+    marks.mark(1, flat)
     assert not marks.get(1).any()
 
 
@@ -138,7 +135,6 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
 def test_backends_agree_on_a_rendered_scene(tmp_path):
     """Edges, occlusions and outliers of a rendered scene (the plane workspace has none)."""
     from mvsrecon.fusion.gt_workspace import gt_depth_workspace
-    from mvsrecon.synthetic import render_synthetic
 
     render_synthetic(tmp_path / "scene", seed=2, views=5, size=(96, 72), progress=False)
     gt_depth_workspace(tmp_path / "scene", tmp_path / "ws", noise=5e-4, outliers=0.05, seed=1)
@@ -158,8 +154,6 @@ def test_view_bank_keeps_what_is_asked_and_reuses_the_oldest_slot(tmp_path):
     # view 3 takes the least recently used slot that is not asked for (view 1's)
     assert bank.load([3, 0]).tolist() == [1, 0] and bank.loads == 4
     v = scene.views[3]
-    from mvsrecon.io.pfm import read_pfm
-
     depth = read_pfm(tmp_path / "depth" / f"{v.name}.pfm")
     assert np.array_equal(bank.depth[1, :v.height, :v.width], depth)
     assert np.allclose(np.abs(bank.inv[1]), 1 / depth)
@@ -205,9 +199,6 @@ def test_big_endian_maps_read_like_little_endian_ones(tmp_path):
 
 def test_backends_agree_when_the_views_differ_in_size(tmp_path):
     """Real workspaces (COLMAP's undistortion) have views of different sizes: the bank pads them."""
-    from mvsrecon.io.images import read_image, write_image
-    from mvsrecon.io.pfm import read_pfm, write_pfm
-
     scene, _ = make_workspace(tmp_path, n=6, noise=1e-3, seed=2)
     for i, (dh, dw) in ((1, (5, 7)), (3, (0, 11)), (4, (9, 0))):  # crop the bottom / right: K stays
         v = scene.views[i]
@@ -230,9 +221,7 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
 
 
 def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
-    from mvsrecon.fusion import FusedPoints
     from mvsrecon.fusion.output import vis_path, write_fused, write_vis
-    from mvsrecon.io.ply import write_ply
 
     scene, _ = make_workspace(tmp_path / "ws", n=5, noise=1e-3, seed=4)
     parts, summary = fuse_scene(FusionConfig(), scene, tmp_path / "ws", device="cpu", chunk=4000, parts_only=True)
@@ -242,8 +231,7 @@ def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
     write_ply(tmp_path / "b.ply", whole.xyz, rgb=whole.rgb, normals=whole.normals,
               extra={"confidence": whole.confidence, "num_views": whole.vis_counts})
     write_vis(vis_path(tmp_path / "b.ply"), whole.vis_counts, whole.vis_indices)
-    for name in ("a.ply", "b.ply"):
-        assert (tmp_path / name).stat().st_size > 0
+    assert (tmp_path / "a.ply").stat().st_size > 0
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
     assert vis_path(tmp_path / "a.ply").read_bytes() == vis_path(tmp_path / "b.ply").read_bytes()
 
@@ -252,9 +240,6 @@ def test_importing_and_fusing_leave_the_process_settings_as_they_were(tmp_path):
     """numba's threading-layer priority, numpy's huge-page advice and the thread counts before
     importing fusion, after, and after runs of each backend (in a fresh interpreter, where numba's
     threads have not started yet: starting them resets torch's thread count)."""
-    import subprocess
-    import sys
-
     code = f"""if True:
         import json, pathlib
         import numba, torch

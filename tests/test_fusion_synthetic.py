@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from fusion_scene import one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.errors import StageConfigError, WorkspaceError
 from mvsrecon.eval import load_ground_truth, mesh_distances
 from mvsrecon.fusion import FusionConfig, fuse_scene, read_vis, run_fusion
@@ -15,14 +14,15 @@ from mvsrecon.fusion.gt_workspace import gt_depth_workspace
 from mvsrecon.fusion.workspace import load_scene
 from mvsrecon.io.pfm import read_pfm
 from mvsrecon.io.ply import read_ply
+from mvsrecon.synthetic import render_synthetic
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # fusion's tensor ops are small
 
 NOISE = 3e-4  # relative; the dynamic check keeps ~92 % of the verifiable pixels at this level with 6 views
 
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
-    from mvsrecon.synthetic import render_synthetic
-
     root = tmp_path_factory.mktemp("synthetic")
     render_synthetic(root / "scene", seed=0, views=6, size=(128, 96), progress=False)
     gt_depth_workspace(root / "scene", root / "exact")

@@ -15,10 +15,10 @@ compiled kernels (:mod:`.kernel_backend`), on any torch device (CUDA) tensor ope
 
 Duplicates: a kept pixel marks the source pixels it agreed with as *fused* (by default the
 pixels each agreeing depth was interpolated from, ``mark_radius``), and fused pixels are not
-emitted again when their view becomes the reference (as COLMAP's fusion does). The
-only state kept across references is that 1-bit-per-pixel mask of the views not yet processed;
-the maps themselves are held for a reference and its sources (plus one), so memory does not grow
-with the number of views. ``voxel`` additionally merges the points falling in one voxel.
+emitted again when their view becomes the reference (as COLMAP's fusion does). The only state
+kept across references is that 1-bit-per-pixel mask of the views not yet processed; the maps are
+held for a reference and its sources (plus one), so memory does not grow with the number of
+views. ``voxel`` additionally merges the points falling in one voxel.
 """
 from __future__ import annotations
 
@@ -52,16 +52,14 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
     """Fuse the depth maps of ``scene`` stored under ``root`` into one cloud.
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
-    number of views kept in memory between references (default: ``num_src + 2``; the
-    kernels hold at least a reference and its sources at once). ``progress`` is an
-    optional callback ``progress(event, **info)`` with events "start" (total), "view" (name,
-    kept, seconds) and "end" (summary). ``threads`` sets the CPU threads (torch's and the
-    kernels') for the run (None: the defaults, all cores). ``backend``: "kernels" (compiled CPU
-    kernels, :mod:`.kernels`), "torch" (tensor operations, any device) or "auto" (kernels on
-    the CPU, torch elsewhere); both make the same points up to float rounding. Returns the
-    points and a :class:`FusionSummary`; with ``parts_only`` the points as a list of parts in
-    order (what :func:`.output.write_fused` streams without one more copy of the cloud; not
-    with ``voxel``). The process-wide settings it changes for the run are restored on return.
+    number of views kept in memory between references (default: ``num_src + 2``; the kernels
+    hold at least a reference and its sources). ``progress(event, **info)``: events "start"
+    (total), "view" (name, kept, seconds) and "end" (summary). ``threads``: the CPU threads of
+    the run (None: as they are). ``backend``: "kernels" (compiled, CPU), "torch" (any device) or
+    "auto" (kernels on the CPU, torch elsewhere). Returns the points and a
+    :class:`FusionSummary`; with ``parts_only`` the points as a list of parts in order (what
+    :func:`.output.write_fused` streams without one more copy of the cloud; not with ``voxel``).
+    The process-wide settings it changes are restored on return (see :func:`_run_settings`).
     """
     conf.validate()
     root = Path(root)
@@ -79,7 +77,7 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
         parts, summary, with_normals = _fuse_views(conf, scene, root, dev, chunk, cache_size, dtype, progress,
                                                    backend)
         if parts_only:
-            points = parts or [FusedPoints.empty(with_normals)]
+            points = parts or [FusedPoints.concatenate([], with_normals)]
         else:
             points = FusedPoints.concatenate(parts, with_normals)
             if conf.voxel:

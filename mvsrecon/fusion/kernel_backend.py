@@ -56,8 +56,7 @@ def fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int],
                           max_spread=float(conf.max_spread), tiny=float(np.finfo(bank.depth.dtype).tiny),
                           average=bool(conf.average), mark_radius=float(conf.mark_radius) - MARK_SLACK)
     alive = [conf.mark_fused and marks.alive(s) for s in sources]
-    Hm, Wm = bank.depth.shape[1:]
-    mark = np.zeros((S, Hm * Wm) if any(alive) else (0, 1), np.uint8)
+    mark = np.zeros((S, bank.depth[0].size) if any(alive) else (0, 1), np.uint8)  # S,Hm*Wm
     view_ids = np.asarray([r] + sources, np.int64)  # 1+S
     step = max(1024, chunk // S)
     parts: list[FusedPoints] = []

@@ -27,37 +27,28 @@ THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 Reference = namedtuple("Reference", "depth rgb attr rot t")
 Reference.__doc__ = """The reference view: depth (H,W), rgb (H,W,3) uint8, attr (H,W,A) (confidence,
-and with A = 4 the normal), rot (3,3) its camera-to-world rotation, t (3,) its world-to-camera translation."""
-
+and with A = 4 the normal), rot (3,3) camera-to-world rotation, t (3,) world-to-camera translation."""
 Sources = namedtuple("Sources", "slots sizes rot inv rgb attr")
-Sources.__doc__ = """S sources in banks of B slots: source j is slot slots[j] (S,), of size sizes[j] =
-(H_j, W_j) (S,2), camera-to-world rotation rot[j] (S,3,3); the banks inv (B,Hm,Wm) signed inverse
-depth (:func:`signed_inverse`), rgb (B,Hm,Wm,3) uint8, attr (B,Hm,Wm,A) as in :class:`Reference`."""
-
+Sources.__doc__ = """S sources in banks of B slots: source j is slot slots[j], of size sizes[j] = (H_j,
+W_j), camera-to-world rotation rot[j] (3,3); the banks: inv (B,Hm,Wm) signed inverse depth
+(:func:`signed_inverse`), rgb (B,Hm,Wm,3) uint8, attr (B,Hm,Wm,A) as in :class:`Reference`."""
 RoundTrip = namedtuple("RoundTrip", "fwd ft back bt kinv")
 RoundTrip.__doc__ = """``geometry.consistency.round_trip_maps`` (float64) of S sources: fwd (S,3,3), ft
-(S,3) a reference homogeneous pixel times its depth to the source's homogeneous pixel (``K_src R
-K_ref^-1``, ``K_src t``); back (S,3,3), bt (S,3) the way back; kinv (3,3) the reference's K^-1."""
-
+(S,3) a reference pixel times its depth to the source's homogeneous pixel (``K_src R K_ref^-1``,
+``K_src t``); back (S,3,3), bt (S,3) the way back; kinv (3,3) the reference's K^-1."""
 Options = namedtuple("Options", "dynamic thr_a thr_b min_views max_spread tiny average mark_radius")
-Options.__doc__ = """The check: dynamic (a source agrees at level m when ``max(err * thr_a, dd * thr_b)
-< m``; kept when for some m in 2..S at least m sources agree at level m) or static (agrees when
-``err < thr_a`` and ``dd < thr_b``; kept when at least min_views agree); max_spread as in
-``sample_depth``; tiny the smallest normal float of the banks' dtype; average: a point at the mean
-of the reference's and the agreeing sources' points (else the reference's); mark_radius (px): see
-:func:`fuse_pixels`."""
-
+Options.__doc__ = """dynamic: a source agrees at level m when ``max(err * thr_a, dd * thr_b) < m``, a
+pixel is kept when for some m in 2..S at least m sources agree at level m; static: a source agrees
+when ``err < thr_a`` and ``dd < thr_b``, kept when at least min_views do. tiny: the smallest normal
+float of the banks' dtype; the rest as in ``FusionConfig`` (mark_radius less ``MARK_SLACK``)."""
 Outputs = namedtuple("Outputs", "keep agree xyz attr ref_normal mark")
-Outputs.__doc__ = """What :func:`fuse_pixels` writes for N pixels: keep (N,) bool and, for the kept ones,
-agree (N,S) bool (dynamic: at level S); xyz (N,3) the point in the reference camera frame; attr
-(N,3+A) the means of rgb, confidence and with A = 4 the normal (in world); ref_normal (N,3) the
-reference's own world normal (A = 4); mark (S,Hm*Wm) uint8: 1 at the source pixels consumed, or
-shape (0, 1) for no marking (threads may set the same byte, always to 1)."""
-
+Outputs.__doc__ = """Per pixel (N): keep (N,) bool and, where kept, agree (N,S) bool (dynamic: at level
+S), xyz (N,3) the point in the reference camera frame, attr (N,3+A) the means of rgb, confidence
+(and A = 4: normal in world), ref_normal (N,3) the reference's world normal; mark (S,Hm*Wm) uint8:
+1 at the source pixels consumed, or shape (0, 1) for none (threads may set a byte, always to 1)."""
 Records = namedtuple("Records", "xyz rgb normal confidence counts vis origin")
-Records.__doc__ = """The K points :func:`emit_points` writes: xyz (K,3) world, rgb (K,3) uint8, normal
-(K,3) or (0,3) for none, confidence (K,), counts (K,) views per point, vis (V,) their view indices
-point after point, origin (K,2) the reference view (view_ids[0]) and flat pixel of each."""
+Records.__doc__ = """K points: xyz (K,3) world, rgb (K,3) uint8, normal (K,3) or (0,3) for none, confidence
+(K,), counts (K,) views per point, vis (V,) their indices point after point, origin (K,2) (view, pixel)."""
 
 
 @njit(cache=True, inline="always")

@@ -1,6 +1,5 @@
-"""Fusion's types: its options (:class:`FusionConfig`), the fused cloud (:class:`FusedPoints`),
-what a run did (:class:`FusionSummary`) and the fused-pixel marks kept across references
-(:class:`FusedPixels`)."""
+"""Fusion's types: its options, the fused cloud, what a run did and the fused-pixel marks kept
+across references."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -101,24 +100,17 @@ class FusedPoints:
         return int(self.xyz.shape[0])
 
     @classmethod
-    def empty(cls, with_normals: bool) -> "FusedPoints":
-        return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
-                   np.zeros((0, 3), np.float32) if with_normals else None, np.zeros(0, np.float32),
-                   np.zeros(0, np.uint32), np.zeros(0, np.uint32), np.zeros((0, 2), np.int64))
-
-    @classmethod
     def concatenate(cls, parts: list["FusedPoints"], with_normals: bool) -> "FusedPoints":
+        """The parts in order, as one cloud (no parts: an empty one)."""
         if not parts:
-            return cls.empty(with_normals)
+            return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                       np.zeros((0, 3), np.float32) if with_normals else None, np.zeros(0, np.float32),
+                       np.zeros(0, np.uint32), np.zeros(0, np.uint32), np.zeros((0, 2), np.int64))
 
-        def cat(name):  # np.concatenate allocates with np.empty: see ViewBank for why np.zeros
+        def cat(name):  # into np.zeros, not np.concatenate's np.empty: see ViewBank for why
             arrays = [getattr(p, name) for p in parts]
             out = np.zeros((sum(a.shape[0] for a in arrays), *arrays[0].shape[1:]), arrays[0].dtype)
-            at = 0
-            for a in arrays:
-                out[at:at + a.shape[0]] = a
-                at += a.shape[0]
-            return out
+            return np.concatenate(arrays, out=out)
 
         origin = cat("origin") if all(p.origin is not None for p in parts) else None
         return cls(cat("xyz"), cat("rgb"), cat("normals") if with_normals else None, cat("confidence"),
