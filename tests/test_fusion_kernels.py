@@ -4,18 +4,28 @@ small pieces (signed inverse depth, bit marks, the view bank) by hand."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
-from mvsrecon.fusion import FusionConfig, fuse_scene
-from mvsrecon.fusion import kernels
-from mvsrecon.fusion.core import FusedPixels, _relative_maps
+from fusion_scene import make_workspace
+from mvsrecon.fusion import FusedPoints, FusionConfig, fuse_scene, kernels
+from mvsrecon.fusion.kernel_backend import relative_maps
+from mvsrecon.fusion.types import FusedPixels
 from mvsrecon.fusion.workspace import ViewBank, load_scene
 from mvsrecon.geometry.consistency import MAX_SPREAD, depth_lookup, reproject
-from mvsrecon.scene.model import View
+from mvsrecon.io.images import read_image, write_image
+from mvsrecon.io.pfm import read_pfm, write_pfm
+from mvsrecon.io.ply import write_ply
+from mvsrecon.scene.model import Scene, View
+from mvsrecon.synthetic import SyntheticConfig, run_synthetic
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # fusion's tensor ops are small
 
 
 def _view(cx: float, *, yaw: float = 0.0, w: int = 40, h: int = 30, name: str = "v") -> View:
@@ -26,6 +36,12 @@ def _view(cx: float, *, yaw: float = 0.0, w: int = 40, h: int = 30, name: str = 
     T[:3, :3] = R
     T[:3, 3] = -R @ np.array([cx, 0.0, 0.0])
     return View(name=name, image_path=f"{name}.png", width=w, height=h, K=K, T=T)
+
+
+def _matched(a, b):
+    """(common keys, indices into a, into b) of the points of clouds a and b made from one reference pixel."""
+    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
+    return np.intersect1d(key(a), key(b), return_indices=True)
 
 
 def _rough_depth(h: int, w: int, seed: int) -> np.ndarray:
@@ -52,13 +68,11 @@ def test_round_trip_matches_reproject():
     rep = reproject(t64(d), t64(np.stack([xx, yy])), t64(ref.K), t64(ref.T), t64(d_src)[None], t64(src.K)[None],
                     t64(src.T)[None], src_lookup=lookup)
     # kernel, float64
-    fwd, ft, back, bt, kinv, _ = _relative_maps(ref, [src])
-    N = d.size
-    at, pt = np.empty((2, N)), np.empty((3, N))
-    err, dd = np.empty(N), np.empty(N)
-    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, fwd[0], ft[0], back[0], bt[0], kinv,
-                       lookup.inv[0].numpy(), lookup.smooth[0].numpy(), MAX_SPREAD, float(np.finfo(np.float64).tiny),
-                       at, pt, err, dd)
+    maps, _ = relative_maps(ref, [src])
+    at, pt, err, dd = np.empty((2, d.size)), np.empty((3, d.size)), np.empty(d.size), np.empty(d.size)
+    inv = kernels.signed_inverse(lookup.inv[0].numpy(), lookup.smooth[0].numpy())[None]  # 1,H,W
+    kernels.round_trip(xx.astype(np.float64), yy.astype(np.float64), d, maps, inv, MAX_SPREAD,
+                       float(np.finfo(np.float64).tiny), at, pt, err, dd)
     valid = rep.valid[0].numpy()
     assert 0.3 < valid.mean() < 0.95  # both valid and invalid pairs are exercised
     assert (np.isfinite(err) == valid).all()
@@ -80,28 +94,19 @@ def test_signed_inverse_by_hand():
     assert got.tolist() == [[1.0, -1.0, -0.0], [-1.0, 1.0, -1.0], [-2.0, -1.0, -1.0]]
 
 
-def test_set_bits_matches_packbits():
-    rng = np.random.default_rng(0)
-    flat = rng.choice(1001, 300, replace=False)
-    bits = np.zeros((1001 + 7) // 8, np.uint8)
-    kernels.set_bits(bits, flat.astype(np.int64))
-    mask = np.zeros(1001, bool)
-    mask[flat] = True
-    assert (bits == np.packbits(mask)).all()
-
-
 def test_fused_pixels_mark_and_merge():
-    views = [_view(0.0, w=5, h=3, name="a"), _view(1.0, w=5, h=3, name="b")]
-    from mvsrecon.scene.model import Scene
-
-    marks = FusedPixels(Scene(views=views))
-    marks.mark(0, np.array([0, 7]))
-    m = np.zeros(15, np.uint8)
-    m[[7, 14]] = 1
+    marks = FusedPixels(Scene(views=[_view(0.0, w=50, h=30, name="a"), _view(1.0, w=50, h=30, name="b")]))
+    flat = np.random.default_rng(0).choice(1500, 300, replace=False)  # set_bits in np.packbits's bit order
+    marks.mark(0, flat)
+    m = np.zeros(1500, np.uint8)
+    m[[7, 1499]] = 1
     marks.merge(0, m)
-    assert np.flatnonzero(marks.get(0)).tolist() == [0, 7, 14]
+    want = np.zeros(1500, bool)
+    want[[*flat, 7, 1499]] = True
+    assert np.array_equal(marks.get(0).reshape(-1), want)
     marks.drop(1)
     marks.merge(1, m)  # a view already used as reference takes no marks
+    marks.mark(1, flat)
     assert not marks.get(1).any()
 
 
@@ -114,9 +119,7 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
     b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", backend="torch")
     assert len(a) > 1000 and sa.pixels == sb.pixels and sa.low_confidence == sb.low_confidence
     # the same pixels are kept, up to float rounding at a threshold (float64 kernel vs float32 torch)
-    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
-    ka, kb = key(a), key(b)
-    common, ia, ib = np.intersect1d(ka, kb, return_indices=True)
+    common, ia, ib = _matched(a, b)
     assert len(common) >= 0.999 * max(len(a), len(b))
     # ... from the same views (a source at a threshold may differ), and then the same means
     # (but for a pixel read across a rounding tie: the nearest source pixel of a position at .5)
@@ -132,15 +135,13 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
 def test_backends_agree_on_a_rendered_scene(tmp_path):
     """Edges, occlusions and outliers of a rendered scene (the plane workspace has none)."""
     from mvsrecon.fusion.gt_workspace import gt_depth_workspace
-    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
 
     run_synthetic(SyntheticConfig(seed=2, views=5, width=96, height=72), tmp_path / "scene")
     gt_depth_workspace(tmp_path / "scene", tmp_path / "ws", noise=5e-4, outliers=0.05, seed=1)
     scene = load_scene(tmp_path / "ws")
     a, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="kernels")
     b, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="torch")
-    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
-    common, ia, ib = np.intersect1d(key(a), key(b), return_indices=True)
+    common, ia, ib = _matched(a, b)
     assert len(a) > 2000 and len(common) >= 0.995 * max(len(a), len(b))
     assert np.median(np.abs(a.xyz[ia] - b.xyz[ib])) < 1e-5
 
@@ -153,8 +154,6 @@ def test_view_bank_keeps_what_is_asked_and_reuses_the_oldest_slot(tmp_path):
     # view 3 takes the least recently used slot that is not asked for (view 1's)
     assert bank.load([3, 0]).tolist() == [1, 0] and bank.loads == 4
     v = scene.views[3]
-    from mvsrecon.io.pfm import read_pfm
-
     depth = read_pfm(tmp_path / "depth" / f"{v.name}.pfm")
     assert np.array_equal(bank.depth[1, :v.height, :v.width], depth)
     assert np.allclose(np.abs(bank.inv[1]), 1 / depth)
@@ -200,9 +199,6 @@ def test_big_endian_maps_read_like_little_endian_ones(tmp_path):
 
 def test_backends_agree_when_the_views_differ_in_size(tmp_path):
     """Real workspaces (COLMAP's undistortion) have views of different sizes: the bank pads them."""
-    from mvsrecon.io.images import read_image, write_image
-    from mvsrecon.io.pfm import read_pfm, write_pfm
-
     scene, _ = make_workspace(tmp_path, n=6, noise=1e-3, seed=2)
     for i, (dh, dw) in ((1, (5, 7)), (3, (0, 11)), (4, (9, 0))):  # crop the bottom / right: K stays
         v = scene.views[i]
@@ -213,10 +209,10 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
         write_image(tmp_path / v.image_path, read_image(tmp_path / v.image_path)[:v.height, :v.width])
     a, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", backend="kernels")
     b, _ = fuse_scene(FusionConfig(), scene, tmp_path, device="cpu", backend="torch")
-    key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
-    common, ia, ib = np.intersect1d(key(a), key(b), return_indices=True)
+    common, ia, ib = _matched(a, b)
     assert len(a) > 1000 and len(common) >= 0.999 * max(len(a), len(b))
     assert np.allclose(a.xyz[ia], b.xyz[ib], atol=1e-4)
+    assert len(kernels.fuse_pixels.signatures) == 1  # one compiled variant whatever the view sizes
     # the cropped views' points come from inside them
     for i in (1, 3, 4):
         v = scene.views[i]
@@ -225,9 +221,7 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
 
 
 def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
-    from mvsrecon.fusion.core import FusedPoints
     from mvsrecon.fusion.output import vis_path, write_fused, write_vis
-    from mvsrecon.io.ply import write_ply
 
     scene, _ = make_workspace(tmp_path / "ws", n=5, noise=1e-3, seed=4)
     parts, summary = fuse_scene(FusionConfig(), scene, tmp_path / "ws", device="cpu", chunk=4000, parts_only=True)
@@ -237,7 +231,33 @@ def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
     write_ply(tmp_path / "b.ply", whole.xyz, rgb=whole.rgb, normals=whole.normals,
               extra={"confidence": whole.confidence, "num_views": whole.vis_counts})
     write_vis(vis_path(tmp_path / "b.ply"), whole.vis_counts, whole.vis_indices)
-    for name in ("a.ply", "b.ply"):
-        assert (tmp_path / name).stat().st_size > 0
+    assert (tmp_path / "a.ply").stat().st_size > 0
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
     assert vis_path(tmp_path / "a.ply").read_bytes() == vis_path(tmp_path / "b.ply").read_bytes()
+
+
+def test_importing_and_fusing_leave_the_process_settings_as_they_were(tmp_path):
+    """numba's threading-layer priority, numpy's huge-page advice and the thread counts before
+    importing fusion, after, and after runs of each backend (in a fresh interpreter, where numba's
+    threads have not started yet: starting them resets torch's thread count)."""
+    code = f"""if True:
+        import json, pathlib
+        import numba, torch
+        from numpy._core import multiarray
+        torch.set_num_threads(1)
+        state = lambda: [numba.config.THREADING_LAYER_PRIORITY, multiarray._get_madvise_hugepage(),
+                         torch.get_num_threads()]
+        before = state()
+        from fusion_scene import make_workspace
+        from mvsrecon.fusion import FusionConfig, fuse_scene, kernels
+        imported = state()
+        scene, _ = make_workspace(pathlib.Path({str(tmp_path)!r}), n=3)
+        for backend, threads in (("kernels", None), ("kernels", 2), ("torch", 2)):
+            fuse_scene(FusionConfig(), scene, {str(tmp_path)!r}, device="cpu", backend=backend, threads=threads)
+        print(json.dumps([before, imported, state(), numba.get_num_threads(), numba.config.NUMBA_NUM_THREADS]))
+    """
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), str(Path(__file__).parent)])}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    before, imported, after, numba_threads, numba_default = json.loads(r.stdout.splitlines()[-1])
+    assert before == imported == after and numba_threads == numba_default

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from fusion_scene import one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.errors import StageConfigError, WorkspaceError
 from mvsrecon.eval import load_ground_truth, mesh_distances
 from mvsrecon.fusion import FusionConfig, fuse_scene, read_vis, run_fusion
@@ -15,14 +14,15 @@ from mvsrecon.fusion.gt_workspace import gt_depth_workspace
 from mvsrecon.fusion.workspace import load_scene
 from mvsrecon.io.pfm import read_pfm
 from mvsrecon.io.ply import read_ply
+from mvsrecon.synthetic import SyntheticConfig, run_synthetic
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # fusion's tensor ops are small
 
 NOISE = 3e-4  # relative; the dynamic check keeps ~92 % of the verifiable pixels at this level with 6 views
 
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
-    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
-
     root = tmp_path_factory.mktemp("synthetic")
     run_synthetic(SyntheticConfig(seed=0, views=6, width=128, height=96), root / "scene")
     gt_depth_workspace(root / "scene", root / "exact")
@@ -50,7 +50,7 @@ def test_exact_depth_lands_on_the_gt_surface(synthetic):
 
 def test_exact_depth_the_dynamic_check_keeps_what_the_static_check_keeps(synthetic):
     """On exact maps every verifiable pixel should pass both checks: the robust depth read must
-    not take steep surfaces for depth edges (at this size, with a 1 % spread, dynamic kept 68 %)."""
+    not take steep surfaces for depth edges."""
     root, _, _ = synthetic
     scene = load_scene(root / "exact")
     keys = lambda p: {(int(v), int(q)) for v, q in p.origin}  # noqa: E731
