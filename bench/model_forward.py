@@ -88,8 +88,8 @@ def _official_model(variant: str, ref_dir: str):
     sys.path[:0] = [shim, ref_dir]
     import importlib  # noqa: PLC0415
     mm = importlib.import_module("models.mvsformer_model")
-    from mvsrecon.model import variant_config  # noqa: PLC0415
-    cfg = variant_config(variant)
+    from mvsrecon.model import get_variant  # noqa: PLC0415
+    cfg = get_variant(variant)
     vit = ({"twin": True, "vit_arch": "alt_gvt_small", "vit_ch": [64, 128, 256, 512]} if cfg.vit == "twins" else
            {"twin": False, "vit_arch": "vit_small", "vit_ch": 384})
     args = {"fix": cfg.freeze_vit, "depth_type": "ce", "fusion_type": "cnn", "inverse_depth": True, "base_ch": 8,

@@ -10,7 +10,6 @@ import torch
 
 from mvsrecon.errors import WeightsError
 from mvsrecon.model import build_mvsformer, load_official_state_dict, official_to_ours, ours_to_official
-from mvsrecon.model.keymap import official_module_table
 
 PARITY_DIR = Path(os.environ.get("MVSRECON_PARITY_DIR", Path(__file__).resolve().parents[1].parent / "shared" / "parity"))
 VARIANTS = [("mvsformer", "twins"), ("mvsformer-p", "dino")]
@@ -49,18 +48,10 @@ def test_every_manifest_key_maps_to_one_parameter_of_the_same_shape_and_back(mod
 
 
 @pytest.mark.parametrize("variant,official", VARIANTS)
-def test_table_lists_exactly_the_official_modules(variant, official):
-    manifest_modules = {t["key"].rpartition(".")[0] for t in _manifest(official)}
-    table = official_module_table(variant)
-    assert set(table) == manifest_modules
-    assert len(set(table.values())) == len(table)
-    # our names explain themselves: no official-only names leak through
-    assert not any(".bn" in v or ".vis." in v or "cost_reg" in v or "fusions" in v for v in table.values())
-
-
-def test_aliases_share_the_table():
-    assert official_module_table("twins") == official_module_table("mvsformer")
-    assert official_module_table("dino") == official_module_table("mvsformer-p")
+def test_our_names_explain_themselves_and_aliases_share_the_table(models, variant, official):
+    sd = models[variant].state_dict()
+    assert not any(".bn" in k or ".vis." in k or "cost_reg" in k or "fusions" in k for k in sd)  # no official names
+    assert list(ours_to_official(sd, official)) == list(ours_to_official(sd, variant))
 
 
 @pytest.mark.parametrize("variant,official", VARIANTS)

@@ -85,12 +85,14 @@ def test_cascade_loss_weights_and_sums_the_stages():
     mask = torch.ones(1, 8, 8, dtype=torch.bool)
     outputs = {}
     for s, n in zip(range(1, 5), (1, 2, 4, 8)):
-        outputs[f"stage{s}"] = {"logits": torch.randn(1, 4, n, n), "hypotheses": _hyps([8.0, 4.0, 2.0, 1.0], n, n)}
+        outputs[f"stage{s}"] = {"prob_volume_pre": torch.randn(1, 4, n, n), "depth_values": _hyps([8.0, 4.0, 2.0, 1.0], n, n)}
+    outputs["refined_depth"] = torch.zeros(1, 8, 8)  # top-level entries of the model's dict are not stages
     total, parts = cascade_loss(outputs, depth, mask, (1.0, 0.5, 0.0, 2.0))
     single = {}
-    for k, v in outputs.items():
-        f = 8 // v["logits"].shape[2]
-        single[k] = stage_ce_loss(v["logits"], v["hypotheses"], depth[:, ::f, ::f], mask[:, ::f, ::f])[0].item()
+    for k in ("stage1", "stage2", "stage3", "stage4"):
+        logits, hyps = outputs[k]["prob_volume_pre"], outputs[k]["depth_values"]
+        f = 8 // logits.shape[2]
+        single[k] = stage_ce_loss(logits, hyps, depth[:, ::f, ::f], mask[:, ::f, ::f])[0].item()
     assert parts["stage3"] == 0.0
     assert parts["stage2"] == pytest.approx(0.5 * single["stage2"])
     assert total.item() == pytest.approx(single["stage1"] + 0.5 * single["stage2"] + 2.0 * single["stage4"], rel=1e-6)

@@ -1,5 +1,4 @@
-"""The recipe pieces: configs and presets, parameter groups and schedule, colour augmentation, drop-path,
-and the training forward against the inference forward."""
+"""The recipe pieces: configs and presets, parameter groups and schedule, colour augmentation, drop-path."""
 from __future__ import annotations
 
 import json
@@ -10,12 +9,11 @@ import pytest
 import torch
 
 from mvsrecon.errors import InputError
-from mvsrecon.model import build_mvsformer, make_proj
+from mvsrecon.model import build_mvsformer
+from mvsrecon.model.twins import DropPath, install_drop_path
 from mvsrecon.train.augment import (Jitter, adjust_brightness, adjust_contrast, adjust_hue, adjust_saturation,
                                     apply_jitter, draw_jitter)
-from mvsrecon.train.batch import stage_projections
 from mvsrecon.train.config import PRESETS, AugmentConfig, OptimConfig, load_config
-from mvsrecon.train.forward import DropPath, install_drop_path, training_forward
 from mvsrecon.train.schedule import WarmupCosine, build_optimizer, build_scheduler, parameter_groups
 
 
@@ -133,47 +131,15 @@ def test_jitter_factors_stay_in_the_paper_ranges():
     assert len({d.order for d in draws}) > 12
 
 
-# ----------------------------------------------------------------------------- forward
-
-def _inputs(H=64, W=128, V=3, B=1):
-    torch.manual_seed(0)
-    imgs = torch.randn(B, V, 3, H, W)
-    K = np.array([[80.0, 0, W / 2], [0, 80.0, H / 2], [0, 0, 1]])
-    proj = torch.cat([make_proj(K, np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3) * -0.1 * v) for v in range(V)])
-    proj = proj.unsqueeze(0).expand(B, -1, -1, -1, -1).contiguous()  # B,V,2,4,4
-    return imgs, stage_projections(proj), torch.full((B,), 1.0), torch.full((B,), 4.0)
-
-
-def test_training_forward_equals_the_inference_forward_in_eval_mode_and_backpropagates():
-    model = build_mvsformer("mvsformer-p")
-    imgs, stages, dmin, dmax = _inputs()
-    with torch.no_grad():
-        ours = training_forward(model, imgs, stages, dmin, dmax)
-        ref = model(imgs, stages, torch.stack([dmin, dmax], 1), tmp=1e6)
-    a, b = ours["stage1"], ref["stage1"]
-    assert torch.allclose(a["hypotheses"], b["depth_values"])
-    assert torch.allclose(a["logits"], b["prob_volume_pre"], atol=1e-4)
-    # later stages re-centre on the hard argmax of the previous stage (official training mode)
-    depth1 = torch.gather(a["hypotheses"], 1, a["logits"].argmax(1, keepdim=True)).squeeze(1)
-    assert torch.equal(a["depth"], depth1)
-    model.train()
-    out = training_forward(model, imgs, stages, dmin, dmax)
-    sum(o["logits"].logsumexp(1).mean() for o in out.values()).backward()
-    grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}
-    assert all(g is not None for g in grads.values()), [n for n, g in grads.items() if g is None][:5]
-    assert all(p.grad is None for p in model.features.dino.parameters())
-    with pytest.raises(InputError, match="multiples of 64"):
-        training_forward(model, imgs[..., :96], stages, dmin, dmax)
-
+# ----------------------------------------------------------------------------- stochastic depth
 
 def test_drop_path_hooks_rise_to_0_2_and_only_act_in_training():
     model = build_mvsformer("mvsformer")
-    handles = install_drop_path(model)
+    handles = install_drop_path(model.features.twins)
     assert len(handles) == 2 * 18
     rates = [h for b in model.features.twins.stages for blk in b.blocks
              for h in blk.attn._forward_hooks.values()]
     assert rates[0].rate == 0.0 and rates[-1].rate == pytest.approx(0.2)
-    assert install_drop_path(build_mvsformer("mvsformer-p")) == []
     hook = DropPath(0.5)
     lin = torch.nn.Linear(2, 2)
     x = torch.ones(1000, 1, 2)

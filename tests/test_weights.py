@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from mvsrecon.errors import WeightsError
+from mvsrecon.model import get_variant
 from mvsrecon.model.weights import (download_weights, import_weights, installed_weights, list_weights,
-                                    load_mvsformer, official_manifest, read_checkpoint)
+                                    load_mvsformer, read_checkpoint)
 
 from conftest import SHARED_DIR
 
@@ -43,7 +44,7 @@ def official_ckpt(tmp_path, dino_sd):
 @pytest.mark.parametrize("variant,official", [("mvsformer", "twins"), ("mvsformer-p", "dino")])
 def test_manifest_matches_the_released_checkpoints(variant, official):
     ref = json.loads((PARITY / f"mvsformer_{official}_manifest.json").read_text())["tensors"]
-    ours = official_manifest(variant)
+    ours = get_variant(official).manifest()
     assert sorted(ours) == sorted(t["key"] for t in ref)  # the same keys
     assert all(list(ours[t["key"]][0]) == t["shape"] for t in ref)
 

@@ -3,25 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
 from ..errors import InputError
+from ..model.variants import VARIANTS
 from .base import DepthEstimator
 
-ESTIMATORS = ("auto", "mvsformer", "mvsformer-p", "planesweep")
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    """``auto`` -> cuda when available else cpu; ``cuda`` without a GPU is a clear error."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for, but torch sees no CUDA GPU",
-                         fix="use --device cpu (or auto), or install a CUDA build of torch")
-    try:
-        return torch.device(device)
-    except RuntimeError as e:
-        raise InputError(f"unknown device {device!r}", fix="use auto, cpu or cuda") from e
+ESTIMATORS = ("auto", *VARIANTS, "planesweep")
 
 
 def resolve_estimator(name: str = "auto", *, home: str | Path | None = None) -> str:
@@ -34,7 +20,7 @@ def resolve_estimator(name: str = "auto", *, home: str | Path | None = None) -> 
         raise InputError(f"unknown estimator {name!r}", fix=f"use one of: {', '.join(ESTIMATORS)}")
     if name != "auto":
         return name
-    for variant in ("mvsformer", "mvsformer-p"):
+    for variant in VARIANTS:
         if installed_weights(variant, home):
             return variant
     return "planesweep"
@@ -45,18 +31,21 @@ def make_estimator(name: str = "auto", *, device: str = "auto", home: str | Path
                    autocast: str | None = None) -> DepthEstimator:
     """Build the estimator ``name`` (see :func:`resolve_estimator`) ready to run on ``device``.
 
-    ``weights`` loads a specific checkpoint instead of the installed one (MVSFormer only).
+    ``weights`` loads a specific checkpoint instead of the installed one, ``temperatures`` replace
+    the variant's (MVSFormer only).
     """
     name = resolve_estimator(name, home=home)
     if name == "planesweep":
         from .planesweep import PlaneSweepEstimator
 
         return PlaneSweepEstimator()
-    from ..model.weights import installed_weights, load_mvsformer, sha256_file
-    from .mvsformer import PAPER_TEMPERATURES, MVSFormerEstimator
+    from ..model.weights import installed_weights, load_mvsformer
+    from ..utils.device import resolve_device
+    from ..utils.files import sha256_file
+    from .mvsformer import MVSFormerEstimator
 
     dev = resolve_device(device)
     model = load_mvsformer(name, path=weights, home=home, device=dev)
     path = Path(weights) if weights else installed_weights(name, home)
     return MVSFormerEstimator(model, name, weights_sha256=sha256_file(path), device=dev,
-                              temperatures=temperatures or PAPER_TEMPERATURES, autocast=autocast)
+                              temperatures=temperatures, autocast=autocast)

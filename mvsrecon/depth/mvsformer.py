@@ -19,12 +19,6 @@ from ..errors import EstimationError
 from ..geometry.warp import resize_intrinsics
 from .base import DepthResult, ViewData
 
-PAPER_TEMPERATURES = (5.0, 2.5, 1.5, 1.0)
-"""Per-stage test temperatures of the paper (TMLR 2022, Sec. 3.3)."""
-OFFICIAL_TEMPERATURES = (5.0, 5.0, 5.0, 1.0)
-"""Per-stage temperatures of the official test script's README (``--tmps 5,5,5,1``)."""
-
-
 def resize_view(view: ViewData, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """(image (height,width,3) uint8, K (3,3)) of ``view`` resized to width x height.
 
@@ -59,16 +53,17 @@ class _NetworkSources(Sequence):
 
 
 class MVSFormerEstimator:
-    """Depth from a loaded MVSFormer network (see :func:`mvsrecon.model.weights.load_mvsformer`)."""
+    """Depth from a loaded MVSFormer network (see :func:`mvsrecon.model.weights.load_mvsformer`);
+    ``temperatures`` default to the variant's (``Variant.temperatures``, the paper's)."""
 
     def __init__(self, model: torch.nn.Module, variant: str, *, weights_sha256: str | None = None,
-                 device: str | torch.device = "cpu", temperatures: Sequence[float] = PAPER_TEMPERATURES,
+                 device: str | torch.device = "cpu", temperatures: Sequence[float] | None = None,
                  autocast: str | None = None, source_features: str = "recompute"):
         self.model = model.eval()
         self.name = variant
         self.weights_sha256 = weights_sha256
         self.device = torch.device(device)
-        self.temperatures = tuple(float(t) for t in temperatures)
+        self.temperatures = tuple(float(t) for t in temperatures or model.config.temperatures)
         if len(self.temperatures) != len(model.config.num_hypotheses):
             raise EstimationError(f"need {len(model.config.num_hypotheses)} temperatures, got {len(self.temperatures)}")
         self.autocast = autocast

@@ -14,8 +14,6 @@ result equals the all-at-once one.
 """
 from __future__ import annotations
 
-from typing import Callable
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -97,8 +95,9 @@ class CostAccumulator:
         self.B, self.C, self.G, self.H, self.W = B, C, groups, H, W
         self.D = hypotheses.shape[1]
         self.ref = ref_feat.float().reshape(B, groups, C // groups, 1, H, W)  # B,G,Cg,1,H,W
-        ref_norm = torch.sqrt((self.ref * self.ref).sum(dim=1)).clamp_min(1e-12)  # B,Cg,1,H,W
-        self.inv_ref_norm = 1.0 / ref_norm  # B,Cg,1,H,W
+        if with_similarity:
+            ref_norm = torch.sqrt((self.ref * self.ref).sum(dim=1)).clamp_min(1e-12)  # B,Cg,1,H,W
+            self.inv_ref_norm = 1.0 / ref_norm  # B,Cg,1,H,W
         self.hypotheses = hypotheses.float()  # B,D,H,W
         self.ref_proj_inv = torch.inverse(projection_4x4(ref_proj.float()))  # B,4,4
         self.visibility = visibility
@@ -167,5 +166,3 @@ class CostAccumulator:
             return self.volume_sum / (self.weight_sum.unsqueeze(1) + 1e-6)  # B,G,D,H,W
         return self.volume_sum.div_(self.weight_sum.unsqueeze(1) + 1e-6)  # B,G,D,H,W
 
-
-SourceFeatures = Callable[[int], tuple[torch.Tensor, torch.Tensor]]

@@ -1,6 +1,6 @@
 """MVSFormer (Cao, Ren, Fu, TMLR 2022): cascade multi-view stereo with ViT-enhanced FPN features.
 
-Two variants from one config (``VARIANTS``):
+Two variants, one row each in ``variants.VARIANTS``:
 
 * ``mvsformer`` (official "twins", ``TwinMVSNet``): FPN + trainable Twins-SVT-small;
 * ``mvsformer-p`` (official "dino", ``DINOMVSNet``): FPN + frozen DINO ViT-S/16 whose
@@ -17,6 +17,7 @@ Two entry points run the same cascade:
 
 * ``model(imgs, proj_matrices, depth_values, tmp)``: the official call signature and output
   dict (``out["stage1"]["depth"]``, ``out["refined_depth"]``, ``out["photometric_confidence"]``);
+  in training mode it is the official training cascade (what ``mvsrecon.train`` runs);
 * ``model.infer(ref_image, ref_proj, sources, depth_min, depth_max)``: streams the sources
   (a sequence indexed lazily), so memory does not grow with their number.
 
@@ -45,62 +46,18 @@ from .depth_head import photometric_confidence, regress_depth, similarity_depth,
 from .hypotheses import initial_inverse_hypotheses, refined_inverse_hypotheses
 from .regularization import CostUNet3D
 from .sources import POLICIES, SourceFeatureStore
+from .variants import Variant, get_variant
 
 PAD_MULTIPLE = 64
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-@dataclass(frozen=True)
-class MVSFormerConfig:
-    """Architecture of one MVSFormer variant (both official configs share everything but the ViT)."""
-
-    name: str
-    """Our variant name: ``mvsformer`` or ``mvsformer-p``."""
-    vit: str
-    """``twins`` (Twins-SVT-small, trained with the rest) or ``dino`` (DINO ViT-S/16)."""
-    freeze_vit: bool
-    """The ViT runs without gradients (official ``fix``)."""
-    official_name: str
-    """The official code's name for the variant (``twins`` / ``dino``), as in the parity files."""
-    official_class: str
-    """The official ``nn.Module`` the checkpoints were saved from."""
-    num_hypotheses: tuple[int, ...] = (32, 16, 8, 4)
-    """Depth hypotheses per stage (official ``ndepths``)."""
-    range_ratios: tuple[float, ...] = (4.0, 2.67, 1.5, 1.0)
-    """Half-width of stage s >= 2's range in units of the previous stage's inverse-depth step
-    (official ``depth_interals_ratio``; the first entry is unused: stage 1 covers the full range)."""
-    feature_channels: tuple[int, ...] = (8, 16, 32, 64)
-    """FPN channels at scales 1, 1/2, 1/4, 1/8 (official ``feat_chs``)."""
-    groups: int = 8
-    """Correlation groups, also the U-Nets' base width (official ``base_ch``)."""
-    vit_scale: float = 0.5
-    """The ViT sees the image resized by this factor (official ``vit_args.rescale``)."""
-    default_temperatures: tuple[float, ...] = (5.0, 5.0, 5.0, 1.0)
-    """Per-stage soft-argmax temperatures of the official test recipe (``--tmps 5,5,5,1``)."""
-
-
-VARIANTS = {
-    "mvsformer": MVSFormerConfig("mvsformer", "twins", False, "twins", "models.mvsformer_model.TwinMVSNet"),
-    "mvsformer-p": MVSFormerConfig("mvsformer-p", "dino", True, "dino", "models.mvsformer_model.DINOMVSNet"),
-}
-ALIASES = {"twins": "mvsformer", "dino": "mvsformer-p"}
-
-
-def variant_config(variant: str) -> MVSFormerConfig:
-    """Config of ``mvsformer``/``twins`` or ``mvsformer-p``/``dino`` (case-insensitive)."""
-    key = ALIASES.get(str(variant).lower(), str(variant).lower())
-    if key not in VARIANTS:
-        raise InputError(f"unknown MVSFormer variant {variant!r}",
-                         fix=f"use one of: {', '.join(sorted(VARIANTS) + sorted(ALIASES))}")
-    return VARIANTS[key]
-
-
 class CascadeStage(nn.Module):
     """One cascade stage's learned parts: the visibility CNN and the cost-volume U-Net.
 
     In eval mode depth is the temperature soft-argmax; in training mode, as in the official
-    code, it is the hypothesis at the argmax of the probability (the loss uses the volumes).
+    code, it is the hypothesis of the largest logit (the loss uses the logits).
     """
 
     def __init__(self, groups: int, num_hypotheses: int):
@@ -112,7 +69,7 @@ class CascadeStage(nn.Module):
         logits = self.regularizer(volume).float()  # B,G,D,H,W -> B,D,H,W
         probability = F.softmax(logits, dim=1)  # B,D,H,W
         if self.training:
-            index = probability.argmax(dim=1, keepdim=True)  # B,1,H,W
+            index = logits.detach().argmax(dim=1, keepdim=True)  # B,1,H,W
             depth = torch.gather(hypotheses, 1, index).squeeze(1)  # B,H,W
         else:
             depth = regress_depth(logits, hypotheses, temperature)  # B,H,W
@@ -163,11 +120,14 @@ def stage_proj(proj: torch.Tensor, stage: int, num_stages: int = 4) -> torch.Ten
 
 
 class _Views:
-    """The cascade's view access: ``image(i)`` (B,3,H,W) and ``proj(i, stage)`` (B,2,4,4); i = 0 is the reference."""
+    """The cascade's view access: ``image(i)`` (B,3,H,W) and ``proj(i, stage)`` (B,2,4,4); i = 0 is the reference.
+
+    ``batch`` (B*V,3,H,W), when given, holds every view at once for the training-mode features.
+    """
 
     def __init__(self, count: int, image: Callable[[int], torch.Tensor],
-                 proj: Callable[[int, int], torch.Tensor]):
-        self.count, self.image, self.proj = count, image, proj
+                 proj: Callable[[int, int], torch.Tensor], batch: torch.Tensor | None = None):
+        self.count, self.image, self.proj, self.batch = count, image, proj, batch
 
 
 @dataclass
@@ -192,7 +152,7 @@ def _temperatures(tmp: float | Sequence[float], n: int) -> list[float]:
 class MVSFormer(nn.Module):
     """The MVSFormer network; ``build_mvsformer(variant)`` makes one."""
 
-    def __init__(self, config: MVSFormerConfig):
+    def __init__(self, config: Variant):
         super().__init__()
         self.config = config
         self.features = FeatureNet(config.vit, config.feature_channels, config.vit_scale, config.freeze_vit)
@@ -210,13 +170,23 @@ class MVSFormer(nn.Module):
 
         Returns the official dict: ``out["stage{s}"]`` with depth (B,h,w), prob_volume,
         prob_volume_pre, depth_values (B,D,h,w), photometric_confidence (B,H,W, nearest-upsampled),
-        sim_depth (B,h,w); the top level holds stage 4's entries plus ``refined_depth`` and
-        ``photometric_confidence`` (the mean of the four stage confidences).
+        sim_depth (B,h,w, eval mode only); the top level holds stage 4's entries plus
+        ``refined_depth`` and ``photometric_confidence`` (the mean of the four stage confidences).
+
+        In training mode this is the official training cascade: the feature network sees the
+        B*V images as one batch (its BatchNorm statistics cover every view), H and W must be
+        multiples of ``PAD_MULTIPLE``, and the loss reads ``prob_volume_pre`` / ``depth_values``.
         """
         if imgs.dim() != 5 or imgs.shape[1] < 2:
             raise InputError(f"imgs must be (B,V,3,H,W) with V >= 2, got {tuple(imgs.shape)}")
-        views = _Views(imgs.shape[1], lambda i: imgs[:, i],
-                       lambda i, s: proj_matrices[f"stage{s}"][:, i])
+        B, V, _, H, W = imgs.shape
+        batch = None
+        if self.training:
+            if H % PAD_MULTIPLE or W % PAD_MULTIPLE:
+                raise InputError(f"training images must be multiples of {PAD_MULTIPLE} in both sides, got {H}x{W}",
+                                 fix=f"use crop sizes that are multiples of {PAD_MULTIPLE} (see the sampler's sizes)")
+            batch = imgs.reshape(B * V, 3, H, W)  # B*V,3,H,W
+        views = _Views(V, lambda i: imgs[:, i], lambda i, s: proj_matrices[f"stage{s}"][:, i], batch)
         return self._cascade(views, depth_values[:, 0], depth_values[:, -1], tmp, policy="cache", debug=debug,
                              autocast_dtype=autocast_dtype)
 
@@ -231,7 +201,7 @@ class MVSFormer(nn.Module):
         ref_image (B,3,H,W) normalised (``normalize_image``), ref_proj (B,2,4,4) at image
         resolution (``make_proj``); ``sources[i]`` -> (image (B,3,H,W), proj (B,2,4,4)), indexed
         lazily and possibly several times (see ``sources.py`` for ``source_features``);
-        depth_min/max scalars or (B,); ``tmp`` defaults to the variant's test temperatures.
+        depth_min/max scalars or (B,); ``tmp`` defaults to the variant's ``official_temperatures``.
         Returns the official-style dict (``refined_depth`` and ``photometric_confidence`` are
         (B,H,W)); with ``keep_volumes=False`` the per-stage D-volumes are left out.
         """
@@ -265,7 +235,7 @@ class MVSFormer(nn.Module):
                 projs[i] = sources[i - 1][1]
             return stage_proj(projs[i].reshape(-1, 2, 4, 4).to(dev), s, n)
 
-        tmp = self.config.default_temperatures if tmp is None else tmp
+        tmp = self.config.official_temperatures if tmp is None else tmp
         views = _Views(1 + len(sources), image, proj)
         return self._cascade(views, dmin, dmax, tmp, policy=source_features, debug=debug,
                              autocast_dtype=autocast_dtype, keep_volumes=keep_volumes)
@@ -287,11 +257,21 @@ class MVSFormer(nn.Module):
                 return contextlib.nullcontext()
             return torch.autocast(device_type=dev_type, dtype=autocast_dtype)
 
-        with amp():
-            ref_feats = self.features(pad_image(ref), record=debug)  # 4 x B,C_s,h_s,w_s
+        if views.batch is not None:  # every view in one feature batch
+            with amp():
+                feats = [f.reshape(B, views.count, *f.shape[1:])
+                         for f in self.features(views.batch, record=debug)]  # 4 x B,V,C_s,h_s,w_s
+            ref_feats = [f[:, 0] for f in feats]  # 4 x B,C_s,h_s,w_s
+
+            def source_feature(i: int, s: int) -> torch.Tensor:
+                return feats[s - 1][:, i + 1]  # B,C_s,h_s,w_s
+        else:
+            with amp():
+                ref_feats = self.features(pad_image(ref), record=debug)  # 4 x B,C_s,h_s,w_s
+            source_feature = SourceFeatureStore(self.features, lambda i: pad_image(views.image(i + 1)), policy,
+                                                amp).feature
         del ref
         Hp, Wp = ref_feats[-1].shape[-2:]
-        store = SourceFeatureStore(self.features, lambda i: pad_image(views.image(i + 1)), policy, amp)
 
         outputs: dict[str, Any] = {}
         conf_sum = torch.zeros(B, Hp, Wp, dtype=torch.float32, device=ref_feats[0].device)  # B,Hp,Wp
@@ -311,7 +291,7 @@ class MVSFormer(nn.Module):
             if debug is not None:
                 debug(f"features_stage{s}", ref_feat)
             for i in range(views.count - 1):
-                feat = store.feature(i, s)  # B,C_s,h_s,w_s
+                feat = source_feature(i, s)  # B,C_s,h_s,w_s
                 if debug is not None:
                     debug(f"features_stage{s}", feat)
                 acc.add(feat, views.proj(i + 1, s))
@@ -360,9 +340,9 @@ def _crop_outputs(outputs: dict[str, Any], H: int, W: int, Hp: int, keep_volumes
     return out
 
 
-def build_mvsformer(variant: str = "mvsformer") -> MVSFormer:
+def build_mvsformer(variant: str | Variant = "mvsformer") -> MVSFormer:
     """A randomly initialised MVSFormer in eval mode: ``mvsformer``/``twins`` or ``mvsformer-p``/``dino``.
 
     Load weights with ``mvsrecon.model.keymap.load_official_state_dict(model, state_dict)``.
     """
-    return MVSFormer(variant_config(variant)).eval()
+    return MVSFormer(get_variant(variant)).eval()

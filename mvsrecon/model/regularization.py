@@ -14,8 +14,10 @@ from .layers import Conv3dBnReLU, Deconv3dBnReLU, channels_last_3d, conv_fast, f
 
 
 def _add(x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-    """x + skip, in place when no gradient is recorded (x is a ReLU output autograd may need)."""
-    return x.add_(skip) if not torch.is_grad_enabled() else x + skip
+    """x + skip, in place when no gradient is recorded (x is a ReLU output autograd may need);
+    with gradients the skip is cast to x's dtype first, as the official training code adds it
+    under autocast."""
+    return x.add_(skip) if not torch.is_grad_enabled() else x + skip.to(x.dtype)
 
 
 class EncoderLevel(nn.Module):

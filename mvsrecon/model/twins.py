@@ -167,3 +167,47 @@ class TwinsSVT(nn.Module):
             x = stage(x)  # B,C_i,H/(4*2^i),W/(4*2^i)
             maps.append(x)
         return maps
+
+
+# --------------------------------------------------------------------------- stochastic depth (training)
+
+TWINS_DROP_PATH = 0.2
+"""Stochastic-depth rate of the last Twins-SVT-small block (official ``alt_gvt_small``)."""
+
+
+class DropPath:
+    """Forward hook that drops a residual branch per sample with probability ``rate`` (training only).
+
+    Kept samples are scaled by 1/(1-rate), as timm's ``DropPath``; the random draw uses the
+    torch generator of the output's device, so it is reproduced by restoring the RNG state.
+    """
+
+    def __init__(self, rate: float):
+        self.rate = float(rate)
+
+    def __call__(self, module: nn.Module, inputs, output):
+        if not module.training or self.rate <= 0.0:
+            return output
+        extra = None
+        if isinstance(output, tuple):
+            output, extra = output
+        keep = 1.0 - self.rate
+        shape = (output.shape[0],) + (1,) * (output.dim() - 1)
+        mask = torch.floor(keep + torch.rand(shape, dtype=output.dtype, device=output.device))  # B,1,..
+        output = output.div(keep) * mask
+        return output if extra is None else (output, extra)
+
+
+def install_drop_path(twins: TwinsSVT, rate: float = TWINS_DROP_PATH) -> list:
+    """Stochastic depth on the 18 blocks of ``twins``, as hooks (their handles are returned).
+
+    Block k (in order) drops its attention and MLP branches with probability ``rate * k / 17``
+    (official ``drop_path_rate=0.2``).
+    """
+    blocks = [b for st in twins.stages for b in st.blocks]
+    handles = []
+    for k, block in enumerate(blocks):
+        hook = DropPath(rate * k / max(1, len(blocks) - 1))
+        handles.append(block.attn.register_forward_hook(hook))
+        handles.append(block.mlp.register_forward_hook(hook))
+    return handles

@@ -1,11 +1,11 @@
-"""MVSFormer checkpoints: the variant table, verification, import, download and loading.
+"""MVSFormer checkpoints: verification, import, download and loading.
 
 Official checkpoints (``best.pth`` in the release zips) hold ``{'state_dict': ..., ...}`` saved
 from a DistributedDataParallel wrapper, so keys carry a ``module.`` prefix. We accept a plain
 state dict or one nested under ``state_dict``/``model``, strip the prefix, and verify the keys,
-shapes and dtypes against the variant's manifest, which is derived from our own network through
-the official key table (``mvsrecon.model.keymap``), so it is exactly what ``load_state_dict``
-with ``strict=True`` needs.
+shapes and dtypes against the variant's manifest (``Variant.manifest``), which is derived from our
+own network through the official key table, so it is exactly what ``load_state_dict`` with
+``strict=True`` needs.
 
 Installed weights live in ``$MVSRECON_HOME/weights`` (default ``~/.cache/mvsrecon/weights``) as
 ``<variant>.pth`` (official key names, float32, no prefix) and ``<variant>.json`` (sha256 of the
@@ -14,8 +14,6 @@ with ``torch.load(..., weights_only=True)``.
 """
 from __future__ import annotations
 
-import functools
-import hashlib
 import json
 import os
 import tempfile
@@ -24,65 +22,15 @@ import urllib.error
 import urllib.parse
 import urllib.request
 import zipfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import torch
 
-from ..errors import InputError, WeightsError
+from ..errors import WeightsError
 from ..io.atomic import atomic_path, write_json_atomic
-
-
-@dataclass(frozen=True)
-class WeightsInfo:
-    """One row of the variant table (torchvision-``Weights`` style: everything in one place)."""
-
-    variant: str
-    """Our name of the variant (``mvsformer`` or ``mvsformer-p``)."""
-    official_name: str
-    """The official code's name (``twins`` / ``dino``) and class."""
-    official_class: str
-    description: str
-    release: str
-    """Where the official release is published and what file to take from it."""
-    url: str | None = None
-    """A direct download URL when one is known; ``mvsrecon weights download --url`` overrides it."""
-    sha256: str | None = None
-    """Expected sha256 of the downloaded file when known (None: verified by manifest only)."""
-    test_settings: Mapping[str, Any] = field(default_factory=dict)
-    """Test-time settings of the paper and the official scripts."""
-
-
-_RELEASE = ("official release of ewrfcas/MVSFormer (README 'Test' section, OneDrive folder): "
-            "{zip} holds best.pth + config.json; pass that .zip or best.pth")
-
-WEIGHTS: dict[str, WeightsInfo] = {
-    "mvsformer": WeightsInfo(
-        variant="mvsformer", official_name="twins", official_class="models.mvsformer_model.TwinMVSNet",
-        description="MVSFormer: FPN + trainable Twins-SVT-small (alt_gvt_small)",
-        release=_RELEASE.format(zip="MVSFormer.zip (DTU) or MVSFormer-Blended.zip (BlendedMVS fine-tune)"),
-        test_settings={"ndepths": [32, 16, 8, 4], "depth_interval_ratios": [4.0, 2.67, 1.5, 1.0],
-                       "temperatures_paper": [5.0, 2.5, 1.5, 1.0], "temperatures_official": [5.0, 5.0, 5.0, 1.0]},
-    ),
-    "mvsformer-p": WeightsInfo(
-        variant="mvsformer-p", official_name="dino", official_class="models.mvsformer_model.DINOMVSNet",
-        description="MVSFormer-P: FPN + frozen DINO ViT-S/16 with [CLS]-attention GLU",
-        release=_RELEASE.format(zip="MVSFormer-P.zip"),
-        test_settings={"ndepths": [32, 16, 8, 4], "depth_interval_ratios": [4.0, 2.67, 1.5, 1.0],
-                       "temperatures_paper": [5.0, 2.5, 1.5, 1.0], "temperatures_official": [5.0, 5.0, 5.0, 1.0]},
-    ),
-}
-_ALIASES = {"twins": "mvsformer", "dino": "mvsformer-p", "mvsformer_p": "mvsformer-p"}
-
-
-def canonical_variant(variant: str) -> str:
-    """``mvsformer`` / ``mvsformer-p`` for any accepted spelling (also ``twins`` / ``dino``)."""
-    v = _ALIASES.get(variant.lower(), variant.lower())
-    if v not in WEIGHTS:
-        raise InputError(f"unknown MVSFormer variant '{variant}'",
-                         fix=f"use one of: {', '.join(WEIGHTS)}")
-    return v
+from ..utils.files import sha256_file
+from .variants import VARIANTS, get_variant
 
 
 def mvsrecon_home() -> Path:
@@ -95,14 +43,6 @@ def weights_dir(home: str | Path | None = None) -> Path:
 
 
 # ----------------------------------------------------------------------------- reading
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _torch_load(path: Path) -> Any:
@@ -159,23 +99,9 @@ def _is_tensor_dict(obj: Mapping) -> bool:
 # ----------------------------------------------------------------------------- verification
 
 
-@functools.lru_cache(maxsize=4)
-def _manifest(variant: str) -> tuple:
-    from . import build_mvsformer
-    from .keymap import ours_to_official
-
-    sd = ours_to_official(build_mvsformer(variant).state_dict(), variant)
-    return tuple((k, tuple(v.shape), v.dtype) for k, v in sd.items())
-
-
-def official_manifest(variant: str) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """{official key: (shape, dtype)} that the variant's checkpoints must hold, in official order."""
-    return {k: (shape, dtype) for k, shape, dtype in _manifest(canonical_variant(variant))}
-
-
 def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | Path | None = None) -> None:
     """Raise WeightsError listing every missing, unexpected or reshaped key for ``variant``."""
-    manifest = official_manifest(variant)
+    variant, manifest = get_variant(variant).name, get_variant(variant).manifest()
     missing = [k for k in manifest if k not in sd]
     unexpected = [k for k in sd if k not in manifest]
     reshaped = [f"{k} {tuple(sd[k].shape)} (expected {manifest[k][0]})" for k in manifest
@@ -189,9 +115,9 @@ def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | 
             if items:
                 shown = ", ".join(items[:8]) + (f", … (+{len(items) - 8})" if len(items) > 8 else "")
                 parts.append(f"{len(items)} {label}: {shown}")
-        other = [v for v in WEIGHTS if v != canonical_variant(variant)]
+        other = [v for v in VARIANTS if v != variant]
         raise WeightsError(
-            f"checkpoint does not match the {canonical_variant(variant)} network — " + "; ".join(parts),
+            f"checkpoint does not match the {variant} network — " + "; ".join(parts),
             path, f"check --variant (the other variant is {', '.join(other)}) and that the file is an official "
                   "MVSFormer checkpoint or one exported by `mvsrecon train`",
         )
@@ -203,12 +129,11 @@ def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | 
 def import_weights(file: str | Path, variant: str, *, home: str | Path | None = None,
                    source: str | None = None) -> Path:
     """Verify ``file`` against ``variant``'s manifest and install it; returns the installed path."""
-    variant = canonical_variant(variant)
-    file = Path(file)
+    info = get_variant(variant)
+    variant, file = info.name, Path(file)
     sd = read_checkpoint(file)
     verify_state_dict(sd, variant, file)
     digest = sha256_file(file)
-    info = WEIGHTS[variant]
     if info.sha256 and source and source == info.url and digest != info.sha256:
         raise WeightsError(f"downloaded file has sha256 {digest}, expected {info.sha256}", file,
                            "the download is corrupt or the release changed; retry, or import a file you trust")
@@ -227,14 +152,14 @@ def import_weights(file: str | Path, variant: str, *, home: str | Path | None = 
 
 def installed_weights(variant: str, home: str | Path | None = None) -> Path | None:
     """Path of the installed weights of ``variant``, or None."""
-    path = weights_dir(home) / f"{canonical_variant(variant)}.pth"
+    path = weights_dir(home) / f"{get_variant(variant).name}.pth"
     return path if path.is_file() and path.with_suffix(".json").is_file() else None
 
 
 def list_weights(home: str | Path | None = None) -> list[dict[str, Any]]:
     """One dict per variant: installed or not, with the recorded metadata."""
     rows = []
-    for variant, info in WEIGHTS.items():
+    for variant, info in VARIANTS.items():
         path = installed_weights(variant, home)
         meta: dict[str, Any] = {}
         if path:
@@ -254,12 +179,12 @@ def download_weights(variant: str, url: str | None = None, *, home: str | Path |
     ``progress(bytes_done, bytes_total_or_None)`` is called as data arrives. ``file://`` URLs work
     too (used by the tests; handy for a checkpoint on a shared disk).
     """
-    variant = canonical_variant(variant)
-    url = url or WEIGHTS[variant].url
+    info = get_variant(variant)
+    variant, url = info.name, url or info.url
     if not url:
         raise WeightsError(
             f"no direct download URL is known for {variant}", None,
-            f"download it by hand from the {WEIGHTS[variant].release}, then run "
+            f"download it by hand from the {info.release}, then run "
             f"`mvsrecon weights import FILE --variant {variant}` (or pass --url)")
     with tempfile.TemporaryDirectory() as tmp:
         name = Path(urllib.request.url2pathname(urllib.parse.urlparse(url).path)).name or "weights.pth"
@@ -286,13 +211,14 @@ def load_mvsformer(variant: str, *, path: str | Path | None = None, home: str | 
     """Build ``variant`` and load its weights (installed ones unless ``path``), strict, eval mode."""
     from . import build_mvsformer, load_official_state_dict
 
-    variant = canonical_variant(variant)
+    info = get_variant(variant)
+    variant = info.name
     if path is None:
         path = installed_weights(variant, home)
         if path is None:
             raise WeightsError(f"no {variant} weights are installed", weights_dir(home),
                                f"run `mvsrecon weights import FILE --variant {variant}` "
-                               f"(file from the {WEIGHTS[variant].release}), or use --estimator planesweep")
+                               f"(file from the {info.release}), or use --estimator planesweep")
     sd = read_checkpoint(path)
     model = build_mvsformer(variant)
     verify_state_dict(sd, variant, path)

@@ -24,7 +24,6 @@ import torch
 from ..errors import WeightsError
 from ..io.atomic import atomic_path
 from ..model.keymap import ours_to_official
-from ..model.mvsformer import variant_config
 
 FORMAT = "mvsrecon-train/1"
 
@@ -85,9 +84,8 @@ def official_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def export_model(path: str | Path, model: torch.nn.Module, *, step: int, epoch: int) -> Path:
     """Write ``{'state_dict': official keys, ...}`` like the official best.pth (no ``module.`` prefix)."""
-    variant = model.config.name
     return _save({"state_dict": official_state_dict(model), "epoch": int(epoch), "step": int(step),
-                  "variant": variant, "arch": variant_config(variant).official_class}, Path(path))
+                  "variant": model.config.name, "arch": model.config.official_class}, Path(path))
 
 
 def initial_state_dict(path: str | Path, model: torch.nn.Module) -> tuple[dict[str, torch.Tensor], dict | None]:

@@ -156,9 +156,9 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise InputError for values that cannot work."""
-        from ..model.mvsformer import variant_config
+        from ..model.variants import get_variant
 
-        self.variant = variant_config(self.variant).name
+        get_variant(self.variant)
         d, s, o = self.data, self.scales, self.optim
         if d.kind not in DATASET_KINDS:
             raise InputError(f"unknown dataset kind {d.kind!r}", fix=f"use one of: {', '.join(DATASET_KINDS)}")
@@ -321,6 +321,9 @@ def load_config(spec: str | Path | Mapping[str, Any] | None = None,
     items = overrides.items() if isinstance(overrides, Mapping) else [parse_override(o) for o in overrides or []]
     for key, value in items:
         _set_dotted(conf, key, value)
+    from ..model.variants import get_variant
+
+    conf["variant"] = get_variant(conf["variant"]).name  # one spelling per variant, so one config hash
     config = config_from_dict(conf)
     config.validate()
     return config

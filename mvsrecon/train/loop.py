@@ -35,12 +35,12 @@ from ..config import changed_keys, config_hash, to_dict
 from ..errors import InputError, MvsreconError, StageConfigError
 from ..io.atomic import write_json_atomic
 from ..model import build_mvsformer
+from ..model.twins import install_drop_path
 from .batch import BatchSource, stage_projections
 from .checkpoint import (export_model, initial_state_dict, load_training_state, save_training_state,
                          set_rng_state)
 from .config import AMP_MODES, TrainConfig, TrainOptions
 from .datasets import TrainingSet, open_training_set
-from .forward import install_drop_path, training_forward
 from .loss import cascade_loss
 from .sampler import BatchPlan, MultiScaleSampler
 from .schedule import build_optimizer, build_scheduler, group_lrs, reset_group_settings
@@ -249,7 +249,8 @@ def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options
         sd, init_optimizer_state = initial_state_dict(config.init_weights, model)
         model.load_state_dict(sd, strict=True)
     model.to(device).train()
-    install_drop_path(model)
+    if model.config.vit == "twins":
+        install_drop_path(model.features.twins)
     optimizer = build_optimizer(model, config.optim)
     if init_optimizer_state is not None:  # official fine-tune: reuse the moments, reset the learning rates
         optimizer.load_state_dict(init_optimizer_state)
@@ -362,8 +363,7 @@ def _forward_backward(model: torch.nn.Module, optimizer: torch.optim.Optimizer, 
     n_sub = max(1, batch["imgs"].shape[0] // plan.sub_batch)
     total, parts_sum, bad = 0.0, {f"stage{s}": 0.0 for s in range(1, 5)}, None
     for sub in _sub_batches(batch, plan.sub_batch, device):
-        outputs = training_forward(model, sub["imgs"], sub["stages"], sub["depth_range"][:, 0],
-                                   sub["depth_range"][:, 1], autocast_dtype=amp_dtype)  # stage -> B,D,h,w maps
+        outputs = model(sub["imgs"], sub["stages"], sub["depth_range"], autocast_dtype=amp_dtype)  # training mode
         loss, parts = cascade_loss(outputs, sub["depth"], sub["mask"], config.stage_weights)
         value = float(loss.detach())
         if not math.isfinite(value) and bad is None:

@@ -11,7 +11,7 @@ stage without a counted pixel gives 0 instead of NaN.
 """
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -68,19 +68,21 @@ def stage_ground_truth(depth: torch.Tensor, mask: torch.Tensor, num_stages: int 
     return out
 
 
-def cascade_loss(outputs: Mapping[str, Mapping[str, torch.Tensor]], depth: torch.Tensor, mask: torch.Tensor,
+def cascade_loss(outputs: Mapping[str, Any], depth: torch.Tensor, mask: torch.Tensor,
                  weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0)) -> tuple[torch.Tensor, dict[str, float]]:
-    """Weighted sum of the stage losses of ``training_forward`` outputs against full-resolution GT.
+    """Weighted sum of the stage losses of a training-mode ``MVSFormer`` output against full-resolution GT.
 
-    depth (B,H,W) float, mask (B,H,W) bool. Returns (total, {"stage1": weighted loss, ...,
-    "pixels_stage1": count, ...}).
+    outputs: the model's dict (``outputs["stage{s}"]["prob_volume_pre"]`` logits and
+    ``["depth_values"]`` hypotheses); depth (B,H,W) float, mask (B,H,W) bool. Returns
+    (total, {"stage1": weighted loss, ..., "pixels_stage1": count, ...}).
     """
-    gts = stage_ground_truth(depth, mask, len(outputs))
+    stages = sorted(k for k in outputs if k.startswith("stage"))
+    gts = stage_ground_truth(depth, mask, len(stages))
     total = None
     parts: dict[str, float] = {}
-    for i, (key, out) in enumerate(sorted(outputs.items())):
+    for i, key in enumerate(stages):
         gt, m = gts[key]
-        loss, count = stage_ce_loss(out["logits"], out["hypotheses"], gt, m)
+        loss, count = stage_ce_loss(outputs[key]["prob_volume_pre"], outputs[key]["depth_values"], gt, m)
         loss = loss * float(weights[i])
         total = loss if total is None else total + loss
         parts[key] = float(loss.detach())
