@@ -1,12 +1,18 @@
 """`mvsrecon train [CONFIG] [key=value ...] --out RUN [--resume]`: train MVSFormer with the official recipe."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from .app import app, console, err_console
+
+PLAIN_EVERY_S = 10.0
+"""Off a terminal, a progress line at most this often (and at the first and last step)."""
 
 
 def split_specs(specs: list[str]) -> tuple[str | None, list[str]]:
@@ -20,16 +26,47 @@ def split_specs(specs: list[str]) -> tuple[str | None, list[str]]:
     return (config[0] if config else None), [s for s in specs if "=" in s]
 
 
+class TrainProgress:
+    """Draws the trainer's events: a rich bar on a terminal, else a plain line every ``PLAIN_EVERY_S``."""
+
+    def __init__(self, console: Console):
+        self.console, self.bar, self.task, self.last_line = console, None, None, 0.0
+
+    def __call__(self, event) -> None:
+        if event.kind == "start" and self.console.is_terminal:
+            self.bar = Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                                console=self.console)
+            self.bar.start()
+            self.task = self.bar.add_task("train", total=event.total, completed=event.done, info="")
+        elif event.kind == "item":
+            i = event.info
+            text = (f"loss {i['loss']:.4f}  lr {i['lrs'].get('cnn', 0.0):.2e}  {i['samples_per_s']:.2f} samples/s  "
+                    f"{i['size'][0]}x{i['size'][1]}")
+            if self.bar is not None:
+                self.bar.update(self.task, completed=event.done, info=text)
+            elif time.monotonic() - self.last_line >= PLAIN_EVERY_S or event.done == event.total:
+                self.last_line = time.monotonic()
+                self.console.print(f"train step {event.done}/{event.total}  {text}", highlight=False)
+        elif event.kind == "end":
+            self.close()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+
 @app.command("train")
 def train_cmd(
     specs: Optional[List[str]] = typer.Argument(
         None, help="A preset (dtu-mvsformer, dtu-mvsformer-p, blended-mvsformer, synthetic) or a .json/.toml "
                    "config file, then key=value options (e.g. data.root=/data/dtu optim.lr=1e-4). "
-                   "With --resume and nothing here, the run's own config.json is used."),
-    out: Path = typer.Option(..., "--out", help="Run folder: config.json, log.csv, checkpoints/, model.pth."),
+                   "With --resume and nothing here, the run's own config (RUN/stage.json) is used."),
+    out: Path = typer.Option(..., "--out", help="Run folder: stage.json, log.csv, checkpoints/, model.pth."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from checkpoints/last.pt."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder (same as data.root=...)."),
-    device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda."),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda or cuda:N."),
     amp: Optional[str] = typer.Option(None, "--amp", help="bf16 or fp16 autocast (default float32)."),
     workers: int = typer.Option(0, help="Data-loading worker processes."),
     threads: Optional[int] = typer.Option(None, help="CPU threads for torch (default: torch's)."),
@@ -42,32 +79,34 @@ def train_cmd(
 
     from rich.table import Table
 
+    from mvsrecon.stage import read_marker
     from mvsrecon.train import TrainOptions, load_config, train
 
     config_spec, overrides = split_specs(list(specs or []))
     if data is not None:
         overrides.append(f"data.root={json.dumps(str(data))}")
-    if resume and config_spec is None and (out / "config.json").is_file():
-        conf = load_config(json.loads((out / "config.json").read_text())["config"], overrides)
-    else:
-        conf = load_config(config_spec, overrides)
-    opts = TrainOptions(device=device, amp=amp, workers=workers, threads=threads, progress=progress,
-                        stop_at_step=stop_at_step)
-    result = train(conf, out, resume=resume, options=opts, console=err_console)
+    marker = read_marker(out) if resume and config_spec is None else None
+    conf = load_config(marker["config"] if marker else config_spec, overrides)
+    opts = TrainOptions(device=device, amp=amp, workers=workers, threads=threads, stop_at_step=stop_at_step)
+    bar = TrainProgress(err_console) if progress else None
+    try:
+        s = train(conf, out, resume=resume, options=opts, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
 
-    table = Table(title=f"training ({result.seconds:.1f} s)", show_header=False)
-    table.add_row("variant / data", f"{conf.variant} / {conf.data.kind}: {conf.data.root}")
-    table.add_row("steps", f"{result.start_step} → {result.step} of {result.total_steps}")
-    if result.losses:
-        table.add_row("loss", f"{result.losses[0]:.4f} → {result.losses[-1]:.4f}")
-        table.add_row("time per step", f"{sum(result.step_seconds) / len(result.step_seconds):.2f} s")
+    table = Table(title=f"training ({s.seconds:.1f} s)", show_header=False)
+    table.add_row("variant / data", f"{s.variant} / {s.dataset}")
+    table.add_row("steps", f"{s.start_step} → {s.step} of {s.total_steps}")
+    if s.first_loss is not None:
+        table.add_row("loss", f"{s.first_loss:.4f} → {s.last_loss:.4f}")
+        table.add_row("time per step", f"{s.seconds_per_step:.2f} s")
     table.add_row("log", str(out / "log.csv"))
-    table.add_row("checkpoint", str(result.checkpoint or "-"))
-    table.add_row("model", str(result.model_path or "-"))
+    table.add_row("checkpoint", str(s.checkpoint or "-"))
+    table.add_row("model", str(s.model or "-"))
     console.print(table)
-    if result.model_path:
-        console.print(f"use it: [bold]mvsrecon weights import {result.model_path} --variant {conf.variant}[/] "
-                      f"or [bold]mvsrecon infer WORKSPACE --estimator {conf.variant} --weights {result.model_path}[/]")
-    if result.step < result.total_steps:
+    if s.model:
+        console.print(f"use it: [bold]mvsrecon weights import {s.model} --variant {s.variant}[/] "
+                      f"or [bold]mvsrecon infer WORKSPACE --estimator {s.variant} --weights {s.model}[/]")
+    if s.step < s.total_steps:
         console.print(f"resume with: mvsrecon train --out {out} --resume")
-

@@ -37,8 +37,8 @@ def test_train_command_runs_stops_and_resumes(scene, tmp_path, capsys):
               "--threads", "1", "--stop-at-step", "1", "--no-progress"])
         out = capsys.readouterr().out
         assert "0 → 1 of 2" in out and "resume with" in out and "mvsrecon weights import" in out
-        saved = json.loads((run / "config.json").read_text())
-        assert saved["config"]["data"]["root"] == str(scene) and saved["total_steps"] == 2
+        saved = json.loads((run / "stage.json").read_text())
+        assert saved["config"]["data"]["root"] == str(scene) and saved["summary"]["total_steps"] == 2
         main(["train", "--out", str(run), "--resume", "--threads", "1", "--no-progress"])
         out = capsys.readouterr().out
         assert "1 → 2 of 2" in out and "resume with" not in out

@@ -156,5 +156,5 @@ def test_dtu_depth_maps_must_align_with_the_images(tmp_path):
 def test_train_on_a_wrong_layout_fails_before_creating_the_run(tmp_path):
     conf = load_config("synthetic", {"data.root": str(tmp_path), "data.kind": "blended"})
     with pytest.raises(WorkspaceError, match="not a BlendedMVS training folder"):
-        train(conf, tmp_path / "run", options=TrainOptions(progress=False))
-    assert not (tmp_path / "run" / "config.json").exists()
+        train(conf, tmp_path / "run", options=TrainOptions())
+    assert not (tmp_path / "run").exists()

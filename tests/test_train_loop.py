@@ -13,6 +13,7 @@ import torch
 from mvsrecon.io.pfm import read_pfm
 from mvsrecon.model import load_official_state_dict
 from mvsrecon.model.weights import import_weights, read_checkpoint
+from mvsrecon.stage import read_marker
 from mvsrecon.train import TrainingError, TrainOptions, load_config, train
 from mvsrecon.train.batch import BatchSource
 from mvsrecon.train.checkpoint import load_training_state
@@ -21,7 +22,16 @@ from mvsrecon.train.loop import build_model, build_training_set
 from mvsrecon.train.sampler import MultiScaleSampler
 from mvsrecon.train.schedule import WarmupCosine
 
-OPTS = TrainOptions(threads=1, progress=False)
+OPTS = TrainOptions(threads=1)
+
+
+def _train(conf, run, **kwargs):
+    """``train(...)`` with the loss and learning rates of every step, as its progress events report them."""
+    events = []
+    summary = train(conf, run, progress=events.append, **{"options": OPTS, **kwargs})
+    assert [e.kind for e in events][0] == "start" and events[-1].info["summary"] is summary
+    items = [e for e in events if e.kind == "item"]
+    return summary, [e.info["loss"] for e in items], [e.info["lrs"] for e in items]
 
 
 @pytest.fixture(scope="module")
@@ -43,21 +53,23 @@ def _rows(run):
 def test_train_resume_export_and_infer(scene, tmp_path):
     conf = load_config("synthetic", {"data.root": str(scene)})  # DINO variant, 64x64, batch 2, 32 steps
     run = tmp_path / "run"
-    first = train(conf, run, options=dataclasses.replace(OPTS, stop_at_step=16))
+    first, first_losses, first_lrs = _train(conf, run, options=dataclasses.replace(OPTS, stop_at_step=16))
     assert (first.start_step, first.step, first.total_steps) == (0, 16, 32)
     assert load_training_state(run / "checkpoints" / "last.pt")["step"] == 16
-    second = train(conf, run, resume=True, options=OPTS)
+    assert read_marker(run)["complete"] is False and read_marker(run)["summary"]["step"] == 16
+    second, second_losses, second_lrs = _train(conf, run, resume=True)
     assert (second.start_step, second.step) == (16, 32)
+    assert read_marker(run)["complete"] is True and read_marker(run)["summary"]["last_loss"] == second_losses[-1]
 
     # the schedule continues where it stopped: warm-up 3, cosine to 1% over 32 steps
-    lrs = [lr["cnn"] for lr in first.lrs + second.lrs]
+    lrs = [lr["cnn"] for lr in first_lrs + second_lrs]
     expected = [5e-3 * WarmupCosine(3, 32, 0.01)(k) for k in range(32)]
     assert lrs == pytest.approx(expected, rel=1e-9, abs=1e-12)
     rows = _rows(run)
     assert [int(r["step"]) for r in rows] == list(range(1, 33))
 
     # the loss falls clearly
-    losses = first.losses + second.losses
+    losses = first_losses + second_losses
     assert all(math.isfinite(x) for x in losses)
     assert np.mean(losses[-6:]) < np.mean(losses[:6]) - 1.0, losses
 
@@ -65,16 +77,16 @@ def test_train_resume_export_and_infer(scene, tmp_path):
     ds = build_training_set(conf)
     model = build_model(conf)
     before = evaluate_depth(model, ds)
-    load_official_state_dict(model, read_checkpoint(second.model_path))
+    load_official_state_dict(model, read_checkpoint(second.model))
     after = evaluate_depth(model, ds)
     print("depth error before / after:", {k: (before[k], after[k]) for k in ("mae", "within_rel_0.1")})
     assert after["mae"] < 0.8 * before["mae"], (before, after)
     assert after["within_rel_0.1"] > before["within_rel_0.1"] + 0.05, (before, after)
 
     # the export is an official-style checkpoint: weights import accepts it and infer runs on it
-    raw = torch.load(second.model_path, weights_only=True)
+    raw = torch.load(second.model, weights_only=True)
     assert set(raw) >= {"state_dict", "epoch"} and "encoder.conv00.conv.weight" in raw["state_dict"]
-    installed = import_weights(second.model_path, "mvsformer-p", home=tmp_path / "home")
+    installed = import_weights(second.model, "mvsformer-p", home=tmp_path / "home")
     from mvsrecon.pipeline.depth_stage import DepthConfig
     from mvsrecon.pipeline.infer import InferOptions, infer_workspace
 
@@ -91,15 +103,17 @@ def test_train_resume_export_and_infer(scene, tmp_path):
 
 
 def _check_exact_resume(conf, tmp_path):
-    whole = train(conf, tmp_path / "whole", options=OPTS)
-    part = train(conf, tmp_path / "part", options=dataclasses.replace(OPTS, stop_at_step=2))
-    rest = train(conf, tmp_path / "part", resume=True, options=OPTS)
-    assert rest.start_step == 2 and len(whole.losses) == 4
-    assert part.losses + rest.losses == whole.losses  # bit-identical on CPU
+    rng = torch.get_rng_state()
+    _, whole, lrs = _train(conf, tmp_path / "whole")
+    assert torch.equal(torch.get_rng_state(), rng)  # the caller's global RNG is left as it was
+    _, part, _ = _train(conf, tmp_path / "part", options=dataclasses.replace(OPTS, stop_at_step=2))
+    rest, rest_losses, _ = _train(conf, tmp_path / "part", resume=True)
+    assert rest.start_step == 2 and len(whole) == 4
+    assert part + rest_losses == whole  # bit-identical on CPU
     a = torch.load(tmp_path / "whole" / "model.pth", weights_only=True)["state_dict"]
     b = torch.load(tmp_path / "part" / "model.pth", weights_only=True)["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    return whole
+    return whole, lrs
 
 
 def test_resumed_run_reproduces_the_uninterrupted_losses(scene, tmp_path):
@@ -115,14 +129,14 @@ def test_twins_variant_trains_resumes_exactly_and_exports(scene, tmp_path):
     """MVSFormer (trainable Twins, stochastic depth): resume restores the RNG, so losses match exactly."""
     conf = load_config("synthetic", {"data.root": str(scene), "variant": "mvsformer", "scales.batch_size": 1,
                                      "scales.sub_batch": {"64": 1}, "max_steps": 4, "checkpoint_every": 4})
-    whole = _check_exact_resume(conf, tmp_path)
-    assert all(math.isfinite(x) for x in whole.losses)
-    assert whole.lrs[2]["vit"] == pytest.approx(3e-5 * 2 / 3) and whole.lrs[2]["cnn"] == pytest.approx(5e-3 * 2 / 3)
+    whole, lrs = _check_exact_resume(conf, tmp_path)
+    assert all(math.isfinite(x) for x in whole)
+    assert lrs[2]["vit"] == pytest.approx(3e-5 * 2 / 3) and lrs[2]["cnn"] == pytest.approx(5e-3 * 2 / 3)
     installed = import_weights(tmp_path / "whole" / "model.pth", "mvsformer", home=tmp_path / "home")
     assert installed.is_file()
-    longer = train(dataclasses.replace(conf, max_steps=30, checkpoint_every=30, scales=dataclasses.replace(
-        conf.scales, batch_size=2, sub_batch={"64": 2})), tmp_path / "longer", options=OPTS)
-    assert np.mean(longer.losses[-6:]) < np.mean(longer.losses[:6]) - 0.5, longer.losses
+    _, longer, _ = _train(dataclasses.replace(conf, max_steps=30, checkpoint_every=30, scales=dataclasses.replace(
+        conf.scales, batch_size=2, sub_batch={"64": 2})), tmp_path / "longer")
+    assert np.mean(longer[-6:]) < np.mean(longer[:6]) - 0.5, longer
 
 
 def test_run_folder_rules(scene, tmp_path):
@@ -136,8 +150,9 @@ def test_run_folder_rules(scene, tmp_path):
     with pytest.raises(TrainingError, match="already holds a training run"):
         train(conf, tmp_path / "run", options=OPTS)
     other = dataclasses.replace(conf, optim=dataclasses.replace(conf.optim, lr=1e-4))
-    with pytest.raises(StageConfigError, match="optim.lr"):
+    with pytest.raises(StageConfigError, match=r"changed: \S*lr\b") as e:
         train(other, tmp_path / "run", resume=True, options=OPTS)
+    assert "--resume" in e.value.fix and "init_weights" in e.value.fix
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(scene, tmp_path, monkeypatch):

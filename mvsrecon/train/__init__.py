@@ -3,7 +3,7 @@
 ``train(load_config("dtu-mvsformer", ["data.root=/data/dtu"]), "runs/dtu")`` trains;
 ``train(..., resume=True)`` continues a run exactly. Pieces: ``datasets`` (DTU, BlendedMVS,
 synthetic readers), ``sampler`` (multi-scale batch plan), ``crop`` / ``augment`` / ``batch``
-(sample loading), ``forward`` (training-mode cascade), ``loss`` (official "ce" loss),
+(sample loading), ``loss`` (official "ce" loss on the model's training-mode output),
 ``schedule`` (AdamW groups, warm-up + cosine), ``checkpoint`` and ``loop``.
 """
 from .checkpoint import export_model, load_training_state, official_state_dict
@@ -11,11 +11,11 @@ from .config import (PRESETS, AugmentConfig, DataConfig, OptimConfig, ScaleConfi
                      config_from_dict, load_config)
 from .datasets import (BlendedTrainingSet, DTUTrainingSet, SampleRef, SyntheticTrainingSet, TrainingSet,
                        open_training_set)
-from .loop import TrainingError, TrainResult, train
+from .loop import TrainingError, TrainSummary, train
 from .loss import cascade_loss, hypothesis_targets, stage_ce_loss
 from .sampler import BatchPlan, MultiScaleSampler, candidate_sizes
 
-__all__ = ["train", "TrainResult", "TrainingError", "TrainConfig", "TrainOptions", "DataConfig", "ScaleConfig",
+__all__ = ["train", "TrainSummary", "TrainingError", "TrainConfig", "TrainOptions", "DataConfig", "ScaleConfig",
            "AugmentConfig", "OptimConfig", "PRESETS", "load_config", "config_from_dict", "open_training_set",
            "TrainingSet", "DTUTrainingSet", "BlendedTrainingSet", "SyntheticTrainingSet", "SampleRef",
            "MultiScaleSampler", "BatchPlan", "candidate_sizes", "cascade_loss", "stage_ce_loss",

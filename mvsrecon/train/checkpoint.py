@@ -2,7 +2,7 @@
 
 A run folder::
 
-    RUN/config.json              the TrainConfig (and its hash) the run was started with
+    RUN/stage.json               the stage marker: the TrainConfig, its hash and the TrainSummary
     RUN/log.csv                  one row per optimiser step
     RUN/checkpoints/last.pt      latest resumable state (always kept)
     RUN/checkpoints/step_NNNNNNN.pt   periodic copies (the newest ``keep_checkpoints``)

@@ -2,7 +2,7 @@
 
 ``TrainConfig`` determines what a run computes (it is hashed into the run folder, and a
 resume must use the same one); ``TrainOptions`` holds what does not change the recipe
-(device, autocast, workers, progress, where to stop this session).
+(device, autocast, workers, threads, where to stop this session).
 
 Presets reproduce the official MVSFormer configs (``configs/config_mvsformer.json``,
 ``config_mvsformer-p.json``, ``config_mvsformer_blendmvs.json``); ``synthetic`` is a tiny
@@ -196,15 +196,13 @@ class TrainOptions:
     """Run options that do not change the recipe (not hashed; may differ between a run and its resume)."""
 
     device: str = "auto"
-    """auto (CUDA when present), cpu or cuda."""
+    """auto (CUDA when present), cpu, cuda or cuda:N."""
     amp: str | None = None
     """bf16 or fp16 autocast (fp16 with a gradient scaler); None: float32."""
     workers: int = 0
     """Data-loading worker processes (0: load in the main process)."""
     threads: int | None = None
     """CPU threads for torch (None: torch's default)."""
-    progress: bool = True
-    """Show the rich progress bar."""
     stop_at_step: int | None = None
     """End this session after this step (checkpointed, resumable with --resume)."""
     tensorboard: bool = True

@@ -1,4 +1,4 @@
-"""The trainer: ``train(config, run_dir, resume=False, options=None) -> TrainResult``.
+"""The trainer: ``train(config, run_dir, *, resume=False, options=None, progress=None) -> TrainSummary``.
 
 Each optimiser step takes the step's batch (``sampler.py`` / ``batch.py``), splits it into
 sub-batches of the size table's entry, accumulates ``loss / n_sub`` gradients over them
@@ -6,7 +6,13 @@ sub-batches of the size table's entry, accumulates ``loss / n_sub`` gradients ov
 Every ``checkpoint_every`` steps and at the end it writes a resumable checkpoint and
 exports ``model.pth`` with the official key names (layout in ``checkpoint.py``).
 
-``--resume`` restores the model, optimiser, scheduler, scaler and RNG states of
+Training is a stage (``mvsrecon.stage``): ``RUN/stage.json`` holds the config, its hash and
+the :class:`TrainSummary`; it is written when a run starts and after every checkpoint, and is
+complete once the last step is checkpointed. Progress goes only to ``progress(Event)``: a
+"start" over the schedule's steps, an "item" per step (info: loss, lrs, samples_per_s, size,
+seconds) and an "end" with the summary.
+
+``resume`` restores the model, optimiser, scheduler, scaler and RNG states of
 ``checkpoints/last.pt`` and continues at its step; since a batch is a pure function of
 (seed, step), the resumed run computes the same losses as an uninterrupted one (on
 deterministic CPU kernels). A non-finite loss stops the run with a TrainingError before
@@ -22,29 +28,28 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 import torch
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from .. import __version__
-from ..config import changed_keys, config_hash, to_dict
+from ..config import config_hash, to_dict
 from ..errors import InputError, MvsreconError, StageConfigError
-from ..io.atomic import write_json_atomic
 from ..model import build_mvsformer
 from ..model.twins import install_drop_path
 from .batch import BatchSource, stage_projections
 from .checkpoint import (export_model, initial_state_dict, load_training_state, save_training_state,
                          set_rng_state)
+from ..stage import Progress, check_stage, emit, marker_path, write_marker
+from ..utils.device import resolve_device
 from .config import AMP_MODES, TrainConfig, TrainOptions
 from .datasets import TrainingSet, open_training_set
 from .loss import cascade_loss
 from .sampler import BatchPlan, MultiScaleSampler
 from .schedule import build_optimizer, build_scheduler, group_lrs, reset_group_settings
 
+STAGE = "train"
 FP16_OVERFLOW_LIMIT = 20
 LOG_COLUMNS = ["step", "epoch", "loss", "stage1", "stage2", "stage3", "stage4", "lr_cnn", "lr_vit", "height",
                "width", "sub_batch", "seconds", "samples_per_s"]
@@ -55,52 +60,54 @@ class TrainingError(MvsreconError):
 
 
 @dataclass
-class TrainResult:
-    """What a ``train`` call did."""
+class TrainSummary:
+    """What a ``train`` call did; also the summary in ``RUN/stage.json``."""
 
-    run_dir: Path
+    variant: str
+    dataset: str
+    """What the training set holds (kind, samples, scenes, folder)."""
+    steps_per_epoch: int
+    total_steps: int
+    """The schedule's length."""
     start_step: int
     """Steps already done when this call began (0, or the resumed checkpoint's)."""
     step: int
-    """Steps done when it ended."""
-    total_steps: int
-    """The schedule's length."""
-    losses: list[float] = field(default_factory=list)
-    """Loss of every step this call ran."""
-    lrs: list[dict[str, float]] = field(default_factory=list)
-    """Learning rates of every step this call ran."""
-    model_path: Path | None = None
-    checkpoint: Path | None = None
+    """Steps done when it ended (or at its last checkpoint, in the marker)."""
+    first_loss: float | None = None
+    """Loss of this call's first and last step (None: it ran none)."""
+    last_loss: float | None = None
     seconds: float = 0.0
-    step_seconds: list[float] = field(default_factory=list)
+    seconds_per_step: float | None = None
+    model: Path | None = None
+    """The exported ``model.pth`` (official key names), once one was written."""
+    checkpoint: Path | None = None
+    """The resumable ``checkpoints/last.pt``, once one was written."""
 
 
 # ----------------------------------------------------------------------------- run folder
 
 def _check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> Path | None:
     """Validate the folder for a new run or a resume; returns the checkpoint to resume from."""
-    marker = run_dir / "config.json"
     last = run_dir / "checkpoints" / "last.pt"
-    if resume:
-        if not last.is_file():
-            raise InputError("nothing to resume: the run folder has no checkpoints/last.pt", run_dir,
-                             "start a new run without --resume, or point --out at an existing run")
-        try:
-            old = json.loads(marker.read_text())
-        except (OSError, ValueError) as e:
-            raise TrainingError("the run folder's config.json is missing or unreadable", marker,
-                                "resume needs the config the run was started with") from e
-        if old.get("config_hash") != config_hash(config):
-            keys = changed_keys(old.get("config", {}), to_dict(config))
-            raise StageConfigError(f"the run was started with another config (changed: {', '.join(keys) or '?'})",
-                                   run_dir, "resume with the same config (RUN/config.json), or start a new run; "
-                                            "to continue training under a new recipe set init_weights to "
-                                            "RUN/checkpoints/last.pt in a new run folder")
-        return last
-    if marker.exists() or last.exists():
-        raise TrainingError("the folder already holds a training run", run_dir,
-                            "pass --resume to continue it, or choose a new --out folder")
-    return None
+    if not resume:
+        if marker_path(run_dir).exists() or last.exists():
+            raise TrainingError("the folder already holds a training run", run_dir,
+                                "pass --resume to continue it, or choose a new --out folder")
+        return None
+    if not last.is_file():
+        raise InputError("nothing to resume: the run folder has no checkpoints/last.pt", run_dir,
+                         "start a new run without --resume, or point --out at an existing run")
+    try:
+        state = check_stage(run_dir, STAGE, config)
+    except StageConfigError as e:
+        raise StageConfigError(e.message, e.path, "resume with the run's own config (`mvsrecon train --out RUN "
+                                                  "--resume`, no CONFIG), or start a new run; to continue under "
+                                                  "a new recipe set init_weights to RUN/checkpoints/last.pt in a "
+                                                  "new run folder") from e
+    if state.previous is None:
+        raise TrainingError("the run folder's stage.json is missing or unreadable", marker_path(run_dir),
+                            "resume needs the config the run was started with")
+    return last
 
 
 class CsvLog:
@@ -138,16 +145,6 @@ def _tensorboard(run_dir: Path, enabled: bool):
 
 
 # ----------------------------------------------------------------------------- devices
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for but CUDA is not available", fix="use --device cpu")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise InputError(f"unknown device {name!r}", fix="use auto, cpu or cuda")
-    return torch.device(name)
-
 
 def _amp_dtype(amp: str | None, device: torch.device) -> torch.dtype | None:
     if amp is None or amp in ("", "none", "fp32"):
@@ -193,36 +190,17 @@ def build_model(config: TrainConfig) -> torch.nn.Module:
     return build_mvsformer(config.variant)
 
 
-class _Bar:
-    def __init__(self, console: Console, enabled: bool, total: int, start: int):
-        self.progress = Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("loss {task.fields[loss]}"), TextColumn("lr {task.fields[lr]}"),
-                                 TextColumn("{task.fields[speed]}"), TextColumn("{task.fields[size]}"),
-                                 TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not enabled)
-        self.task = self.progress.add_task("train", total=total, completed=start, loss="-", lr="-", speed="",
-                                           size="")
-
-    def __enter__(self):
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.progress.stop()
-
-    def update(self, loss: float, lr: float, speed: float, size: tuple[int, int]) -> None:
-        self.progress.update(self.task, advance=1, loss=f"{loss:.4f}", lr=f"{lr:.2e}", speed=f"{speed:.2f} samples/s",
-                             size=f"{size[0]}x{size[1]}")
-
-
 # ----------------------------------------------------------------------------- train
 
 def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, options: TrainOptions | None = None,
-          console: Console | None = None) -> TrainResult:
-    """Train ``config`` into ``run_dir`` (or continue it with ``resume``); returns what was done."""
+          progress: Progress | None = None) -> TrainSummary:
+    """Train ``config`` into ``run_dir`` (or continue it with ``resume``); returns what was done.
+
+    The torch thread count and the global RNG state are the caller's again afterwards.
+    """
     options = options or TrainOptions()
     config.validate()
     run_dir = Path(run_dir)
-    console = console or Console(stderr=True)
     resume_from = _check_run_dir(run_dir, config, resume)
     device = resolve_device(options.device)
     amp_dtype = _amp_dtype(options.amp, device)
@@ -230,13 +208,14 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, opt
     if options.threads:
         torch.set_num_threads(int(options.threads))
     try:
-        return _train(config, run_dir, resume_from, options, console, device, amp_dtype)
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            return _train(config, run_dir, resume_from, options, progress, device, amp_dtype)
     finally:
         torch.set_num_threads(old_threads)
 
 
-def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options: TrainOptions, console: Console,
-           device: torch.device, amp_dtype: torch.dtype | None) -> TrainResult:
+def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options: TrainOptions,
+           progress: Progress | None, device: torch.device, amp_dtype: torch.dtype | None) -> TrainSummary:
     t_start = time.perf_counter()
     ds = build_training_set(config)
     sampler = MultiScaleSampler(len(ds), config.scales, config.seed)
@@ -268,75 +247,74 @@ def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options
             scaler.load_state_dict(state["scaler"])
         set_rng_state(state["rng"])
         start = int(state["step"])
-    else:
+    summary = TrainSummary(variant=config.variant, dataset=ds.describe(), steps_per_epoch=sampler.steps_per_epoch,
+                           total_steps=total, start_step=start, step=start, checkpoint=resume_from)
+    if (run_dir / "model.pth").is_file():
+        summary.model = run_dir / "model.pth"
+    inputs = {"data": config.data.root}
+    if resume_from is None:
         run_dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(run_dir / "config.json", {"config": to_dict(config), "config_hash": config_hash(config),
-                                                    "version": __version__, "dataset": ds.describe(),
-                                                    "steps_per_epoch": sampler.steps_per_epoch, "total_steps": total})
+        write_marker(run_dir, STAGE, config, inputs=inputs, summary=summary, complete=False)
     end = min(total, options.stop_at_step) if options.stop_at_step else total
-    result = TrainResult(run_dir=run_dir, start_step=start, step=start, total_steps=total)
     log = CsvLog(run_dir / "log.csv", keep_until=start)
     tb = _tensorboard(run_dir, options.tensorboard)
     conf_dict, conf_hash = to_dict(config), config_hash(config)
-    last_ckpt = resume_from
-    overflows = 0
+    overflows, step_seconds = 0, 0.0
 
     def checkpoint(step: int, epoch: int) -> None:
-        nonlocal last_ckpt
         ck = run_dir / "checkpoints"
         periodic = save_training_state(ck / f"step_{step:07d}.pt", model=model, optimizer=optimizer,
                                        scheduler=scheduler, scaler=scaler, step=step, config=conf_dict,
                                        config_hash=conf_hash)
-        last_ckpt = _link_or_copy(periodic, ck / "last.pt")
+        summary.checkpoint = _link_or_copy(periodic, ck / "last.pt")
         for old in sorted(ck.glob("step_*.pt"))[:-config.keep_checkpoints]:
             old.unlink(missing_ok=True)
-        result.model_path = export_model(run_dir / "model.pth", model, step=step, epoch=epoch)
-        result.checkpoint = last_ckpt
+        summary.model = export_model(run_dir / "model.pth", model, step=step, epoch=epoch)
+        summary.seconds = time.perf_counter() - t_start
+        write_marker(run_dir, STAGE, config, inputs=inputs, summary=summary, complete=step >= total)
 
+    emit(progress, STAGE, "start", "steps", total=total, done=start)
     try:
-        with _Bar(console, options.progress, total, start) as bar:
-            t_prev = time.perf_counter()
-            for plan, batch in _batches(source, start, end, options.workers):
-                lrs = group_lrs(optimizer)
-                loss, parts, bad = _forward_backward(model, optimizer, batch, plan, config, device, amp_dtype,
-                                                     scaler)
-                if bad is not None and scaler is None:
-                    _log_failure(log, plan, bad, lrs)
-                    raise _diverged(plan, bad["loss"], last_ckpt)
-                if scaler is not None:
-                    overflows = 0 if bad is None else overflows + 1
-                    if overflows >= FP16_OVERFLOW_LIMIT:
-                        raise TrainingError(f"the fp16 loss was not finite for {overflows} steps in a row "
-                                            f"(step {plan.step + 1})", last_ckpt,
-                                            "use --amp bf16 or no --amp; the last good checkpoint is kept")
-                _optimizer_step(model, optimizer, scheduler, scaler, config.optim.grad_clip)
-                step = plan.step + 1
-                now = time.perf_counter()
-                seconds, t_prev = now - t_prev, now
-                speed = batch["imgs"].shape[0] / max(seconds, 1e-9)
-                row = _log_row(plan, loss, parts, lrs, seconds, speed)
-                log.write(row)
-                if tb is not None:
-                    tb.add_scalar("train/loss", loss, step)
-                    for k, v in parts.items():
-                        tb.add_scalar(f"train/loss_{k}", v, step)
-                    for k, v in lrs.items():
-                        tb.add_scalar(f"train/lr_{k}", v, step)
-                result.losses.append(loss)
-                result.lrs.append(lrs)
-                result.step_seconds.append(seconds)
-                result.step = step
-                bar.update(loss, lrs.get("cnn", 0.0), speed, plan.size)
-                if step % config.checkpoint_every == 0 or step == end:
-                    checkpoint(step, plan.epoch + 1)
+        t_prev = time.perf_counter()
+        for plan, batch in _batches(source, start, end, options.workers):
+            lrs = group_lrs(optimizer)
+            loss, parts, bad = _forward_backward(model, optimizer, batch, plan, config, device, amp_dtype, scaler)
+            if bad is not None and scaler is None:
+                _log_failure(log, plan, bad, lrs)
+                raise _diverged(plan, bad["loss"], summary.checkpoint)
+            if scaler is not None:
+                overflows = 0 if bad is None else overflows + 1
+                if overflows >= FP16_OVERFLOW_LIMIT:
+                    raise TrainingError(f"the fp16 loss was not finite for {overflows} steps in a row "
+                                        f"(step {plan.step + 1})", summary.checkpoint,
+                                        "use --amp bf16 or no --amp; the last good checkpoint is kept")
+            _optimizer_step(model, optimizer, scheduler, scaler, config.optim.grad_clip)
+            step = plan.step + 1
+            now = time.perf_counter()
+            seconds, t_prev = now - t_prev, now
+            speed = batch["imgs"].shape[0] / max(seconds, 1e-9)
+            log.write(_log_row(plan, loss, parts, lrs, seconds, speed))
+            if tb is not None:
+                tb.add_scalar("train/loss", loss, step)
+                for k, v in parts.items():
+                    tb.add_scalar(f"train/loss_{k}", v, step)
+                for k, v in lrs.items():
+                    tb.add_scalar(f"train/lr_{k}", v, step)
+            step_seconds += seconds
+            summary.first_loss = loss if summary.first_loss is None else summary.first_loss
+            summary.last_loss, summary.step = loss, step
+            summary.seconds_per_step = step_seconds / (step - start)
+            emit(progress, STAGE, "item", str(step), "done", total=total, done=step, loss=loss, lrs=lrs,
+                 samples_per_s=speed, size=plan.size, seconds=seconds)
+            if step % config.checkpoint_every == 0 or step == end:
+                checkpoint(step, plan.epoch + 1)
     finally:
         log.close()
         if tb is not None:
             tb.close()
-    if result.model_path is None and (run_dir / "model.pth").is_file():
-        result.model_path, result.checkpoint = run_dir / "model.pth", last_ckpt
-    result.seconds = time.perf_counter() - t_start
-    return result
+    summary.seconds = time.perf_counter() - t_start
+    emit(progress, STAGE, "end", summary=summary)
+    return summary
 
 
 def _link_or_copy(src: Path, dst: Path) -> Path:
