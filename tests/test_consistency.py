@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mvsrecon.geometry.consistency import (Reprojection, dynamic_agreement, reproject, round_trip_maps,
-                                            sample_bilinear, sample_depth, static_agreement)
+                                            sample_depth, static_agreement)
 
 F, CX, CY = 100.0, 15.0, 10.0
 W, H = 32, 21
@@ -18,22 +18,13 @@ def _K():
 
 
 def _pose(center_x: float) -> torch.Tensor:
-    """World-to-camera of a camera at (center_x, 0, 0) looking down +z."""
+    """World-to-camera of a camera at (center_x, 0, 0) of a rig looking down its +z; the rig itself is
+    rotated and moved in the world, so that poses composed in the wrong order give other maps."""
+    c, s = math.cos(0.3), math.sin(0.3)
+    rig = torch.tensor([[c, 0, s, 0.4], [0, 1, 0, -0.2], [-s, 0, c, 1.5], [0, 0, 0, 1]], dtype=torch.float64)
     T = torch.eye(4, dtype=torch.float64)
     T[0, 3] = -center_x
-    return T
-
-
-def test_sample_bilinear_matches_hand_values():
-    img = torch.arange(12, dtype=torch.float64).reshape(1, 1, 3, 4)  # value = 4*y + x
-    xy = torch.tensor([[[0.0, 1.5, 3.0, 3.2, 2.0], [0.0, 0.5, 2.0, 0.0, -0.1]]], dtype=torch.float64)
-    vals, ok = sample_bilinear(img, xy)
-    assert ok.tolist() == [[True, True, True, False, False]]
-    assert vals[0, 0, :3].tolist() == pytest.approx([0.0, 3.5, 11.0])
-    valid = torch.ones(1, 3, 4, dtype=torch.bool)
-    valid[0, 0, 1] = False  # pixel (x=1, y=0)
-    _, ok = sample_bilinear(img, xy, valid)
-    assert ok.tolist() == [[True, False, True, False, False]]
+    return T @ rig
 
 
 def test_sample_depth_is_exact_on_a_tilted_plane():

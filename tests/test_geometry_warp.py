@@ -8,9 +8,8 @@ import pytest
 import torch
 
 from mvsrecon.geometry.normals import camera_points, normals_from_depth
-from mvsrecon.geometry.warp import (apply_homography, grid_rays, inside_grid, inside_image,
-                                    pixels_to_grid, plane_homography, project_inverse_depths,
-                                    resize_intrinsics, sample_grid, source_rays, warp_image)
+from mvsrecon.geometry.warp import (grid_rays, inside_grid, inside_image, project_inverse_depths,
+                                    resize_intrinsics, sample_grid, source_rays)
 
 D64 = torch.float64
 
@@ -54,29 +53,17 @@ def test_translation_shift_by_hand():
         assert torch.allclose(xy[0, :, 7, 1], torch.arange(80, dtype=D64), atol=1e-9)
 
 
-def test_plane_homography_matches_per_pixel_projection():
+def test_source_rays_match_per_pixel_projection():
+    """A rotated and translated source with other intrinsics: a(u) + q b is K_s (R d K_r^-1 u + t) / d."""
     K_r, K_s = _K(), _K(120.0, 51.0, 38.0)
     T_rel = _pose(0.05, -0.1, (0.3, -0.05, 0.1))
     depths = torch.tensor([1.5, 3.0, 7.0], dtype=D64)
-    Hs = plane_homography(K_r, K_s, T_rel, depths)  # 3,3,3
-    via_h = apply_homography(Hs, 80, 100)  # 3,80,100,2
     a, b = source_rays(K_r, K_s, T_rel, 80, 100)
-    via_q, _ = project_inverse_depths(a, b, (1.0 / depths).reshape(3, 1, 1))
-    assert torch.allclose(via_h, via_q, atol=1e-9)
-
-
-def test_tilted_plane_homography_maps_plane_points():
-    K_r, K_s = _K(), _K()
-    T_rel = _pose(0.0, 0.2, (0.4, 0.1, 0.0))
-    n = torch.tensor([0.0, math.sin(0.6), math.cos(0.6)], dtype=D64)
-    d = 2.5
-    H = plane_homography(K_r, K_s, T_rel, torch.tensor([d], dtype=D64), n)[0]
-    u = torch.tensor([30.0, 60.0, 1.0], dtype=D64)
-    ray = torch.linalg.inv(K_r) @ u
-    X = ray * d / (n @ ray)  # the point of the plane n.X = d on that ray
-    p = K_s @ (T_rel[:3, :3] @ X + T_rel[:3, 3])
-    h = H @ u
-    assert torch.allclose(h[:2] / h[2], p[:2] / p[2], atol=1e-9)
+    xy, _ = project_inverse_depths(a, b, (1.0 / depths).reshape(3, 1, 1))  # 3,80,100,2
+    for k, (x, y) in enumerate(((0, 0), (37, 12), (99, 79))):
+        X = depths[k] * torch.linalg.inv(K_r) @ torch.tensor([x, y, 1.0], dtype=D64)  # reference camera frame
+        p = K_s @ (T_rel[:3, :3] @ X + T_rel[:3, 3])
+        assert torch.allclose(xy[k, y, x], p[:2] / p[2], atol=1e-9)
 
 
 def test_grid_rays_equal_pixels_to_grid():
@@ -87,7 +74,7 @@ def test_grid_rays_equal_pixels_to_grid():
     xy, front = project_inverse_depths(a, b, q)
     grid, front2 = project_inverse_depths(*grid_rays(a, b, 61, 41), q)
     assert torch.equal(front, front2)
-    assert torch.allclose(grid, pixels_to_grid(xy, 61, 41), atol=1e-9)
+    assert torch.allclose(grid, xy * torch.tensor([2.0 / 60, 2.0 / 40], dtype=D64) - 1.0, atol=1e-9)
     assert torch.equal(inside_grid(grid), inside_image(xy, 61, 41))
 
 
@@ -99,19 +86,16 @@ def test_points_behind_the_source_are_flagged():
     assert not front.any()
 
 
-def test_warp_image_samples_a_linear_ramp_exactly():
+def test_sample_grid_samples_a_linear_ramp_exactly():
     Hs, Ws = 30, 40
     y, x = torch.meshgrid(torch.arange(Hs, dtype=torch.float32), torch.arange(Ws, dtype=torch.float32),
                           indexing="ij")
     img = torch.stack([2.0 * x + 3.0 * y, x - y])  # 2,Hs,Ws, linear: bilinear sampling is exact
     xy = torch.tensor([[[[3.25, 4.5], [10.0, 20.75]], [[0.0, 0.0], [39.0, 29.0]]]])  # 1,2,2,2
-    out = warp_image(img, xy)  # 1,2,2,2
+    out = sample_grid(img, xy * torch.tensor([2.0 / (Ws - 1), 2.0 / (Hs - 1)]) - 1.0)  # 1,2,2,2
     assert out.shape == (1, 2, 2, 2)
-    want0 = 2.0 * xy[..., 0] + 3.0 * xy[..., 1]
-    assert torch.allclose(out[:, 0], want0, atol=1e-4)
+    assert torch.allclose(out[:, 0], 2.0 * xy[..., 0] + 3.0 * xy[..., 1], atol=1e-4)
     assert torch.allclose(out[:, 1], xy[..., 0] - xy[..., 1], atol=1e-4)
-    same = sample_grid(img, pixels_to_grid(xy, Ws, Hs))
-    assert torch.allclose(out, same)
 
 
 # ----------------------------------------------------------------------------- normals

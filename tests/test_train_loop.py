@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from mvsrecon.geometry.camera import backproject
 from mvsrecon.io.pfm import read_pfm
 from mvsrecon.model import load_official_state_dict
 from mvsrecon.model.weights import import_weights, read_checkpoint
@@ -212,13 +213,12 @@ def test_sample_geometry_matches_the_ground_truth(scene):
         for j, idx in enumerate(plan.samples):
             ref = ds.samples[idx]
             full = ds.read_view(ref, ref.ref, with_depth=True)
-            K, T = batch["proj"][j, 0, 1, :3, :3].double().numpy(), batch["proj"][j, 0, 0].double().numpy()
-            depth, mask = batch["depth"][j].double().numpy(), batch["mask"][j].numpy()
-            v, u = np.nonzero(mask)
-            z = depth[v, u]
-            cam = np.linalg.inv(K) @ np.stack([u * z, v * z, z])  # 3,N
-            world = np.linalg.inv(T) @ np.vstack([cam, np.ones(len(z))])
-            x = full.K @ (full.T @ world)[:3]
+            K, T = batch["proj"][j, 0, 1, :3, :3].double(), batch["proj"][j, 0, 0].double()
+            depth, mask = batch["depth"][j].double(), batch["mask"][j]
+            v, u = torch.nonzero(mask, as_tuple=True)
+            z = depth[v, u].numpy()
+            world = backproject(u.double(), v.double(), depth[v, u], K, T).numpy()  # N,3
+            x = full.K @ (world @ full.T[:3, :3].T + full.T[:3, 3]).T
             u0, v0, z0 = x[0] / x[2], x[1] / x[2], x[2]
             ui, vi = np.round(u0).astype(int), np.round(v0).astype(int)
             inside = (ui >= 0) & (vi >= 0) & (ui < full.depth.shape[1]) & (vi < full.depth.shape[0])

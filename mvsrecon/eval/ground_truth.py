@@ -98,18 +98,22 @@ def depth_from_mesh(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, T: n
     vertices (V,3), faces (F,3), K (3,3) with the top-left pixel centre at 0, T (4,4)
     world-to-camera; rays through pixel centres are cast with open3d's RaycastingScene.
     """
+    import torch  # noqa: PLC0415
+
+    from ..geometry.camera import backproject  # noqa: PLC0415
     from ..utils.lazy import import_open3d
 
     o3d = import_open3d()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
                         o3d.core.Tensor(np.asarray(faces, np.uint32)))
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])  # 3,HW
-    rays_cam = np.linalg.inv(K) @ pix  # 3,HW at z = 1
-    R, t = T[:3, :3], T[:3, 3]
-    origin = -R.T @ t
-    dirs = (R.T @ rays_cam).T  # HW,3, length = depth scale (z = 1 in the camera)
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                            indexing="ij")
+    T = np.asarray(T, np.float64)
+    ends = backproject(xs.ravel(), ys.ravel(), torch.ones(xs.numel(), dtype=torch.float64),
+                       torch.as_tensor(np.asarray(K, np.float64)), torch.as_tensor(T)).numpy()  # HW,3 at z = 1
+    origin = -T[:3, :3].T @ T[:3, 3]  # the camera centre
+    dirs = ends - origin  # HW,3, length = depth scale (z = 1 in the camera)
     rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=1).astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # HW: ray parameter = z-depth
     depth = np.where(np.isfinite(hit), hit, 0.0).reshape(height, width)

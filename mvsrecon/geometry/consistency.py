@@ -55,39 +55,6 @@ def _grid(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.stack([gx, gy], dim=-1).unsqueeze(1)  # S,1,N,2
 
 
-def _support_ok(support: torch.Tensor) -> torch.Tensor:
-    """Bilinear weight of the valid corners (S,N) -> ok: every corner with a non-zero weight is valid."""
-    return support > 1.0 - (1e-4 if support.dtype != torch.float64 else 1e-10)
-
-
-def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
-                    valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinear samples of S maps at S sets of points.
-
-    maps (S,C,H,W), xy (S,2,N) pixel positions, valid (S,H,W) bool or None ->
-    (values (S,C,N), ok (S,N) bool); integer maps (images) give values of xy's float dtype.
-    ``ok`` is false where a corner with a non-zero weight is outside the image or not
-    ``valid``; values there are meaningless (set to 0). Valid corners are renormalised, so a
-    value is the exact bilinear interpolation wherever ``ok``.
-    """
-    S, C, H, W = maps.shape
-    dtype = maps.dtype if maps.is_floating_point() else xy.dtype
-    grid = _grid(xy.to(dtype), H, W)  # S,1,N,2
-    m = maps.to(dtype)
-    if valid is not None:
-        vf = valid.to(dtype).unsqueeze(1)  # S,1,H,W
-        m = m * vf  # S,C,H,W
-        support = F.grid_sample(vf, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, 0, 0]  # S,N
-    out = F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, :, 0]  # S,C,N
-    if valid is None:  # every pixel is valid: ok = inside the pixel-centre rectangle
-        x, y = xy[:, 0], xy[:, 1]
-        ok = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)  # S,N
-        return torch.where(ok.unsqueeze(1), out, torch.zeros_like(out)), ok
-    ok = _support_ok(support)  # S,N
-    out = torch.where(ok.unsqueeze(1), out / support.clamp(min=1e-12).unsqueeze(1), torch.zeros_like(out))
-    return out, ok
-
-
 def smooth_blocks(inv: torch.Tensor, max_spread: float) -> torch.Tensor:
     """inv (S,H,W) inverse depth (0 = invalid) -> (S,H-1,W-1) bool: the 2x2 block with top-left
     pixel (y, x) is valid and its inverse depths agree within ``max_spread`` (relative)."""

@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import torch
 
+from .camera import backproject
+
 
 def camera_points(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Back-project a depth map: depth (H,W), K (3,3) -> (H,W,3) camera-frame points."""
     H, W = depth.shape
     y, x = torch.meshgrid(torch.arange(H, dtype=depth.dtype, device=depth.device),
                           torch.arange(W, dtype=depth.dtype, device=depth.device), indexing="ij")
-    Ki = torch.linalg.inv(K.to(torch.float64)).to(depth.dtype)
-    rays = torch.stack([x, y, torch.ones_like(x)], dim=-1) @ Ki.T  # H,W,3
-    return rays * depth.unsqueeze(-1)  # H,W,3
+    return backproject(x, y, depth, K)  # H,W,3
 
 
 def _one_sided_difference(P: torch.Tensor, valid: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:

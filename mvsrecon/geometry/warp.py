@@ -1,15 +1,14 @@
 """Warping source images into a reference view through depth hypotheses (torch, pure).
 
 Conventions: ``K`` (3,3) intrinsics with the top-left pixel centre at (0,0); ``T_rel``
-(4,4) maps reference-camera points to source-camera points (``T_src @ T_ref^-1``, see
-:func:`mvsrecon.geometry.camera.relative_pose`); pixel coordinates are (x, y) = (column, row).
+(4,4) maps reference-camera points to source-camera points (``T_src @ T_ref^-1``); pixel
+coordinates are (x, y) = (column, row).
 
 A reference pixel ``u = (x, y, 1)`` at z-depth ``d`` (inverse depth ``q = 1/d``) lands in the
 source at the homogeneous point ``K_s (R d K_r^-1 u + t)``; dividing by ``d`` gives
 ``a(u) + q b`` with ``a = K_s R K_r^-1 u`` and ``b = K_s t``. :func:`source_rays` computes
 ``a`` and ``b`` once per source, after which any set of (per-pixel) inverse depths projects
-with a multiply-add (:func:`project_inverse_depths`). For a fronto-parallel plane, ``q`` is the
-same for every pixel and the map is the plane homography of :func:`plane_homography`.
+with a multiply-add (:func:`project_inverse_depths`).
 """
 from __future__ import annotations
 
@@ -29,40 +28,6 @@ def resize_intrinsics(K: torch.Tensor, src_size: tuple[int, int], dst_size: tupl
     S = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]],
                      dtype=K.dtype, device=K.device)
     return S @ K
-
-
-def plane_homography(K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
-                     depth: torch.Tensor, normal: torch.Tensor | None = None) -> torch.Tensor:
-    """Homographies induced by planes ``n^T X = d`` in the reference camera frame.
-
-    K_ref (3,3), K_src (3,3), T_rel (4,4) reference-to-source, depth (D,) plane offsets ``d``
-    (> 0), normal (3,) unit plane normal in the reference frame (default (0,0,1): fronto-parallel
-    planes at z-depth ``d``) -> (D,3,3) ``H = K_s (R + t n^T / d) K_r^-1`` mapping reference
-    pixels (homogeneous) to source pixels.
-
-    (Texts that write the plane as ``n^T X + d = 0`` get ``R - t n^T / d``; it is the same map.)
-    """
-    if normal is None:
-        normal = torch.tensor([0.0, 0.0, 1.0], dtype=K_ref.dtype, device=K_ref.device)
-    R, t = T_rel[:3, :3], T_rel[:3, 3]
-    tn = t[:, None] * normal[None, :]  # 3,3
-    M = R.unsqueeze(0) + tn.unsqueeze(0) / depth.reshape(-1, 1, 1)  # D,3,3
-    return K_src @ M @ torch.linalg.inv(K_ref)  # D,3,3
-
-
-def apply_homography(H: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Where the reference pixel grid goes under homographies.
-
-    H (D,3,3), reference size (height, width) -> (D,H,W,2) source pixel coordinates (x, y);
-    points mapped to or behind infinity (third coordinate <= 0) get very large coordinates.
-    """
-    y, x = torch.meshgrid(torch.arange(height, dtype=H.dtype, device=H.device),
-                          torch.arange(width, dtype=H.dtype, device=H.device), indexing="ij")
-    pix = torch.stack([x, y, torch.ones_like(x)]).reshape(3, -1)  # 3,HW
-    p = H @ pix  # D,3,HW
-    w = p[:, 2].clamp(min=1e-12)  # D,HW
-    xy = p[:, :2] / w.unsqueeze(1)  # D,2,HW
-    return xy.permute(0, 2, 1).reshape(-1, height, width, 2)  # D,H,W,2
 
 
 def source_rays(K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
@@ -102,7 +67,7 @@ def grid_rays(a: torch.Tensor, b: torch.Tensor, width: int, height: int) -> tupl
     coordinates in a ``width`` x ``height`` source directly (saves a pass per hypothesis).
 
     a (3,H,W), b (3,) -> (a', b') of the same shapes: :func:`project_inverse_depths` with them
-    gives the coordinates that :func:`pixels_to_grid` would make of the pixel coordinates
+    gives the ``grid_sample(align_corners=True)`` coordinates of the pixel coordinates
     (``x_grid = x * 2/(W-1) - 1``, and as a fraction of the third row: ``(c a_x - a_z) / a_z``).
     """
     cx = 2.0 / max(width - 1, 1)
@@ -127,24 +92,7 @@ def sample_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return out.reshape(C, D, H, W).transpose(0, 1)  # D,C,H,W
 
 
-def pixels_to_grid(xy: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """Pixel coordinates (...,2) in an image of ``width`` x ``height`` -> (...,2) sampling grid
-    in [-1,1] for ``F.grid_sample(..., align_corners=True)`` (pixel centre 0 -> -1, W-1 -> +1)."""
-    scale = xy.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
-    return xy * scale - 1.0
-
-
 def inside_image(xy: torch.Tensor, width: int, height: int, margin: float = 0.0) -> torch.Tensor:
     """(...,2) pixel coordinates -> (...) bool: within ``[margin, W-1-margin] x [margin, H-1-margin]``."""
     x, y = xy[..., 0], xy[..., 1]
     return (x >= margin) & (x <= width - 1 - margin) & (y >= margin) & (y <= height - 1 - margin)
-
-
-def warp_image(image: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Bilinearly sample ``image`` at pixel coordinates.
-
-    image (C,Hs,Ws), xy (D,H,W,2) source pixel coordinates -> (D,C,H,W). Samples outside the
-    image repeat the border (mask them with :func:`inside_image`).
-    """
-    _, Hs, Ws = image.shape
-    return sample_grid(image, pixels_to_grid(xy, Ws, Hs))  # D,C,H,W
