@@ -22,10 +22,9 @@ import torch.nn.functional as F
 
 MAX_SPREAD = 0.05
 """Default relative spread of inverse depth within which the four pixels around a read position
-count as one surface (:func:`sample_depth`). 1 % took the pixels of steep surfaces (a 75-85
-degree slant changes the depth by 1-5 % from pixel to pixel at 320-640 px widths) for depth
-edges, and reading them at a snapped position cost the dynamic check 7 % of the round trips that
-exact depth maps pass; 5 % still keeps a jump of 5 % (a surface in front of another) apart."""
+count as one surface (:func:`sample_depth`): wide enough for steeply slanted surfaces, whose depth
+changes by a few percent from pixel to pixel, narrow enough to keep a 5 % jump (a surface in
+front of another) apart."""
 
 
 class Reprojection(NamedTuple):

@@ -1,7 +1,7 @@
 """Feature pyramid (FPN) of MVSFormer: a 4-level CNN encoder and a top-down decoder.
 
-Both run on channels-last tensors (same shapes, NHWC memory order), which the CPU
-convolution and bilinear-upsampling kernels process about twice as fast at full resolution.
+Both run on channels-last tensors (same shapes, NHWC memory order), the order the CPU
+convolution and bilinear-upsampling kernels process fastest.
 
 The encoder sees the full-resolution image and returns maps at 1, 1/2, 1/4 and 1/8 of its
 size with 8, 16, 32 and 64 channels. The ViT feature is added to the 1/8 map before the

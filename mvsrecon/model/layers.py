@@ -7,9 +7,9 @@ momentum 0.1), as the official code does.
 CPU inference fast path (eval mode, no gradients, float32 on CPU; ``FAST_PATH`` switches it
 off): the blocks call oneDNN directly with the BatchNorm folded into the conv weights and
 the activation fused, so conv, norm and activation are one pass over the output. For the
-3D U-Nets this matters most: with batch 1, PyTorch's own heuristic sends their convs to a
-slow im2col kernel (it tests N*C*D*H > 20480), 5-15x slower than oneDNN on
-channels-last-3d tensors. Results agree with the plain modules to float32 rounding.
+3D U-Nets this matters most: with batch 1, PyTorch's own heuristic sends their convs to its
+slow im2col kernel (it tests N*C*D*H > 20480). Results agree with the plain modules to
+float32 rounding.
 """
 from __future__ import annotations
 

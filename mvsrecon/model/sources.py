@@ -12,13 +12,8 @@ policy         kept per source between stages               extra work per sourc
 ``recompute``  the ViT map only (64 ch at 1/8)              encoder + decoder at stages 2, 3, 4
 =============  ===========================================  =====================================
 
-At 512x640 the stage features are 1.3 (stage 1), 2.6, 5.2 and 10.5 MB per source (float32)
-and the ViT map 1.3 MB. Measured with ``bench/model_forward.py`` (MVSFormer-P, 512x640, AMD
-EPYC, shared machine): CPU seconds per added source (1 thread) 0.74 cache, 0.83 hybrid,
-1.19 recompute; peak RSS with 4 -> 20 sources (2 threads) 724 -> 1090 MB cache (x1.51),
-711 -> 850 MB hybrid (x1.20), 773 -> 781 MB recompute (x1.01). ``recompute`` is the default
-of ``MVSFormer.infer``: memory stays flat for any number of sources, and even so a forward
-costs about a quarter of the official code's time.
+``recompute`` is the default of ``MVSFormer.infer``: memory stays flat for any number of
+sources, at the cost of re-running the encoder and decoder at stages 2-4 (the ViT runs once).
 """
 from __future__ import annotations
 
@@ -54,7 +49,6 @@ class SourceFeatureStore:
         self.amp = amp
         self.kept: dict[tuple[int, int], torch.Tensor] = {}
         self.vit: dict[int, torch.Tensor] = {}
-        self.backbone_passes = 0
 
     def feature(self, i: int, stage: int) -> torch.Tensor:
         kept = self.kept.pop((i, stage), None)
@@ -66,7 +60,6 @@ class SourceFeatureStore:
             levels, vit = self.net.encode(image, vit=self.vit.get(i))  # levels ; B,64,H/8,W/8
             feats = self.net.decode(levels, wanted)  # {stage: B,C_s,h_s,w_s}
         del image, levels
-        self.backbone_passes += 1
         if self.keep_vit and stage < 4:
             self.vit[i] = vit
         elif stage == 4:
