@@ -10,11 +10,13 @@ entry for every module of the official ``state_dict()`` and no other, which
 
 Official checkpoints (``best.pth``, entry ``state_dict``) were saved from a
 DistributedDataParallel wrapper; ``load_official_state_dict`` drops the ``module.`` prefix
-as the official test script does.
+as the official test script does and checks the result against the variant's manifest
+(:func:`verify_state_dict`, the one checkpoint check).
 """
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 from typing import Mapping
 
 import torch
@@ -134,7 +136,7 @@ def _dino_table() -> dict[str, str]:
 
 @lru_cache(maxsize=None)
 def _tables(variant: str) -> tuple[dict[str, str], dict[str, str]]:
-    table = _twins_table() if variant == "mvsformer" else _dino_table()
+    table = _twins_table() if VARIANTS[variant].vit == "twins" else _dino_table()
     inverse = {v: k for k, v in table.items()}
     if len(inverse) != len(table):
         raise AssertionError("the key table is not one-to-one")
@@ -171,57 +173,36 @@ def _listing(keys: list[str], limit: int = 12) -> str:
 
 
 def strip_ddp_prefix(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Drop the DistributedDataParallel ``module.`` prefix (``key.replace('module.', '')`` as official test.py)."""
-    return {k.replace("module.", ""): v for k, v in state_dict.items()}
+    """Drop the DistributedDataParallel ``module.`` prefix of every key that has one."""
+    return {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
 
 
-def _map_key(key: str, table: Mapping[str, str]) -> str | None:
-    module, _, leaf = key.rpartition(".")
-    return f"{table[module]}.{leaf}" if module in table else None
-
-
-def check_official_state_dict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor],
-                              source: str | None = None) -> dict[str, torch.Tensor]:
-    """Validate an official state dict against ``model`` and return it under our names.
-
-    Raises WeightsError naming every unexpected key, missing key and shape mismatch (by
-    their official names).
-    """
-    variant = model.config.name  # type: ignore[attr-defined]
-    table, inverse = _tables(variant)
-    sd = strip_ddp_prefix(state_dict)
-    expected = model.state_dict()
-    mapped: dict[str, torch.Tensor] = {}
-    unexpected = []
-    for key, value in sd.items():
-        ours = _map_key(key, table)
-        if ours is None or ours not in expected:
-            unexpected.append(key)
-        else:
-            mapped[ours] = value
-    missing = [_map_key(k, inverse) or k for k in expected if k not in mapped]
-    mismatched = [f"{_map_key(k, inverse)} (checkpoint {tuple(v.shape)}, model {tuple(expected[k].shape)})"
-                  for k, v in mapped.items() if tuple(v.shape) != tuple(expected[k].shape)]
-    problems = []
-    if unexpected:
-        problems.append(f"unexpected keys ({len(unexpected)}): {_listing(unexpected)}")
-    if missing:
-        problems.append(f"missing keys ({len(missing)}): {_listing(missing)}")
-    if mismatched:
-        problems.append(f"shape mismatches ({len(mismatched)}): {_listing(mismatched)}")
-    if problems:
-        other = next(v for v in VARIANTS if v != variant)
-        hint = "use a checkpoint of the official " + VARIANTS[variant].official_class.rsplit(".", 1)[-1]
-        if unexpected and all(_map_key(k, _tables(other)[0]) for k in sd):
-            hint = f"these keys belong to the {other} variant: build the model with variant={other!r}"
-        raise WeightsError(f"checkpoint does not match the {variant} network: " + "; ".join(problems),
-                           path=source, fix=hint)
-    return mapped
+def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | Path | None = None) -> None:
+    """Raise WeightsError naming every missing, unexpected, reshaped or wrong-dtype key (official
+    names, no prefix) of ``sd`` against the variant's manifest."""
+    variant, manifest = get_variant(variant).name, get_variant(variant).manifest()
+    missing = [k for k in manifest if k not in sd]
+    unexpected = [k for k in sd if k not in manifest]
+    reshaped = [f"{k} {tuple(sd[k].shape)} (expected {manifest[k][0]})" for k in manifest
+                if k in sd and tuple(sd[k].shape) != manifest[k][0]]
+    wrong_dtype = [f"{k} {sd[k].dtype} (expected {manifest[k][1]})" for k in manifest
+                   if k in sd and sd[k].dtype.is_floating_point != manifest[k][1].is_floating_point]
+    if missing or unexpected or reshaped or wrong_dtype:
+        parts = [f"{len(items)} {label}: {_listing(items, 8)}" for label, items in (
+            ("missing", missing), ("unexpected", unexpected), ("wrong shape", reshaped), ("wrong dtype", wrong_dtype))
+            if items]
+        other = ", ".join(v for v in VARIANTS if v != variant)
+        raise WeightsError(f"checkpoint does not match the {variant} network — " + "; ".join(parts), path,
+                           f"check the variant (the other one is {other}) and that the file is an official "
+                           "MVSFormer checkpoint or one exported by `mvsrecon train`")
 
 
 def load_official_state_dict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor],
-                             source: str | None = None) -> torch.nn.Module:
-    """Load official MVSFormer weights (strict): every key, shape and count must match, else WeightsError."""
-    mapped = check_official_state_dict(model, state_dict, source)
-    model.load_state_dict(mapped, strict=True)
+                             source: str | Path | None = None) -> torch.nn.Module:
+    """Load official MVSFormer weights (``module.`` prefixes dropped) strictly: every key, shape
+    and dtype kind must match the model's variant, else WeightsError."""
+    variant = model.config.name  # type: ignore[attr-defined]
+    sd = strip_ddp_prefix(state_dict)
+    verify_state_dict(sd, variant, source)
+    model.load_state_dict(official_to_ours(sd, variant), strict=True)
     return model

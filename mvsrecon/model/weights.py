@@ -30,6 +30,7 @@ import torch
 from ..errors import WeightsError
 from ..io.atomic import atomic_path, write_json_atomic
 from ..utils.files import sha256_file
+from .keymap import strip_ddp_prefix, verify_state_dict
 from .variants import VARIANTS, get_variant
 
 
@@ -89,7 +90,7 @@ def extract_state_dict(obj: Any, path: str | Path | None = None) -> dict[str, to
     if not isinstance(obj, Mapping) or not _is_tensor_dict(obj):
         raise WeightsError("checkpoint holds no state dict of tensors", path,
                            "pass an MVSFormer checkpoint (a dict of tensors, possibly under 'state_dict')")
-    return {k.replace("module.", "", 1) if k.startswith("module.") else k: v for k, v in obj.items()}
+    return strip_ddp_prefix(obj)
 
 
 def _is_tensor_dict(obj: Mapping) -> bool:
@@ -97,30 +98,6 @@ def _is_tensor_dict(obj: Mapping) -> bool:
 
 
 # ----------------------------------------------------------------------------- verification
-
-
-def verify_state_dict(sd: Mapping[str, torch.Tensor], variant: str, path: str | Path | None = None) -> None:
-    """Raise WeightsError listing every missing, unexpected or reshaped key for ``variant``."""
-    variant, manifest = get_variant(variant).name, get_variant(variant).manifest()
-    missing = [k for k in manifest if k not in sd]
-    unexpected = [k for k in sd if k not in manifest]
-    reshaped = [f"{k} {tuple(sd[k].shape)} (expected {manifest[k][0]})" for k in manifest
-                if k in sd and tuple(sd[k].shape) != manifest[k][0]]
-    wrong_dtype = [f"{k} {sd[k].dtype} (expected {manifest[k][1]})" for k in manifest
-                   if k in sd and sd[k].dtype.is_floating_point != manifest[k][1].is_floating_point]
-    if missing or unexpected or reshaped or wrong_dtype:
-        parts = []
-        for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", reshaped),
-                             ("wrong dtype", wrong_dtype)):
-            if items:
-                shown = ", ".join(items[:8]) + (f", … (+{len(items) - 8})" if len(items) > 8 else "")
-                parts.append(f"{len(items)} {label}: {shown}")
-        other = [v for v in VARIANTS if v != variant]
-        raise WeightsError(
-            f"checkpoint does not match the {variant} network — " + "; ".join(parts),
-            path, f"check --variant (the other variant is {', '.join(other)}) and that the file is an official "
-                  "MVSFormer checkpoint or one exported by `mvsrecon train`",
-        )
 
 
 # ----------------------------------------------------------------------------- install
@@ -219,9 +196,5 @@ def load_mvsformer(variant: str, *, path: str | Path | None = None, home: str | 
             raise WeightsError(f"no {variant} weights are installed", weights_dir(home),
                                f"run `mvsrecon weights import FILE --variant {variant}` "
                                f"(file from the {info.release}), or use --estimator planesweep")
-    sd = read_checkpoint(path)
-    model = build_mvsformer(variant)
-    verify_state_dict(sd, variant, path)
-    load_official_state_dict(model, sd)
-    return model.to(device).eval()
+    return load_official_state_dict(build_mvsformer(variant), read_checkpoint(path), path).to(device).eval()
 

@@ -95,7 +95,7 @@ def initial_state_dict(path: str | Path, model: torch.nn.Module) -> tuple[dict[s
     'module.' prefix) or a training checkpoint of ours (which also carries the optimiser
     state, as the official BlendedMVS fine-tune reuses the DTU run's).
     """
-    from ..model.keymap import check_official_state_dict
+    from ..model.keymap import official_to_ours, verify_state_dict
     from ..model.weights import read_checkpoint
 
     path = Path(path)
@@ -109,4 +109,5 @@ def initial_state_dict(path: str | Path, model: torch.nn.Module) -> tuple[dict[s
                                "set variant to match the checkpoint")
         return state["model"], state["optimizer"]
     sd = read_checkpoint(path)
-    return check_official_state_dict(model, sd, str(path)), None
+    verify_state_dict(sd, model.config.name, path)
+    return official_to_ours(sd, model.config.name), None
