@@ -25,9 +25,11 @@ def test_reflection_is_never_returned():
 
 
 def test_align_cameras_by_name():
-    a = {"x": np.zeros(3), "y": np.array([1.0, 0, 0]), "z": np.array([0, 1.0, 0]), "only_a": np.ones(3)}
-    b = {k: v * 3 for k, v in a.items() if k != "only_a"}
+    a = {"x": np.zeros(3), "y": np.array([1.0, 0, 0]), "z": np.array([0, 1.0, 0]), "w": np.array([0, 0, 2.0]),
+         "only_a": np.ones(3)}
+    R0 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    b = {k: 3 * R0 @ a[k] + 1.0 for k in ("w", "z", "y", "x")}  # another order: matched by name, not position
     s, R, t, names = align_cameras(a, b)
-    assert names == ["x", "y", "z"] and np.isclose(s, 3) and np.allclose(R, np.eye(3)) and np.allclose(t, 0)
+    assert names == ["w", "x", "y", "z"] and np.isclose(s, 3) and np.allclose(R, R0) and np.allclose(t, 1.0)
     with pytest.raises(InputError, match="at least 3"):
         align_cameras({"x": np.zeros(3)}, b)

@@ -1,6 +1,8 @@
 """Hand-checked numbers for the pure pieces of the network."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from mvsrecon.model.cost_volume import projection_4x4, warp_grid
@@ -52,12 +54,15 @@ def test_warp_grid_of_the_reference_onto_itself_is_the_identity():
 
 
 def test_warp_grid_follows_a_sideways_baseline():
-    """A source shifted by b along x sees a point at depth z shifted by -f b / z pixels."""
+    """A source shifted by b along the reference's x sees a point at depth z shifted by -f b / z pixels
+    (the reference is rotated and moved in the world, so that a wrong composition order fails)."""
     K = torch.tensor([[40.0, 0, 20.0], [0, 40.0, 10.0], [0, 0, 1]])
-    src_T = torch.eye(4)
-    src_T[0, 3] = -0.1  # camera at x = +0.1
-    ref = projection_4x4(make_proj(K, torch.eye(4)))
-    src = projection_4x4(make_proj(K, src_T))
+    c, s = math.cos(0.5), math.sin(0.5)
+    ref_T = torch.tensor([[c, 0, s, 0.2], [0, 1, 0, -0.3], [-s, 0, c, 0.4], [0, 0, 0, 1]])
+    shift = torch.eye(4)
+    shift[0, 3] = -0.1  # camera at x = +0.1 of the reference's frame
+    ref = projection_4x4(make_proj(K, ref_T))
+    src = projection_4x4(make_proj(K, shift @ ref_T))
     grid = warp_grid(src, torch.inverse(ref), torch.full((1, 1, 21, 41), 2.0), 21, 41).reshape(1, 21, 41, 2)
     x_src = (grid[0, 10, 20, 0] + 1) * 20  # back to pixels
     torch.testing.assert_close(x_src, torch.tensor(20.0 - 40 * 0.1 / 2.0), atol=1e-4, rtol=0)

@@ -12,6 +12,7 @@ import torch
 
 from ..eval.metrics import add_sums, depth_error_sums, finish_depth_metrics
 from ..model import make_proj, normalize_image
+from ..utils.device import resolve_device
 from .datasets import TrainingSet
 
 
@@ -20,6 +21,7 @@ def evaluate_depth(model: torch.nn.Module, ds: TrainingSet, *, num_src: int = 2,
                    rel_thresholds: tuple[float, ...] = (0.02, 0.05, 0.1), device: str | torch.device = "cpu"
                    ) -> dict[str, float | None]:
     """Metrics over the first ``max_samples`` samples (all by default); the model is left in its mode."""
+    device = resolve_device(device)
     was_training = model.training
     model.eval()
     sums = []
