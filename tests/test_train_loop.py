@@ -12,14 +12,14 @@ import torch
 
 from mvsrecon.geometry.camera import backproject
 from mvsrecon.io.pfm import read_pfm
-from mvsrecon.model import load_official_state_dict
+from mvsrecon.model import build_mvsformer, load_official_state_dict
 from mvsrecon.model.weights import import_weights, read_checkpoint
 from mvsrecon.stage import read_marker
 from mvsrecon.train import TrainingError, TrainOptions, load_config, train
 from mvsrecon.train.batch import BatchSource
 from mvsrecon.train.checkpoint import load_training_state
 from mvsrecon.train.evaluate import evaluate_depth
-from mvsrecon.train.loop import build_model, build_training_set
+from mvsrecon.train.loop import build_training_set
 from mvsrecon.train.sampler import MultiScaleSampler
 from mvsrecon.train.schedule import WarmupCosine
 
@@ -76,7 +76,8 @@ def test_train_resume_export_and_infer(scene, tmp_path):
 
     # the trained model's depth error on the scene beats the initial one
     ds = build_training_set(conf)
-    model = build_model(conf)
+    torch.manual_seed(conf.seed)  # the run's initial weights
+    model = build_mvsformer(conf.variant)
     before = evaluate_depth(model, ds)
     load_official_state_dict(model, read_checkpoint(second.model))
     after = evaluate_depth(model, ds)

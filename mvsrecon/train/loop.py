@@ -183,13 +183,6 @@ def build_training_set(config: TrainConfig) -> TrainingSet:
                              interval_scale=d.interval_scale)
 
 
-def build_model(config: TrainConfig) -> torch.nn.Module:
-    """The variant after ``torch.manual_seed(config.seed)`` (the same initial weights every time; the
-    global generator then drives stochastic depth, and its state goes into every checkpoint)."""
-    torch.manual_seed(config.seed)
-    return build_mvsformer(config.variant)
-
-
 # ----------------------------------------------------------------------------- train
 
 def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, options: TrainOptions | None = None,
@@ -222,7 +215,8 @@ def _train(config: TrainConfig, run_dir: Path, resume_from: Path | None, options
     total = config.max_steps or config.epochs * sampler.steps_per_epoch
     source = BatchSource(ds, sampler, config.data, config.augment, config.seed)
 
-    model = build_model(config)
+    torch.manual_seed(config.seed)  # the same initial weights every time; the generator then drives stochastic
+    model = build_mvsformer(config.variant)  # depth, and train() gives the caller's state back
     init_optimizer_state = None
     if config.init_weights and resume_from is None:
         sd, init_optimizer_state = initial_state_dict(config.init_weights, model)
