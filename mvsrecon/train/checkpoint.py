@@ -2,7 +2,7 @@
 
 A run folder::
 
-    RUN/config.json              the TrainConfig (and its hash) the run was started with
+    RUN/stage.json               the stage marker: the TrainConfig, its hash and the TrainSummary
     RUN/log.csv                  one row per optimiser step
     RUN/checkpoints/last.pt      latest resumable state (always kept)
     RUN/checkpoints/step_NNNNNNN.pt   periodic copies (the newest ``keep_checkpoints``)
@@ -24,7 +24,6 @@ import torch
 from ..errors import WeightsError
 from ..io.atomic import atomic_path
 from ..model.keymap import ours_to_official
-from ..model.mvsformer import variant_config
 
 FORMAT = "mvsrecon-train/1"
 
@@ -85,9 +84,8 @@ def official_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def export_model(path: str | Path, model: torch.nn.Module, *, step: int, epoch: int) -> Path:
     """Write ``{'state_dict': official keys, ...}`` like the official best.pth (no ``module.`` prefix)."""
-    variant = model.config.name
     return _save({"state_dict": official_state_dict(model), "epoch": int(epoch), "step": int(step),
-                  "variant": variant, "arch": variant_config(variant).official_class}, Path(path))
+                  "variant": model.config.name, "arch": model.config.official_class}, Path(path))
 
 
 def initial_state_dict(path: str | Path, model: torch.nn.Module) -> tuple[dict[str, torch.Tensor], dict | None]:
@@ -97,7 +95,7 @@ def initial_state_dict(path: str | Path, model: torch.nn.Module) -> tuple[dict[s
     'module.' prefix) or a training checkpoint of ours (which also carries the optimiser
     state, as the official BlendedMVS fine-tune reuses the DTU run's).
     """
-    from ..model.keymap import check_official_state_dict
+    from ..model.keymap import official_to_ours, verify_state_dict
     from ..model.weights import read_checkpoint
 
     path = Path(path)
@@ -111,4 +109,5 @@ def initial_state_dict(path: str | Path, model: torch.nn.Module) -> tuple[dict[s
                                "set variant to match the checkpoint")
         return state["model"], state["optimizer"]
     sd = read_checkpoint(path)
-    return check_official_state_dict(model, sd, str(path)), None
+    verify_state_dict(sd, model.config.name, path)
+    return official_to_ours(sd, model.config.name), None

@@ -2,7 +2,7 @@
 
 ``TrainConfig`` determines what a run computes (it is hashed into the run folder, and a
 resume must use the same one); ``TrainOptions`` holds what does not change the recipe
-(device, autocast, workers, progress, where to stop this session).
+(device, autocast, workers, threads, where to stop this session).
 
 Presets reproduce the official MVSFormer configs (``configs/config_mvsformer.json``,
 ``config_mvsformer-p.json``, ``config_mvsformer_blendmvs.json``); ``synthetic`` is a tiny
@@ -156,9 +156,9 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise InputError for values that cannot work."""
-        from ..model.mvsformer import variant_config
+        from ..model.variants import get_variant
 
-        self.variant = variant_config(self.variant).name
+        get_variant(self.variant)
         d, s, o = self.data, self.scales, self.optim
         if d.kind not in DATASET_KINDS:
             raise InputError(f"unknown dataset kind {d.kind!r}", fix=f"use one of: {', '.join(DATASET_KINDS)}")
@@ -196,15 +196,13 @@ class TrainOptions:
     """Run options that do not change the recipe (not hashed; may differ between a run and its resume)."""
 
     device: str = "auto"
-    """auto (CUDA when present), cpu or cuda."""
+    """auto (CUDA when present), cpu, cuda or cuda:N."""
     amp: str | None = None
     """bf16 or fp16 autocast (fp16 with a gradient scaler); None: float32."""
     workers: int = 0
     """Data-loading worker processes (0: load in the main process)."""
     threads: int | None = None
     """CPU threads for torch (None: torch's default)."""
-    progress: bool = True
-    """Show the rich progress bar."""
     stop_at_step: int | None = None
     """End this session after this step (checkpointed, resumable with --resume)."""
     tensorboard: bool = True
@@ -321,6 +319,9 @@ def load_config(spec: str | Path | Mapping[str, Any] | None = None,
     items = overrides.items() if isinstance(overrides, Mapping) else [parse_override(o) for o in overrides or []]
     for key, value in items:
         _set_dotted(conf, key, value)
+    from ..model.variants import get_variant
+
+    conf["variant"] = get_variant(conf["variant"]).name  # one spelling per variant, so one config hash
     config = config_from_dict(conf)
     config.validate()
     return config
