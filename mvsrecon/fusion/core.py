@@ -7,11 +7,9 @@ read its depth robustly, project back; see :mod:`mvsrecon.geometry.consistency`)
 dynamic or static check. A kept pixel becomes the mean of the reference's 3D point and the
 agreeing sources' points; its colour, normal (rotated to world) and confidence are the means
 over the same views (read at the nearest pixel of each source), and its visibility is the
-reference plus the agreeing sources.
-
-Two backends make the same points (up to float rounding at a threshold): on the CPU the
-compiled kernels (:mod:`.kernel_backend`), on any torch device (CUDA) tensor operations
-(:mod:`.torch_backend`). :func:`fuse_scene`, the entry point, runs either over the views.
+reference plus the agreeing sources. :func:`fuse_scene` runs one of two backends that make the
+same points (up to float rounding at a threshold): compiled CPU kernels
+(:mod:`.kernel_backend`) or torch on any device (:mod:`.torch_backend`).
 
 Duplicates: a kept pixel marks the source pixels it agreed with as *fused* (by default the
 pixels each agreeing depth was interpolated from, ``mark_radius``), and fused pixels are not
@@ -154,12 +152,9 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
         tv = time.perf_counter()
         view = scene.views[r]
         sources = [int(s) for s, _ in view.sources if int(s) in have_set and int(s) != r][:conf.num_src]
-        if backend == "kernels":
-            part, (n_valid, n_conf, n_cand, kept_here) = kernel_backend.fuse_reference(conf, scene, r, sources,
-                                                                                       store, marks, chunk)
-        else:
-            part, (n_valid, n_conf, n_cand, kept_here) = torch_backend.fuse_reference(
-                conf, scene, r, sources, store, marks, dev, dtype, want_normals, chunk)
+        part, (n_valid, n_conf, n_cand, kept_here) = (
+            kernel_backend.fuse_reference(conf, scene, r, sources, store, marks, chunk) if backend == "kernels"
+            else torch_backend.fuse_reference(conf, scene, r, sources, store, marks, dev, dtype, want_normals, chunk))
         parts += part
         marks.drop(r)
         summary.views += 1

@@ -1,6 +1,5 @@
-"""The compiled-kernel backend of fusion (CPU): per reference, :func:`.kernels.fuse_pixels` over
-its candidate pixels in chunks, the sources read in place from the slots of a
-:class:`~.workspace.ViewBank`, then :func:`.kernels.emit_points` into point records."""
+"""The compiled-kernel backend of fusion (CPU): :func:`.kernels.fuse_pixels` over a reference's
+pixels in chunks, the views in a ``ViewBank``, then :func:`.kernels.emit_points` into points."""
 from __future__ import annotations
 
 import numpy as np

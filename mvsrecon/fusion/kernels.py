@@ -1,14 +1,12 @@
-"""Compiled CPU kernels of depth-map fusion (numba).
+"""Compiled CPU kernels of depth-map fusion (numba), cached on disk.
 
-:func:`fuse_pixels` does in one pass what the torch backend (:mod:`.torch_backend`) does one
-tensor operation (one pass over memory) at a time, with the same arithmetic in float64 registers:
-per reference pixel, the round trip through every source, the dynamic or static check, and for a
-kept pixel the means of position, colour, confidence and normal and the marks on the source
-pixels it consumed; parallel over blocks of reference pixels, the sources read in place from the
-slot banks of a :class:`~mvsrecon.fusion.workspace.ViewBank`. Arguments come in named tuples, so
-that a swapped one fails to compile or reads by name, never silently by position.
-:func:`round_trip` exposes the per-pair round trip (for tests against ``reproject``). Compiled on
-first use and cached on disk; :func:`warm_up` pays numba's start-up up front.
+:func:`fuse_pixels` does in one pass what the torch backend does one tensor operation (one pass
+over memory) at a time, with the same arithmetic in float64 registers: per reference pixel, the
+round trip through every source, the check, and for a kept pixel the means and the marks on the
+source pixels it consumed; parallel over blocks of pixels, the sources read in place from the
+banks of a :class:`~mvsrecon.fusion.workspace.ViewBank`. Arguments come in named tuples, so that
+a swapped one fails to compile, never passes silently. :func:`round_trip`: the per-pair round
+trip alone (for tests against ``reproject``).
 """
 from __future__ import annotations
 

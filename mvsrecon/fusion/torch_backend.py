@@ -1,6 +1,5 @@
-"""The torch backend of fusion (any device; the CUDA path): per reference, the candidate pixels'
-round trips through its sources (:func:`~mvsrecon.geometry.consistency.reproject`) batched over
-the sources and chunked over pixels, over the views of a :class:`~.workspace.MapCache`."""
+"""The torch backend of fusion (any device): :func:`~mvsrecon.geometry.consistency.reproject`
+batched over a reference's sources and chunked over its pixels, the views in a ``MapCache``."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,4 @@
-"""Fusion's types: its options, the fused cloud, what a run did and the fused-pixel marks kept
-across references."""
+"""Fusion's types: its options, the fused cloud, what a run did, the marks kept across references."""
 from __future__ import annotations
 
 from dataclasses import dataclass
