@@ -46,7 +46,6 @@ def child(args) -> None:
         t0, c0 = time.perf_counter(), time.process_time()
         pycolmap.stereo_fusion(str(out), str(ws), input_type=args.input_type, output_type="PLY", options=opts)
     else:
-        import torch
 
         from mvsrecon.fusion import run_fusion
 

@@ -3,7 +3,7 @@ import numpy as np
 
 from mvsrecon.eval.align import align_points, model_centers
 from mvsrecon.eval.ground_truth import depth_from_mesh
-from mvsrecon.io.colmap_model import write_colmap_model
+from mvsrecon.scene.colmap import write_colmap_model
 from mvsrecon.scene.model import Scene, View
 
 

@@ -8,8 +8,8 @@ import pytest
 pycolmap = pytest.importorskip("pycolmap")
 
 from mvsrecon.errors import FormatError, WorkspaceError  # noqa: E402
-from mvsrecon.io.colmap_model import (read_colmap_model, reconstruction_from_scene,  # noqa: E402
-                                      scene_from_reconstruction, write_colmap_model)
+from mvsrecon.io.colmap_model import read_colmap_model  # noqa: E402
+from mvsrecon.scene.colmap import reconstruction_from_scene, scene_from_reconstruction, write_colmap_model  # noqa: E402
 from mvsrecon.io.images import write_image  # noqa: E402
 from mvsrecon.scene.model import Scene, View  # noqa: E402
 

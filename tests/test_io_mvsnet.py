@@ -8,9 +8,9 @@ from PIL import Image
 
 from mvsrecon.errors import FormatError, InputError, WorkspaceError
 from mvsrecon.io.images import read_image, write_image
-from mvsrecon.io.mvsnet import (MvsnetCam, load_mvsnet_scene, read_cam_file, read_pair_file,
-                                save_mvsnet_scene, write_cam_file, write_pair_file)
+from mvsrecon.io.mvsnet import MvsnetCam, read_cam_file, read_pair_file, write_cam_file, write_pair_file
 from mvsrecon.scene.model import Scene, View
+from mvsrecon.scene.mvsnet import load_mvsnet_scene, save_mvsnet_scene, view_cam
 
 
 def _pose(angle: float, t) -> np.ndarray:
@@ -59,7 +59,7 @@ def test_depth_range_conventions(tmp_path):
         (tmp_path / "c.txt").write_text(base + depth_line + "\n")
         assert read_cam_file(tmp_path / "c.txt").depth_range() == pytest.approx(expected)
     view = View("a", "a.png", 4, 4, np.eye(3), np.eye(4), depth_range=(1.0, 3.0))
-    cam = MvsnetCam.from_view(view, depth_num=5)
+    cam = view_cam(view, depth_num=5)
     assert cam.depth_interval == 0.5 and cam.depth_max == 3.0 and cam.depth_num == 5
 
 

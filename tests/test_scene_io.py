@@ -7,7 +7,7 @@ import pytest
 
 from mvsrecon.errors import FormatError, InputError, WorkspaceError
 from mvsrecon.io.images import write_image
-from mvsrecon.io.mvsnet import save_mvsnet_scene
+from mvsrecon.scene.mvsnet import save_mvsnet_scene
 from mvsrecon.scene.io import load_scene, load_scene_json, save_scene_json
 from mvsrecon.scene.model import Scene, View
 
@@ -98,7 +98,7 @@ def test_load_scene_dispatch(tmp_path):
     assert [v.name for v in mvs.views] == ["v0.png", "v1.png", "v2.png"]
     assert mvs.views[0].sources == scene.views[0].sources
 
-    from mvsrecon.io.colmap_model import write_colmap_model
+    from mvsrecon.scene.colmap import write_colmap_model
     write_colmap_model(scene, tmp_path / "sparse")
     with pytest.raises(InputError, match="needs the folder of its images"):
         load_scene(tmp_path / "sparse")

@@ -85,7 +85,7 @@ def test_layout_marker_and_summary(sfm_out):
 
 
 def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
-    from mvsrecon.io.mvsnet import load_mvsnet_scene
+    from mvsrecon.scene.mvsnet import load_mvsnet_scene
     from mvsrecon.io.pfm import read_pfm
     from mvsrecon.scene.importer import import_workspace
 

@@ -71,7 +71,7 @@ def gt_depth_workspace(synthetic_dir: str | Path, out: str | Path, *, noise: flo
             write_colmap_array(out / "stereo" / "depth_maps" / f"{v.name}.geometric.bin", noisy)
             write_colmap_array(out / "stereo" / "normal_maps" / f"{v.name}.geometric.bin", n_cam)
     if colmap:
-        from ..io.colmap_model import write_colmap_model
+        from ..scene.colmap import write_colmap_model
 
         shutil.copytree(src / "images", out / "images", dirs_exist_ok=True)
         # COLMAP's MVS code lifts pixel (col, row) through K as is, i.e. it treats integer pixel

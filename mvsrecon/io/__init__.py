@@ -8,13 +8,11 @@ from __future__ import annotations
 from .atomic import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
 from .colmap_dense import read_colmap_array, write_colmap_array
 from .images import IMAGE_EXTENSIONS, image_size, list_images, read_image, write_image
-from .mvsnet import (MvsnetCam, load_mvsnet_scene, read_cam_file, read_pair_file, save_mvsnet_scene,
-                     write_cam_file, write_pair_file)
+from .mvsnet import MvsnetCam, read_cam_file, read_pair_file, write_cam_file, write_pair_file
 from .pfm import read_pfm, write_pfm
 from .ply import read_ply, write_mesh_ply, write_ply
 
-_COLMAP_MODEL = ("read_colmap_model", "scene_from_reconstruction", "write_colmap_model",
-                 "reconstruction_from_scene")
+_COLMAP_MODEL = ("read_colmap_model", "write_reconstruction")
 
 
 def __getattr__(name: str):
@@ -29,8 +27,7 @@ __all__ = [
     "atomic_path", "write_bytes_atomic", "write_json_atomic", "write_text_atomic",
     "read_colmap_array", "write_colmap_array",
     "IMAGE_EXTENSIONS", "image_size", "list_images", "read_image", "write_image",
-    "MvsnetCam", "load_mvsnet_scene", "read_cam_file", "read_pair_file", "save_mvsnet_scene",
-    "write_cam_file", "write_pair_file",
+    "MvsnetCam", "read_cam_file", "read_pair_file", "write_cam_file", "write_pair_file",
     "read_pfm", "write_pfm",
     "read_ply", "write_mesh_ply", "write_ply",
     *_COLMAP_MODEL,

@@ -348,7 +348,7 @@ def write_colmap_workspace(out: Path, scene: Scene, names: list[str], cache: Ima
     and the images at the depth maps' size.
     """
     from ..io.atomic import write_text_atomic
-    from ..io.colmap_model import write_colmap_model
+    from ..scene.colmap import write_colmap_model
     from ..io.images import write_image
 
     write_text_atomic(out / "stereo" / "fusion.cfg", "".join(f"{n}\n" for n in names))

@@ -205,8 +205,9 @@ def import_workspace(path: str | Path, *, undistort_dir: str | Path | None = Non
     COLMAP scenes carry the sparse points (for :func:`mvsrecon.scene.prepare.prepare_scene`),
     MVSNet scenes their depth ranges and source views.
     """
-    from ..io.colmap_model import read_colmap_model, scene_from_reconstruction  # noqa: PLC0415
-    from ..io.mvsnet import load_mvsnet_scene  # noqa: PLC0415
+    from ..io.colmap_model import read_colmap_model  # noqa: PLC0415
+    from .colmap import scene_from_reconstruction  # noqa: PLC0415
+    from .mvsnet import load_mvsnet_scene  # noqa: PLC0415
     from ..sfm.colmap import needs_undistortion  # noqa: PLC0415
 
     ws = find_workspace(path)

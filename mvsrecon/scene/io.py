@@ -45,10 +45,11 @@ def load_scene(path: str | Path, image_dir: str | Path | None = None) -> Scene:
         raise WorkspaceError("not a scene file (expected a .json written by mvsrecon)", path,
                              "pass an MVSNet folder, a COLMAP sparse model folder or a scene.json")
     if (path / "cams").is_dir() and (path / "pair.txt").is_file():
-        from ..io.mvsnet import load_mvsnet_scene  # noqa: PLC0415
+        from .mvsnet import load_mvsnet_scene  # noqa: PLC0415
 
         return load_mvsnet_scene(path)
-    from ..io.colmap_model import model_format, read_colmap_model, scene_from_reconstruction  # noqa: PLC0415
+    from ..io.colmap_model import model_format, read_colmap_model  # noqa: PLC0415
+    from .colmap import scene_from_reconstruction  # noqa: PLC0415
 
     if model_format(path):
         if image_dir is None:

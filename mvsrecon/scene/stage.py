@@ -14,9 +14,9 @@ from typing import Any
 
 from ..config import to_dict
 from ..errors import InputError
-from ..io.mvsnet import save_mvsnet_scene
+from .mvsnet import save_mvsnet_scene
 from ..stage import Progress, check_stage, emit, write_marker
-from ..utils.steps import Steps
+from ..stage import Steps
 from .importer import find_workspace, import_workspace, workspace_fingerprint
 from .prepare import PrepareConfig, prepare_scene
 

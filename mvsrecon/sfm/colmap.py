@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from ..errors import InputError, SfMError
-from .config import SfMConfig, load_pycolmap
+from ..utils.lazy import import_pycolmap
+from .config import SfMConfig
 from .intake import ImageSet, name_list
 
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -42,7 +43,7 @@ def colmap_log(log_dir: str | Path) -> Iterator[Path]:
     glog keeps writing to that file after the block (it cannot be pointed back to no file);
     only the terminal settings are restored.
     """
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     logging = pycolmap.logging
@@ -108,7 +109,7 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
     Resumes a partial database: images whose features are there are skipped (COLMAP's own
     check), after :func:`repair_database` removed what an interruption left half-written.
     """
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     repair_database(database)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = conf.camera_model
@@ -133,7 +134,7 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
 
 def match_features(database: str | Path, conf: SfMConfig) -> None:
     """Match the database's images (exhaustive or sequential) and verify the pairs geometrically."""
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = conf.threads
     verification = pycolmap.TwoViewGeometryOptions()
@@ -169,7 +170,7 @@ class DatabaseReport:
 
 def read_database_report(database: str | Path) -> DatabaseReport:
     """Summarise the features, cameras and verified pairs of a COLMAP database."""
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     db = pycolmap.Database.open(str(database))
     try:
         names = {im.image_id: im.name for im in db.read_all_images()}
@@ -217,7 +218,7 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
 
     Raises SfMError (saying which images matched) when no model of at least two images results.
     """
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     attempts: list[dict] = []
     best, num_models = None, 0
 
@@ -301,7 +302,7 @@ def undistort(sparse_dir: str | Path, image_dir: str | Path, out_dir: str | Path
     ``out_dir`` gets ``images/`` (undistorted photos), ``sparse/`` (PINHOLE cameras) and
     ``stereo/`` (COLMAP's patch-match config files and empty map folders).
     """
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = max_image_size
     pycolmap.undistort_images(Path(out_dir), Path(sparse_dir), Path(image_dir), output_type="COLMAP",
@@ -350,7 +351,7 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
                   max_image_size=conf.undistort_max_image_size, num_threads=conf.threads)
         emit("undistorting", "end")
         report = read_database_report(database)
-    pycolmap = load_pycolmap()
+    pycolmap = import_pycolmap()
     return {**stats, "verified_pairs": len(report.verified_pairs), "cameras_with_exif_focal": report.cameras_with_prior,
             "mapping_attempts": mapping.attempts, "models": mapping.num_models,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),

@@ -5,16 +5,10 @@ from dataclasses import dataclass
 
 from ..config import to_dict
 from ..errors import InputError
+from ..utils.lazy import import_pycolmap
 
 MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
-
-
-def load_pycolmap():
-    """The pycolmap module, imported on first use (keeps `import mvsrecon` and `mvsrecon --help` fast)."""
-    import pycolmap  # noqa: PLC0415
-
-    return pycolmap
 
 
 @dataclass
@@ -50,7 +44,7 @@ class SfMConfig:
 
     def validate(self) -> None:
         """Raise InputError for option values that cannot work."""
-        models = [n for n in load_pycolmap().CameraModelId.__members__ if n != "INVALID"]
+        models = [n for n in import_pycolmap().CameraModelId.__members__ if n != "INVALID"]
         if self.camera_model not in models:
             raise InputError(f"unknown camera model {self.camera_model!r}",
                              fix=f"choose one of: {', '.join(models)}")
@@ -58,11 +52,11 @@ class SfMConfig:
             raise InputError(f"unknown matcher {self.matcher!r}", fix=f"choose one of: {', '.join(MATCHERS)}")
         if self.mapper not in MAPPERS:
             raise InputError(f"unknown mapper {self.mapper!r}", fix=f"choose one of: {', '.join(MAPPERS)}")
-        if self.mapper == "global" and not hasattr(load_pycolmap(), "global_mapping"):
+        if self.mapper == "global" and not hasattr(import_pycolmap(), "global_mapping"):
             raise InputError("the installed pycolmap has no global mapper",
                              fix="use --mapper incremental, or install pycolmap >= 3.12")
         if self.camera_params:
-            camera = load_pycolmap().Camera.create_from_model_name(0, self.camera_model, 1.0, 100, 100)
+            camera = import_pycolmap().Camera.create_from_model_name(0, self.camera_model, 1.0, 100, 100)
             try:
                 values = [float(v) for v in self.camera_params.split(",")]
             except ValueError:

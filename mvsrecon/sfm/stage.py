@@ -22,7 +22,7 @@ from ..errors import SfMError, StageConfigError
 from ..io.images import is_image_file
 from ..stage import Progress, check_stage, emit, write_marker
 from ..utils.isolated import run_isolated
-from ..utils.steps import Steps
+from ..stage import Steps
 from .colmap import colmap_steps
 from .config import SfMConfig, hashed_config
 from .intake import ImageSet, collect_images, images_fingerprint, intake_warnings, name_list

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import InputError, WorkspaceError
 from ..io.atomic import write_json_atomic
-from ..io.colmap_model import write_colmap_model
+from ..scene.colmap import write_colmap_model
 from ..io.images import write_image
 from ..io.pfm import write_pfm
 from ..io.ply import write_mesh_ply

@@ -23,7 +23,6 @@ and only ``FP16_OVERFLOW_LIMIT`` of them in a row stop the run.)
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import shutil

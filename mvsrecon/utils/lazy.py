@@ -18,3 +18,10 @@ def import_open3d():
         raise DependencyError(f"open3d is not importable ({msg})",
                               fix="pip install open3d (and on Debian/Ubuntu: sudo apt-get install libusb-1.0-0)") from e
     return open3d
+
+
+def import_pycolmap():
+    """The pycolmap module, imported on first use (keeps `import mvsrecon` and `mvsrecon --help` fast)."""
+    import pycolmap  # noqa: PLC0415
+
+    return pycolmap
