@@ -144,7 +144,7 @@ def main() -> None:
             continue
         size = args.axe_max_image_size if name == "socketed_axe" else args.max_image_size
         conf = SfMConfig(max_image_size=size, mapper=args.mapper, single_camera=args.single_camera,
-                         num_threads=args.threads)
+                         threads=args.threads)
         console.print(f"[bold]{name}[/] (max_image_size {size}, mapper {args.mapper})")
         rows.append(run_scene(name, root / name, conf))
 

@@ -72,10 +72,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     except typer.Exit as e:
         sys.exit(e.exit_code)
-    except typer.Abort:
-        err_console.print("[red]aborted[/]")
-        sys.exit(130)
-    except KeyboardInterrupt:
+    except (typer.Abort, KeyboardInterrupt):  # click turns Ctrl-C into Abort
         err_console.print("[red]interrupted[/] (rerun the same command to resume)")
         sys.exit(130)
     except _CLICK_ERRORS as e:  # a usage error: the usage line, the error and "try --help"

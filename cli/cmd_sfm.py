@@ -1,26 +1,17 @@
 """`mvsrecon sfm IMAGES OUT` (poses from photos) and `mvsrecon prepare WORKSPACE [OUT]`."""
 from __future__ import annotations
 
-import contextlib
-import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.table import Table
 
+from mvsrecon.scene.prepare import PrepareConfig
+from mvsrecon.sfm.config import SfMConfig
+
 from .app import app, console, err_console
-
-
-@contextlib.contextmanager
-def _interruptible():
-    """Ctrl-C: say how to resume and exit 130. (typer turns KeyboardInterrupt into an exit code
-    that ``cli.app.main`` drops in non-standalone mode, so the status must be set here.)"""
-    try:
-        yield
-    except KeyboardInterrupt:
-        err_console.print("[red]interrupted[/] (rerun the same command to resume)")
-        sys.exit(130)
+from .options import build, with_config_options
 
 
 def _table(title: str, rows: list[tuple[str, str]]) -> Table:
@@ -58,78 +49,47 @@ def _prepare(workspace: Path, out: Path, conf, overwrite: bool) -> None:
 
     from .progress import ProgressView
 
-    with _interruptible(), ProgressView(err_console) as view:
+    with ProgressView(err_console) as view:
         summary = run_prepare(conf, workspace, out, overwrite=overwrite, progress=view)
     console.print(prepare_summary_table(summary))
     console.print(f"MVSNet scene: {out}")
 
 
 @app.command("sfm")
+@with_config_options(SfMConfig, PrepareConfig)
 def sfm_command(
-    images: Path = typer.Argument(..., help="Folder of photos (JPEG, PNG, TIFF...)."),
-    out: Path = typer.Argument(..., help="Output folder: database.db, sparse/, dense/, mvsnet/."),
-    camera_model: str = typer.Option("SIMPLE_RADIAL", "--camera-model",
-                                     help="COLMAP camera model (SIMPLE_RADIAL, RADIAL, OPENCV, PINHOLE...)."),
-    single_camera: bool = typer.Option(False, "--single-camera",
-                                       help="All photos come from one camera with fixed zoom: share intrinsics."),
-    camera_params: str = typer.Option("", "--camera-params",
-                                      help="Known intrinsics, COLMAP's list for the model (e.g. f,cx,cy,k)."),
-    matcher: str = typer.Option("exhaustive", "--matcher",
-                                help="exhaustive (every pair, up to a few hundred photos) or sequential (video)."),
-    overlap: int = typer.Option(10, "--overlap", help="Sequential matcher: frames matched after each frame."),
-    mapper: str = typer.Option("incremental", "--mapper", help="incremental or global."),
-    max_image_size: int = typer.Option(3200, "--max-image-size",
-                                       help="SIFT on images downscaled to this longer side; -1 = full size."),
-    max_features: int = typer.Option(8192, "--max-features", help="Most SIFT features per image."),
-    undistort_max_size: int = typer.Option(-1, "--undistort-max-size",
-                                           help="Longer side of the undistorted images; -1 = photo size."),
-    seed: int = typer.Option(0, "--seed", help="Random seed of RANSAC and mapping."),
-    threads: int = typer.Option(-1, "--threads", help="CPU threads; -1 = all cores."),
+    images: Path = typer.Argument(..., metavar="IMAGES", help="Folder of photos (JPEG, PNG, TIFF...)."),
+    out: Path = typer.Argument(..., metavar="OUT", help="Output folder: database.db, sparse/, dense/, mvsnet/."),
     prepare: bool = typer.Option(True, "--prepare/--no-prepare",
                                  help="Also compute depth ranges and source views into OUT/mvsnet."),
-    num_src: int = typer.Option(10, "--num-src", help="Source views kept per view (scene preparation)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage when its config changed."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stages whose options changed."),
+    **values,
 ) -> None:
     """Camera poses and sparse points from photos (pycolmap SfM), undistorted into a COLMAP dense
     workspace, then depth ranges and source views in MVSNet format."""
-    from mvsrecon.scene.prepare import PrepareConfig
-    from mvsrecon.sfm import SfMConfig, run_sfm
+    from mvsrecon.sfm import run_sfm
 
     from .progress import ProgressView
 
-    conf = SfMConfig(camera_model=camera_model, single_camera=single_camera, camera_params=camera_params,
-                     max_image_size=max_image_size, max_num_features=max_features, matcher=matcher,
-                     sequential_overlap=overlap, mapper=mapper, undistort_max_image_size=undistort_max_size,
-                     seed=seed, num_threads=threads)
-    with _interruptible(), ProgressView(err_console) as view:
-        summary = run_sfm(conf, images, out, overwrite=overwrite, progress=view)
+    with ProgressView(err_console) as view:
+        summary = run_sfm(build(SfMConfig, values), images, out, overwrite=overwrite, progress=view)
     for hint in summary.hints:
         err_console.print(f"[cyan]hint:[/] {hint}", highlight=False)
     console.print(sfm_summary_table(summary))
     if prepare:
-        _prepare(out, out / "mvsnet", PrepareConfig(num_src=num_src), overwrite)
+        _prepare(out, out / "mvsnet", build(PrepareConfig, values), overwrite)
 
 
 @app.command("prepare")
+@with_config_options(PrepareConfig)
 def prepare_command(
-    workspace: Path = typer.Argument(..., help="An SfM output folder, a COLMAP workspace (images/ + sparse/), "
-                                               "a dense workspace, or an MVSNet folder."),
-    out: Optional[Path] = typer.Argument(None, help="Output MVSNet folder (default: WORKSPACE/mvsnet)."),
-    num_src: int = typer.Option(10, "--num-src", help="Source views kept per view."),
-    theta0: float = typer.Option(5.0, "--theta0", help="Preferred triangulation angle in degrees."),
-    sigma1: float = typer.Option(1.0, "--sigma1", help="Score width in degrees below theta0."),
-    sigma2: float = typer.Option(10.0, "--sigma2", help="Score width in degrees above theta0."),
-    depth_margin: float = typer.Option(0.25, "--depth-margin",
-                                       help="Depth-range padding, as a fraction of the 1st-99th percentile spread."),
-    min_points: int = typer.Option(20, "--min-points",
-                                   help="Views seeing fewer sparse points borrow their neighbours' range."),
-    depth_num: int = typer.Option(192, "--depth-num", help="Depth planes written into the cam files."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage when its config changed."),
+    workspace: Path = typer.Argument(..., metavar="WORKSPACE",
+                                     help="An SfM output folder, a COLMAP workspace (images/ + sparse/), "
+                                          "a dense workspace, or an MVSNet folder."),
+    out: Optional[Path] = typer.Argument(None, metavar="[OUT]", help="Output MVSNet folder (default: WORKSPACE/mvsnet)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage when its options changed."),
+    **values,
 ) -> None:
     """Depth ranges and source views (MVSNet view selection) of a reconstruction, written in MVSNet
     format (cams/, pair.txt, images/)."""
-    from mvsrecon.scene.prepare import PrepareConfig
-
-    conf = PrepareConfig(num_src=num_src, theta0=theta0, sigma1=sigma1, sigma2=sigma2,
-                         depth_margin=depth_margin, min_points=min_points, depth_num=depth_num)
-    _prepare(workspace, out if out is not None else workspace / "mvsnet", conf, overwrite)
+    _prepare(workspace, out if out is not None else workspace / "mvsnet", build(PrepareConfig, values), overwrite)

@@ -50,7 +50,7 @@ def synthetic(tmp_path_factory):
 @pytest.fixture(scope="module")
 def sfm_out(synthetic, tmp_path_factory):
     out = tmp_path_factory.mktemp("sfm") / "out"
-    run_sfm(SfMConfig(num_threads=THREADS), synthetic / "images", out)
+    run_sfm(SfMConfig(threads=THREADS), synthetic / "images", out)
     return out
 
 
@@ -74,7 +74,7 @@ def test_layout_marker_and_summary(sfm_out):
     assert len(list((sfm_out / "dense" / "images").iterdir())) == 10
     marker = read_marker(sfm_out)
     assert marker["complete"] and marker["stage"] == "sfm" and marker["version"]
-    assert "num_threads" not in marker["config"] and marker["config"]["camera_model"] == "SIMPLE_RADIAL"
+    assert "threads" not in marker["config"] and marker["config"]["camera_model"] == "SIMPLE_RADIAL"
     summary = marker["summary"]
     assert summary["registered"] == summary["images"] == 10 and summary["unregistered_names"] == []
     assert summary["points"] > 500 and 0 < summary["mean_reprojection_error"] < 1.0
@@ -108,7 +108,7 @@ def test_depth_ranges_contain_the_true_depths(synthetic, sfm_out, tmp_path):
 def test_same_config_skips_changed_config_is_refused(synthetic, sfm_out):
     stamp = (sfm_out / "stage.json").stat().st_mtime_ns
     events = []
-    skipped = run_sfm(SfMConfig(num_threads=1), synthetic / "images", sfm_out, progress=events.append)  # threads
+    skipped = run_sfm(SfMConfig(threads=1), synthetic / "images", sfm_out, progress=events.append)  # threads
     assert (sfm_out / "stage.json").stat().st_mtime_ns == stamp and [e.status for e in events] == ["skipped"]
     assert dataclasses.asdict(skipped) == read_marker(sfm_out)["summary"]  # a skipped stage returns its marker's
     with pytest.raises(StageConfigError) as e:
@@ -126,7 +126,7 @@ def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
     full = collect_images(images, tmp_path)
     part = ImageSet(source=images, folder=images, names=full.names[:3], sizes=full.sizes)
     db = tmp_path / "database.db"
-    conf = SfMConfig(num_threads=THREADS)
+    conf = SfMConfig(threads=THREADS)
     extract_features(db, part, conf)
 
     def keypoints(name):
@@ -174,7 +174,7 @@ def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path):
     shutil.copy(images / "0003.png", images / "0003_copy.png")
     (images / "raw").mkdir()
     out = tmp_path / "out"
-    conf = SfMConfig(num_threads=1, max_image_size=-1, max_num_features=20000)
+    conf = SfMConfig(threads=1, max_image_size=-1, max_num_features=20000)
 
     events = []
     with pytest.raises(KeyboardInterrupt):
@@ -212,7 +212,7 @@ def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path):
 
 def test_ctrl_c_during_matching_leaves_a_resumable_folder(synthetic, tmp_path):
     out = tmp_path / "out"
-    conf = SfMConfig(num_threads=1)
+    conf = SfMConfig(threads=1)
     with pytest.raises(KeyboardInterrupt):
         run_sfm(conf, synthetic / "images", out, progress=_ctrl_c_when("matching", 0.05, []))
     assert read_marker(out)["complete"] is False and not (out / "sparse").exists()
@@ -258,7 +258,7 @@ def test_exif_rotated_photos_are_written_upright(synthetic, tmp_path):
 
 
 def test_bad_inputs_are_clear_errors(tmp_path, synthetic):
-    conf = SfMConfig(num_threads=THREADS)
+    conf = SfMConfig(threads=THREADS)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(InputError, match="no images"):
@@ -286,7 +286,7 @@ def test_single_camera_needs_one_image_size(synthetic, tmp_path):
     shutil.copy(synthetic / "images" / "0000.png", folder)
     Image.open(synthetic / "images" / "0001.png").resize((160, 120)).save(folder / "small.png")
     with pytest.raises(InputError, match="one size"):
-        run_sfm(SfMConfig(single_camera=True, num_threads=THREADS), folder, tmp_path / "out")
+        run_sfm(SfMConfig(single_camera=True, threads=THREADS), folder, tmp_path / "out")
 
 
 def test_photos_that_do_not_overlap(tmp_path):
@@ -299,7 +299,7 @@ def test_photos_that_do_not_overlap(tmp_path):
         small = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
         Image.fromarray(small).resize((160, 120), Image.Resampling.BICUBIC).save(folder / f"{i}.png")
     with pytest.raises(SfMError) as e:
-        run_sfm(SfMConfig(num_threads=THREADS), folder, tmp_path / "out")
+        run_sfm(SfMConfig(threads=THREADS), folder, tmp_path / "out")
     text = str(e.value)
     assert "no 3D model could be built from the 4 photos" in text and "registered images: none" in text
     assert "overlap" in text  # the fix
@@ -343,7 +343,7 @@ def test_global_mapper_on_the_same_matches(synthetic, sfm_out, tmp_path):
 
     shutil.copy(sfm_out / "database.db", tmp_path / "database.db")
     result = build_model(tmp_path / "database.db", synthetic / "images", tmp_path / "map",
-                         SfMConfig(mapper="global", num_threads=THREADS), num_images=10)
+                         SfMConfig(mapper="global", threads=THREADS), num_images=10)
     rec = result.reconstruction
     assert rec.num_reg_images() == 10 and result.attempts[0]["mapper"] == "global"
     write_model(rec, tmp_path / "sparse")
@@ -377,7 +377,7 @@ def test_exif_focal_length_becomes_the_prior(synthetic, tmp_path):
             folder / name.replace(".png", ".jpg"), exif=exif.tobytes(), quality=95)
     found = collect_images(folder, tmp_path)
     db = tmp_path / "database.db"
-    extract_features(db, found, SfMConfig(num_threads=THREADS))
+    extract_features(db, found, SfMConfig(threads=THREADS))
     report = read_database_report(db)
     assert report.cameras_with_prior == report.num_cameras >= 1
     d = pycolmap.Database.open(str(db))
@@ -395,7 +395,7 @@ def test_sequential_matcher_matches_only_nearby_frames(sfm_out, tmp_path):
     d.clear_matches()
     d.clear_two_view_geometries()
     d.close()
-    match_features(db, SfMConfig(matcher="sequential", sequential_overlap=2, num_threads=THREADS))
+    match_features(db, SfMConfig(matcher="sequential", sequential_overlap=2, threads=THREADS))
     pairs = read_database_report(db).verified_pairs
     order = {f"{i:04d}.png": i for i in range(10)}
     gaps = {abs(order[a] - order[b]) for a, b, _ in pairs}
@@ -433,7 +433,7 @@ def test_repair_database_drops_half_written_photos(synthetic, sfm_out, tmp_path)
     assert counts() == [10, 11, 10] and with_0004 > 0
     assert repair_database(db) == ["0004.png"]
     assert counts() == [9, 9, 9] and geometries() <= before - with_0004  # its matches went too
-    extract_features(db, collect_images(synthetic / "images", tmp_path), SfMConfig(num_threads=THREADS))
+    extract_features(db, collect_images(synthetic / "images", tmp_path), SfMConfig(threads=THREADS))
     assert counts() == [10, 10, 10] and min(read_database_report(db).num_features.values()) > 100
 
 
@@ -444,7 +444,7 @@ def test_cli_ctrl_c_exits_130_with_a_resume_note(synthetic, tmp_path):
 
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "cli.main", "sfm", str(synthetic / "images"), str(out),
-                             "--threads", "1", "--max-image-size", "-1", "--max-features", "20000"],
+                             "--threads", "1", "--max-image-size", "-1", "--max-num-features", "20000"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60

@@ -85,7 +85,7 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
     options = options or InferOptions()
     sfm_conf = conf.sfm or SfMConfig()
     if options.threads:
-        sfm_conf.num_threads = options.threads
+        sfm_conf.threads = options.threads
     result = RunResult(out=out)
 
     t0 = time.perf_counter()

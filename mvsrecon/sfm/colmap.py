@@ -116,7 +116,7 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
     if conf.camera_params:
         reader.camera_params = conf.camera_params
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = conf.threads
+    extraction.num_threads = conf.pycolmap_threads
     extraction.max_image_size = conf.max_image_size
     extraction.sift.max_num_features = conf.max_num_features
     mode = pycolmap.CameraMode.SINGLE if conf.single_camera else pycolmap.CameraMode.AUTO
@@ -136,13 +136,13 @@ def match_features(database: str | Path, conf: SfMConfig) -> None:
     """Match the database's images (exhaustive or sequential) and verify the pairs geometrically."""
     pycolmap = import_pycolmap()
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = conf.threads
+    matching.num_threads = conf.pycolmap_threads
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf.seed
     if conf.matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = conf.sequential_overlap
-        pairing.num_threads = conf.threads
+        pairing.num_threads = conf.pycolmap_threads
         pycolmap.match_sequential(Path(database), matching_options=matching, pairing_options=pairing,
                                   verification_options=verification, device=pycolmap.Device.cpu)
     else:
@@ -224,7 +224,7 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
 
     def options(kind: Any) -> Any:
         opts = kind()
-        opts.num_threads, opts.random_seed, opts.min_model_size = conf.threads, conf.seed, 2
+        opts.num_threads, opts.random_seed, opts.min_model_size = conf.pycolmap_threads, conf.seed, 2
         return opts
 
     def run(mapping: Callable, opts: Any, folder: str, label: str) -> None:
@@ -348,7 +348,7 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
 
         emit("undistorting", "begin")
         undistort(out / ".sparse.tmp", images.folder, out / ".dense.tmp",
-                  max_image_size=conf.undistort_max_image_size, num_threads=conf.threads)
+                  max_image_size=conf.undistort_max_image_size, num_threads=conf.pycolmap_threads)
         emit("undistorting", "end")
         report = read_database_report(database)
     pycolmap = import_pycolmap()

@@ -13,7 +13,7 @@ MAPPERS = ("incremental", "global")
 
 @dataclass
 class SfMConfig:
-    """Options of the SfM stage. All but ``num_threads`` are hashed into ``stage.json``."""
+    """Options of the SfM stage. All but ``threads`` are hashed into ``stage.json``."""
 
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model fitted to each camera (SIMPLE_RADIAL, RADIAL, OPENCV, PINHOLE, ...)."""
@@ -39,8 +39,8 @@ class SfMConfig:
     """Longer side of the undistorted images of the dense workspace; -1 = as large as the photos."""
     seed: int = 0
     """Random seed of RANSAC and mapping, for repeatable models."""
-    num_threads: int = -1
-    """CPU threads for every step; -1 = all cores. Not part of the config hash."""
+    threads: int | None = None
+    """CPU threads (default: all cores). Not part of the config hash."""
 
     def validate(self) -> None:
         """Raise InputError for option values that cannot work."""
@@ -73,11 +73,11 @@ class SfMConfig:
                 raise InputError(f"{name} must be -1 (full size) or at least 64, got {value}")
 
     @property
-    def threads(self) -> int:
-        """``num_threads`` as pycolmap takes it (-1 = all cores)."""
-        return self.num_threads if self.num_threads > 0 else -1
+    def pycolmap_threads(self) -> int:
+        """``threads`` as pycolmap takes it (-1 = all cores)."""
+        return self.threads if self.threads and self.threads > 0 else -1
 
 
 def hashed_config(conf: SfMConfig) -> dict:
-    """The part of ``conf`` that identifies the stage's outputs: all but ``num_threads``."""
-    return {k: v for k, v in to_dict(conf).items() if k != "num_threads"}
+    """The part of ``conf`` that identifies the stage's outputs: all but ``threads``."""
+    return {k: v for k, v in to_dict(conf).items() if k != "threads"}
