@@ -1,7 +1,7 @@
 """Fusion benchmark: our dynamic and static fusion against pycolmap.stereo_fusion on the same depth maps.
 
 The depth maps are a synthetic scene's exact GT depth plus relative Gaussian noise and a fraction
-of gross outliers (``mvsrecon.fusion.gt_workspace``), or with ``--depth planesweep`` the plane-sweep
+of gross outliers (``mvsrecon.synthetic.gt_workspace``), or with ``--depth planesweep`` the plane-sweep
 estimator's maps; the same maps are written in COLMAP's dense layout for pycolmap. Every method
 runs in its own subprocess so that peak memory (max RSS) is its own; the methods take turns
 ``--repeat`` times and the fastest and the median run are reported (start-up apart). Each cloud is scored against
@@ -58,7 +58,9 @@ def child(args) -> None:
         startup = time.perf_counter() - t_start
         base = status_mb("VmRSS")
         backend, conf = parse_method(args.child, args.conf)
-        (out.parent / "stage.json").unlink(missing_ok=True)  # never skip: time a full run
+        from mvsrecon.stage import marker_path
+
+        marker_path(out).unlink(missing_ok=True)  # never skip: time a full run
         t0, c0 = time.perf_counter(), time.process_time()
         run_fusion(conf, ws, out, overwrite=True, device=args.device, threads=args.threads, backend=backend)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -95,7 +97,7 @@ def planesweep_workspace(scene_dir: Path, ws: Path, threads: int) -> Path:
     import torch
 
     from mvsrecon.depth.planesweep import PlaneSweepEstimator
-    from mvsrecon.pipeline.depth_stage import DepthConfig, run_depth
+    from mvsrecon.depth.stage import DepthConfig, run_depth
     from mvsrecon.pipeline.infer import load_scene_for_depth
 
     torch.set_num_threads(threads)
@@ -148,7 +150,7 @@ def main() -> None:
     from rich.table import Table
 
     from mvsrecon.eval import distance_metrics, load_ground_truth, point_distances
-    from mvsrecon.fusion.gt_workspace import gt_depth_workspace
+    from mvsrecon.synthetic.gt_workspace import gt_depth_workspace
     from mvsrecon.synthetic import render_synthetic
 
     console = Console(width=240)
@@ -159,7 +161,7 @@ def main() -> None:
     if args.depth == "gt":
         ws = work / f"ws-{scene_dir.name}-{args.noise:g}-{args.outliers:g}"
         gt_depth_workspace(scene_dir, ws, noise=args.noise, outliers=args.outliers, seed=args.seed + 1, colmap=True)
-        input_type, what = "geometric", f"depth noise {args.noise:g}, outliers {args.outliers:.0%}"
+        input_type, what = "photometric", f"depth noise {args.noise:g}, outliers {args.outliers:.0%}"
     else:
         ws = planesweep_workspace(scene_dir, work / f"ws-{scene_dir.name}-planesweep", args.threads)
         input_type, what = "photometric", "plane-sweep depth (true cameras)"

@@ -56,7 +56,7 @@ def child(args) -> None:
     import torch
 
     from mvsrecon.depth.factory import make_estimator
-    from mvsrecon.pipeline.depth_stage import DepthConfig, run_depth
+    from mvsrecon.depth.stage import DepthConfig, run_depth
     from mvsrecon.scene.importer import import_workspace
     from mvsrecon.scene.prepare import PrepareConfig, prepare_scene
 

@@ -83,9 +83,9 @@ def bench_scene(spec: str, args, work: Path) -> dict:
             return row
     sfm = json.loads((out / "stage.json").read_text()).get("summary", {})
     dense = json.loads((out / "dense" / "stage.json").read_text())
-    fused = json.loads((out / "fusion" / "stage.json").read_text()).get("summary", {})
+    fused = json.loads((out / "fusion" / "fused.ply.stage.json").read_text()).get("summary", {})
     row.update(registered=f"{sfm.get('registered', '?')}/{sfm.get('images', '?')}",
-               estimator=dense.get("config", {}).get("estimator", "?"),
+               estimator=dense.get("summary", {}).get("estimator", "?"),
                depth_maps=dense.get("summary", {}).get("depth_maps", 0), points=fused.get("points", 0))
     if gt is not None:
         metrics = out / "eval.json"

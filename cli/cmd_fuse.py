@@ -8,27 +8,26 @@ import typer
 from rich.table import Table
 
 from .app import app, console
-from .progress import FusionProgress
 
 
-def summary_table(summary: dict, out: Path) -> Table:
-    """The fusion summary (a FusionSummary as a dict, as stage.json stores it) as a table."""
-    n = max(1, int(summary.get("pixels", 0)))
+def summary_table(s, out: Path) -> Table:
+    """The fusion summary (a FusionSummary) as a table."""
+    n = max(1, s.pixels)
     table = Table(title="fusion", show_header=True)
     table.add_column("")
     table.add_column("count", justify="right")
     table.add_column("of depth pixels", justify="right")
-    table.add_row("reference views", f"{summary.get('views', 0):,}", "")
-    if summary.get("views_without_depth"):
-        table.add_row("views without depth map", f"{summary['views_without_depth']:,}", "")
-    table.add_row("pixels with depth", f"{summary.get('pixels', 0):,}", "100.0 %")
-    for key, label in (("low_confidence", "below --conf"), ("already_fused", "already fused"),
-                       ("inconsistent", "failed consistency"), ("kept", "kept")):
-        v = int(summary.get(key, 0))
+    table.add_row("reference views", f"{s.views:,}", "")
+    if s.views_without_depth:
+        table.add_row("views without depth map", f"{s.views_without_depth:,}", "")
+    table.add_row("pixels with depth", f"{s.pixels:,}", "100.0 %")
+    for v, label in ((s.low_confidence, "below --conf"), (s.already_fused, "already fused"),
+                     (s.inconsistent, "failed consistency"), (s.kept, "kept")):
         table.add_row(label, f"{v:,}", f"{100 * v / n:.1f} %")
-    table.add_row("points written", f"{summary.get('points', 0):,}", "")
-    how = " (compiled kernels)" if summary.get("backend") == "kernels" else ""
-    table.add_row("time", f"{summary.get('seconds', 0.0):.1f} s on {summary.get('device', '?')}{how}", "")
+    table.add_row("points written", f"{s.points:,}", "")
+    table.add_row("source views", f"up to {s.num_src} per view", "")
+    how = " (compiled kernels)" if s.backend == "kernels" else ""
+    table.add_row("time", f"{s.seconds:.1f} s on {s.device}{how}", "")
     table.add_row("output", str(out), "")
     return table
 
@@ -66,19 +65,19 @@ def fuse_cmd(
 ) -> None:
     """Check every depth map against its source views and fuse the consistent pixels into a PLY."""
     from mvsrecon.fusion import FusionConfig, default_output, run_fusion
-    from mvsrecon.stage import read_marker
+
+    from .progress import ProgressView
 
     config = FusionConfig(method=method, conf=conf, num_sources=num_sources, pix_base=pix_base,
                           depth_base=depth_base, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
                           min_views=min_views, voxel=voxel, mark_fused=not no_mark,
                           mark_radius=mark_radius, max_spread=max_spread)
     out = out if out is not None else default_output(workspace)
-    bar = FusionProgress(console)
-    try:
-        path = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=bar, threads=threads)
-    finally:
-        bar.close()
-    marker = read_marker(path.parent) or {}
-    if bar.skipped:
-        console.print(f"[yellow]already fused with these options[/] → {path} (pass --overwrite to redo)")
-    console.print(summary_table(marker.get("summary", {}), path))
+    with ProgressView(console) as view:
+        summary = run_fusion(config, workspace, out, overwrite=overwrite, device=device, progress=view,
+                             threads=threads)
+    if summary.reused:
+        console.print(f"[yellow]already fused with these options[/] → {out} (pass --overwrite to redo)")
+    console.print(summary_table(summary, out))
+    for warning in summary.warnings:
+        console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from statistics import mean
 from typing import Optional
 
 import typer
+from rich.table import Table
 
 from .app import app, console
 
@@ -36,16 +38,38 @@ def infer(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage even if it was made with another config."),
 ) -> None:
     """Estimate a depth map (and confidence, normals) for every view of WORKSPACE."""
-    from mvsrecon.pipeline.depth_stage import DepthConfig
+    from mvsrecon.depth.stage import DepthConfig
     from mvsrecon.pipeline.infer import InferOptions, infer_workspace
 
-    from .progress import DepthProgress
+    from .progress import ProgressView
 
-    prog = DepthProgress(console)
     conf = DepthConfig(estimator=estimator, num_src=num_src, max_size=max_size)
     opts = InferOptions(device=device, threads=threads, shard=parse_shard(shard),
                         weights=str(weights) if weights else None, autocast=autocast)
-    infer_workspace(conf, workspace, out, options=opts, overwrite=overwrite, progress=prog)
-    if prog.summary is not None and prog.summary.estimator == "planesweep":
+    with ProgressView(console) as view:
+        summary = infer_workspace(conf, workspace, out, options=opts, overwrite=overwrite, progress=view)
+    console.print(depth_table(summary))
+    if summary.estimator == "planesweep":
         console.print("[dim]depth from the weights-free plane-sweep estimator; for MVSFormer install weights with "
                       "`mvsrecon weights import FILE --variant mvsformer`[/]")
+
+
+def depth_table(s) -> Table:
+    """The depth stage's summary (a DepthSummary) as a table."""
+    def views(reasons: dict[str, str]) -> str:
+        listed = ", ".join(f"{k} ({v})" for k, v in list(reasons.items())[:5])
+        return f"{len(reasons)}: {listed}" if reasons else "0"
+
+    table = Table(title="depth stage", show_header=False)
+    table.add_column("", style="bold")
+    table.add_column("")
+    table.add_row("estimator", s.estimator)
+    table.add_row("views computed", str(len(s.computed)))
+    table.add_row("views reused", str(len(s.reused)))
+    table.add_row("views skipped", views(s.skipped))
+    table.add_row("views failed", views(s.failed))
+    if s.computed:
+        table.add_row("time", f"{s.seconds:.1f} s total, {mean(s.computed.values()):.2f} s per view")
+    table.add_row("outputs", f"{s.out}/depth, confidence, normal, stereo/, preview/")
+    table.add_row("stage complete", "yes" if s.complete else "no (other shards or failed views pending)")
+    return table

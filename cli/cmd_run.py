@@ -35,21 +35,21 @@ def run_cmd(
 ) -> None:
     """Structure from motion, depth maps and fusion: IMAGES → OUT/fused.ply."""
     from mvsrecon.fusion import FusionConfig
-    from mvsrecon.pipeline.depth_stage import DepthConfig
+    from mvsrecon.depth.stage import DepthConfig
     from mvsrecon.pipeline.infer import InferOptions
     from mvsrecon.pipeline.run import RunConfig, run_pipeline
     from mvsrecon.sfm import SfMConfig
 
-    from .progress import DepthProgress, FusionProgress
+    from .progress import ProgressView
 
     sfm_conf = SfMConfig(camera_model=camera_model, single_camera=single_camera, matcher=matcher, mapper=mapper,
                          max_image_size=max_image_size)
     run_conf = RunConfig(sfm=sfm_conf, depth=DepthConfig(estimator=estimator, num_src=num_src, max_size=max_size),
                          fusion=FusionConfig(method=method, conf=conf, num_sources=num_src, voxel=voxel))
-    depth_prog, fusion_prog = DepthProgress(console), FusionProgress(console)
-    result = run_pipeline(run_conf, images, out, until=until, overwrite=overwrite,
-                          options=InferOptions(device=device, threads=threads), console=err_console,
-                          depth_progress=depth_prog, fusion_progress=fusion_prog)
+    with ProgressView(console) as view:
+        result = run_pipeline(run_conf, images, out, until=until, overwrite=overwrite,
+                              options=InferOptions(device=device, threads=threads), console=err_console,
+                              depth_progress=view, fusion_progress=view)
     for w in result.warnings:
         err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
     table = Table(title="mvsrecon run", show_header=False)

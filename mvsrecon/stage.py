@@ -34,7 +34,7 @@ def marker_path(target: str | Path) -> Path:
     """Where the marker of ``target`` lives: ``DIR/stage.json`` for a folder output,
     ``FILE.stage.json`` for a file output (a path with a suffix, such as ``fused.ply``)."""
     target = Path(target)
-    if target.name == MARKER:
+    if target.name == MARKER or target.name.endswith(f".{MARKER}"):  # already a marker
         return target
     if target.suffix and not target.is_dir():
         return target.with_name(f"{target.name}.{MARKER}")

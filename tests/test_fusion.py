@@ -167,18 +167,3 @@ def test_chunking_and_cache_size_do_not_change_the_result(tmp_path, backend):
     per_view, held = (64 * 48 * (6 * 4 + 3), 3) if backend == "kernels" else (64 * 48 * (9 * 4 + 4 + 1), 2)
     assert sb.peak_cache_bytes <= held * per_view < sa.peak_cache_bytes <= 4 * per_view
 
-
-def test_vis_file_layout_is_colmaps(tmp_path):
-    import struct
-
-    from mvsrecon.fusion import read_vis, write_vis
-    from mvsrecon.fusion.output import vis_bytes
-
-    data = vis_bytes(np.array([2, 1]), np.array([3, 4, 7]))
-    # uint64 point count, then per point uint32 count and that many uint32 image indices
-    assert data == struct.pack("<Q", 2) + struct.pack("<5I", 2, 3, 4, 1, 7)
-    write_vis(tmp_path / "f.ply.vis", np.array([2, 0, 1]), np.array([3, 4, 7]))
-    assert [v.tolist() for v in read_vis(tmp_path / "f.ply.vis")] == [[3, 4], [], [7]]
-    (tmp_path / "bad.vis").write_bytes(data[:-4])
-    with pytest.raises(FormatError, match="truncated"):
-        read_vis(tmp_path / "bad.vis")

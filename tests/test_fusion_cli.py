@@ -10,6 +10,7 @@ from cli.main import main
 from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.io.ply import read_ply, write_mesh_ply
 from mvsrecon.scene.io import save_scene_json
+from mvsrecon.stage import marker_path, write_marker
 
 
 @pytest.fixture
@@ -58,7 +59,7 @@ def test_fuse_marking_and_read_options(plane_ws, tmp_path, capsys):
         out = tmp_path / "_".join(o.strip("-") for o in opts) / "cloud.ply"
         main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu", "--conf", "0", *opts])
         capsys.readouterr()
-        return len(read_ply(out)["xyz"]), json.loads((out.parent / "stage.json").read_text())
+        return len(read_ply(out)["xyz"]), json.loads(marker_path(out).read_text())
 
     n, marker = points()
     assert marker["config"]["fusion"]["mark_radius"] == 1.0 and marker["config"]["fusion"]["max_spread"] == 0.05
@@ -71,10 +72,53 @@ def test_fuse_marking_and_read_options(plane_ws, tmp_path, capsys):
     assert e.value.code == 2 and "--mark-radius" in capsys.readouterr().err
 
 
+def test_two_clouds_with_other_options_share_a_folder(plane_ws, tmp_path, capsys):
+    a, b = tmp_path / "clouds" / "a.ply", tmp_path / "clouds" / "b.ply"
+    main(["fuse", str(plane_ws), "--out", str(a), "--device", "cpu"])
+    main(["fuse", str(plane_ws), "--method", "static", "--min-views", "1", "--out", str(b), "--device", "cpu"])
+    assert json.loads(marker_path(a).read_text())["config"]["fusion"]["method"] == "dynamic"
+    assert json.loads(marker_path(b).read_text())["config"]["fusion"]["method"] == "static"
+    assert read_ply(a)["xyz"].shape != read_ply(b)["xyz"].shape
+    capsys.readouterr()
+    main(["fuse", str(plane_ws), "--method", "static", "--min-views", "1", "--out", str(b), "--device", "cpu"])
+    assert "already fused" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["fuse", str(plane_ws), "--out", str(b), "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--method" in err and "--min-views" in err and "--overwrite" in err
+
+
+def test_fusing_again_after_the_depth_maps_changed_says_so(plane_ws, tmp_path, capsys):
+    out = tmp_path / "cloud.ply"
+    main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu"])
+    write_marker(plane_ws, "depth", {"depth": {"num_src": 3}})  # the depth stage was redone with other options
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "the depth maps changed" in err and "--overwrite" in err
+    main(["fuse", str(plane_ws), "--out", str(out), "--device", "cpu", "--overwrite"])
+    assert json.loads(marker_path(out).read_text())["config"]["depth_stage"] is not None
+
+
+def test_views_with_short_source_lists_are_named_in_the_summary(plane_ws, tmp_path):
+    from mvsrecon.depth.workspace import load
+    from mvsrecon.fusion import FusionConfig, run_fusion
+
+    scene = load(plane_ws)
+    scene.views[0].sources = scene.views[0].sources[:2]
+    save_scene_json(scene, plane_ws / "scene.json")
+    summary = run_fusion(FusionConfig(num_sources=4), plane_ws, tmp_path / "c.ply", device="cpu")
+    assert summary.num_src == 4 and [v["sources"] for v in summary.per_view] == [2, 4, 4, 4, 4]
+    assert len(summary.warnings) == 1
+    assert summary.warnings[0].startswith("1 of 5 views rank fewer than 4 source views with a depth map (fewest: 2)")
+
+
 def test_fuse_command_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["fuse", str(tmp_path), "--device", "cpu"])
-    assert e.value.code == 2 and "no scene.json" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "no scene.json" in err and "mvsrecon infer WORKSPACE" in err
     with pytest.raises(SystemExit) as e:
         main(["eval", "points", str(tmp_path / "none.ply"), str(tmp_path)])
     assert e.value.code == 2

@@ -13,7 +13,8 @@ from fusion_scene import make_workspace, one_torch_thread  # noqa: F401 (autouse
 from mvsrecon.fusion import FusionConfig, fuse_scene
 from mvsrecon.fusion import kernels
 from mvsrecon.fusion.core import FusedPixels, _relative_maps
-from mvsrecon.fusion.workspace import ViewBank, load_scene
+from mvsrecon.depth.workspace import load
+from mvsrecon.fusion.workspace import ViewBank
 from mvsrecon.geometry.consistency import MAX_SPREAD, depth_lookup, reproject
 from mvsrecon.scene.model import View
 
@@ -131,12 +132,12 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
 
 def test_backends_agree_on_a_rendered_scene(tmp_path):
     """Edges, occlusions and outliers of a rendered scene (the plane workspace has none)."""
-    from mvsrecon.fusion.gt_workspace import gt_depth_workspace
+    from mvsrecon.synthetic.gt_workspace import gt_depth_workspace
     from mvsrecon.synthetic import render_synthetic
 
     render_synthetic(tmp_path / "scene", seed=2, views=5, size=(96, 72), progress=False)
     gt_depth_workspace(tmp_path / "scene", tmp_path / "ws", noise=5e-4, outliers=0.05, seed=1)
-    scene = load_scene(tmp_path / "ws")
+    scene = load(tmp_path / "ws")
     a, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="kernels")
     b, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="torch")
     key = lambda p: p.origin[:, 0] * 10 ** 7 + p.origin[:, 1]  # noqa: E731
@@ -226,7 +227,8 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
 
 def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
     from mvsrecon.fusion.core import FusedPoints
-    from mvsrecon.fusion.output import vis_path, write_fused, write_vis
+    from mvsrecon.fusion.output import write_fused
+    from mvsrecon.io.vis import vis_path, write_vis
     from mvsrecon.io.ply import write_ply
 
     scene, _ = make_workspace(tmp_path / "ws", n=5, noise=1e-3, seed=4)

@@ -10,9 +10,10 @@ import pytest
 from fusion_scene import one_torch_thread  # noqa: F401 (autouse)
 from mvsrecon.errors import StageConfigError, WorkspaceError
 from mvsrecon.eval import load_ground_truth, mesh_distances
-from mvsrecon.fusion import FusionConfig, fuse_scene, read_vis, run_fusion
-from mvsrecon.fusion.gt_workspace import gt_depth_workspace
-from mvsrecon.fusion.workspace import load_scene
+from mvsrecon.depth.workspace import load
+from mvsrecon.fusion import FusionConfig, fuse_scene, run_fusion
+from mvsrecon.io.vis import read_vis
+from mvsrecon.synthetic.gt_workspace import gt_depth_workspace
 from mvsrecon.io.pfm import read_pfm
 from mvsrecon.io.ply import read_ply
 
@@ -37,7 +38,7 @@ def _dist(pts, gt):
 
 def test_exact_depth_lands_on_the_gt_surface(synthetic):
     root, gt, info = synthetic
-    scene = load_scene(root / "exact")
+    scene = load(root / "exact")
     tol = info["mesh"]["tolerance"]  # the GT mesh approximates curved primitives within this
     pts, summary = fuse_scene(FusionConfig(average=False), scene, root / "exact", device="cpu")
     assert len(pts) > 5000 and summary.inconsistent < 0.5 * summary.pixels
@@ -52,7 +53,7 @@ def test_exact_depth_the_dynamic_check_keeps_what_the_static_check_keeps(synthet
     """On exact maps every verifiable pixel should pass both checks: the robust depth read must
     not take steep surfaces for depth edges (at this size, with a 1 % spread, dynamic kept 68 %)."""
     root, _, _ = synthetic
-    scene = load_scene(root / "exact")
+    scene = load(root / "exact")
     keys = lambda p: {(int(v), int(q)) for v, q in p.origin}  # noqa: E731
     dyn, _ = fuse_scene(FusionConfig(mark_fused=False), scene, root / "exact", device="cpu")
     sta, _ = fuse_scene(FusionConfig(method="static", mark_fused=False), scene, root / "exact", device="cpu")
@@ -61,8 +62,8 @@ def test_exact_depth_the_dynamic_check_keeps_what_the_static_check_keeps(synthet
 
 def test_noise_and_outliers(synthetic):
     root, gt, _ = synthetic
-    exact, _ = fuse_scene(FusionConfig(mark_fused=False), load_scene(root / "exact"), root / "exact", device="cpu")
-    scene = load_scene(root / "noisy")
+    exact, _ = fuse_scene(FusionConfig(mark_fused=False), load(root / "exact"), root / "exact", device="cpu")
+    scene = load(root / "noisy")
     pts, _ = fuse_scene(FusionConfig(conf=0.0, mark_fused=False), scene, root / "noisy", device="cpu")
     # outliers carry confidence 0.3 in this workspace (kept in play by --conf 0)
     outlier = {i: read_pfm(root / "noisy" / "confidence" / f"{v.name}.pfm").reshape(-1) < 0.5
@@ -83,34 +84,35 @@ def test_noise_and_outliers(synthetic):
 
 
 def test_run_fusion_stage(synthetic, tmp_path):
+    from mvsrecon.stage import marker_path
+
     root, _, _ = synthetic
     ws = root / "exact"
     out = tmp_path / "fused" / "fused.ply"
     events = []
-    path = run_fusion(FusionConfig(), ws, out, device="cpu", progress=lambda e, **kw: events.append(e))
-    assert path == out and events[0] == "start" and events[-1] == "end"
+    summary = run_fusion(FusionConfig(), ws, out, device="cpu", progress=events.append)
+    kinds = [e.kind for e in events]
+    assert kinds[0] == "start" and kinds[-1] == "end" and kinds.count("item") == 6
+    assert {e.stage for e in events} == {"fusion"} and events[-1].info["summary"] is summary
     cloud = read_ply(out)
-    marker = json.loads((out.parent / "stage.json").read_text())
-    assert marker["stage"] == "fusion" and marker["complete"]
-    assert len(cloud["xyz"]) == marker["summary"]["points"] > 0
+    marker = json.loads(marker_path(out).read_text())
+    assert marker_path(out).name == "fused.ply.stage.json"
+    assert marker["stage"] == "fusion" and marker["complete"] and not summary.reused
+    assert len(cloud["xyz"]) == summary.points == marker["summary"]["points"] > 0
     assert {"normals", "rgb", "confidence", "num_views"} <= set(cloud)
     vis = read_vis(out.with_name("fused.ply.vis"))
     assert len(vis) == len(cloud["xyz"])
     assert all(len(v) == n for v, n in zip(vis[:100], cloud["num_views"][:100]))
     assert max(int(v.max()) for v in vis) < 6
-    # same config: skipped; different config: refused unless --overwrite
+    # same config: skipped, returning the marker's summary; different config: refused unless --overwrite
     events.clear()
-    run_fusion(FusionConfig(), ws, out, device="cpu", progress=lambda e, **kw: events.append(e))
-    assert events == ["skipped"]
-    with pytest.raises(StageConfigError, match="conf"):
+    again = run_fusion(FusionConfig(), ws, out, device="cpu", progress=events.append)
+    assert [(e.kind, e.status) for e in events] == [("end", "skipped")]
+    assert again.reused and again.points == summary.points and again.per_view == summary.per_view
+    with pytest.raises(StageConfigError, match="--conf"):
         run_fusion(FusionConfig(conf=0.9), ws, out, device="cpu")
     run_fusion(FusionConfig(conf=0.9), ws, out, device="cpu", overwrite=True)
-    assert json.loads((out.parent / "stage.json").read_text())["config"]["fusion"]["conf"] == 0.9
-    # never into the depth stage's own folder marker
-    (tmp_path / "other").mkdir()
-    (tmp_path / "other" / "stage.json").write_text(json.dumps({"stage": "depth"}))
-    with pytest.raises(WorkspaceError, match="'depth' stage"):
-        run_fusion(FusionConfig(), ws, tmp_path / "other" / "fused.ply", device="cpu", overwrite=True)
+    assert json.loads(marker_path(out).read_text())["config"]["fusion"]["conf"] == 0.9
 
 
 def test_not_a_workspace(tmp_path):
@@ -124,7 +126,7 @@ def test_colmap_vis_files_read_back_with_view_indices(synthetic, tmp_path):
     root, _, _ = synthetic
     ws = tmp_path / "colmap_ws"
     scene = gt_depth_workspace(root / "scene", ws, colmap=True)
-    pycolmap.stereo_fusion(str(ws / "fused.ply"), str(ws), input_type="geometric", output_type="PLY")
+    pycolmap.stereo_fusion(str(ws / "fused.ply"), str(ws), input_type="photometric", output_type="PLY")
     cloud = read_ply(ws / "fused.ply")
     vis = read_vis(ws / "fused.ply.vis")
     assert len(vis) == len(cloud["xyz"]) > 100

@@ -41,7 +41,7 @@ def test_sparse_n_layout_picks_a_model(synthetic, tmp_path):
 def test_dense_and_mvsnet_workspaces(synthetic, tmp_path):
     from mvsrecon import sfm
     from mvsrecon.pipeline.sfm_stage import run_prepare
-    from mvsrecon.scene.prepare import PrepareConfig
+    from mvsrecon.scene.prepare import PrepareConfig, prepare_scene
 
     dense = sfm.undistort(synthetic / "sparse", synthetic / "images", tmp_path / "dense")
     assert detect_workspace(dense) == "colmap_dense"
@@ -52,7 +52,11 @@ def test_dense_and_mvsnet_workspaces(synthetic, tmp_path):
     assert detect_workspace(out) == "mvsnet"
     mv = import_workspace(out)
     assert [v.name for v in mv.views] == [v.name for v in scene.views]
-    assert all(v.depth_range is not None and 0 < len(v.sources) <= 3 for v in mv.views)
+    assert all(v.depth_range is not None for v in mv.views)
+    # pair.txt keeps every view's full ranked list, not only its best num_src
+    prepare_scene(scene, PrepareConfig(num_src=3))
+    assert [[j for j, _ in v.sources] for v in mv.views] == [[j for j, _ in v.sources] for v in scene.views]
+    assert max(len(v.sources) for v in mv.views) > 3
     for a, b in zip(mv.views, scene.views):
         assert np.allclose(a.T, b.T) and np.allclose(a.K, b.K)
 

@@ -17,7 +17,9 @@ from mvsrecon.depth.planesweep import PlaneSweepEstimator
 from mvsrecon.errors import StageConfigError, WorkspaceError
 from mvsrecon.io.colmap_dense import read_colmap_array
 from mvsrecon.io.pfm import read_pfm, write_pfm
-from mvsrecon.pipeline.depth_stage import DepthConfig, output_paths, record_path, run_depth
+from mvsrecon.config import to_dict
+from mvsrecon.depth.stage import DepthConfig, run_depth
+from mvsrecon.depth.workspace import record_path, view_paths
 from mvsrecon.pipeline.infer import load_scene_for_depth
 from mvsrecon.stage import read_marker
 from mvsrecon.synthetic import render_synthetic
@@ -39,16 +41,23 @@ def depth_run(scene_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("depth") / "out"
     scene, report = load_scene_for_depth(scene_dir, 4)
     assert report is not None  # the synthetic workspace has points but no ranges: prepared on the fly
-    run_depth(DepthConfig(num_src=4), scene, out, estimator=fast_estimator())
-    return scene, out
+    conf = DepthConfig(num_src=4)
+    summary = run_depth(conf, scene, out, estimator=fast_estimator())
+    assert conf == DepthConfig(num_src=4)  # not mutated
+    return scene, out, summary
 
 
 def test_every_view_gets_outputs_in_both_formats(depth_run, scene_dir):
-    scene, out = depth_run
-    assert read_marker(out)["complete"]
+    scene, out, summary = depth_run
+    marker = read_marker(out)
+    assert marker["complete"] and marker["summary"] == to_dict(summary)
+    assert summary.complete and summary.estimator == "planesweep" and summary.depth_maps == len(scene.views)
+    assert sorted(summary.computed) == sorted(v.name for v in scene.views)
+    assert marker["config"]["depth"] == {"estimator": "planesweep", "num_src": 4, "max_size": None}
+    assert marker["config"]["settings"] == to_dict(summary.settings) == to_dict(PlaneSweepEstimator().settings())
     errors = []
     for v in scene.views:
-        paths = output_paths(out, v.name)
+        paths = view_paths(out, v.name)
         assert all(p.is_file() for p in paths.values()), v.name
         depth = read_pfm(paths["depth"])
         conf = read_pfm(paths["confidence"])
@@ -70,11 +79,11 @@ def test_every_view_gets_outputs_in_both_formats(depth_run, scene_dir):
 def test_colmap_bins_read_by_pycolmap_equal_our_depth(depth_run):
     import pycolmap
 
-    scene, out = depth_run
+    scene, out, _ = depth_run
     v = scene.views[0]
     dm = pycolmap.DepthMap()
-    dm.read(str(output_paths(out, v.name)["colmap_depth"]))
-    ours = read_pfm(output_paths(out, v.name)["depth"])
+    dm.read(str(view_paths(out, v.name)["colmap_depth"]))
+    ours = read_pfm(view_paths(out, v.name)["depth"])
     assert (dm.width, dm.height) == (v.width, v.height)
     assert np.array_equal(dm.to_array(), ours)
 
@@ -85,7 +94,7 @@ def test_pycolmap_stereo_fusion_runs_on_our_maps(depth_run, scene_dir, tmp_path)
     from mvsrecon.eval.ground_truth import mesh_distances
     from mvsrecon.io.ply import read_ply
 
-    scene, out = depth_run
+    scene, out, _ = depth_run
     ply = tmp_path / "colmap_fused.ply"
     opts = pycolmap.StereoFusionOptions()
     opts.min_num_pixels = 2
@@ -100,38 +109,42 @@ def test_pycolmap_stereo_fusion_runs_on_our_maps(depth_run, scene_dir, tmp_path)
 
 
 def test_rerun_skips_and_changed_config_is_refused(depth_run):
-    scene, out = depth_run
+    scene, out, _ = depth_run
     before = {p: p.stat().st_mtime_ns for p in (out / "depth").iterdir()}
-    run_depth(DepthConfig(num_src=4), scene, out, estimator=fast_estimator())
+    events = []
+    again = run_depth(DepthConfig(num_src=4), scene, out, estimator=fast_estimator(), progress=events.append)
     assert before == {p: p.stat().st_mtime_ns for p in (out / "depth").iterdir()}
-    with pytest.raises(StageConfigError, match="num_src"):
+    assert [(e.stage, e.kind, e.status) for e in events] == [("depth", "end", "skipped")]
+    assert again.complete and not again.computed and len(again.reused) == len(scene.views)
+    with pytest.raises(StageConfigError, match="--num-src"):
         run_depth(DepthConfig(num_src=3), scene, out, estimator=fast_estimator())
 
 
 def test_corrupt_file_from_a_crash_is_detected_and_redone(depth_run, tmp_path):
-    scene, out = depth_run
+    scene, out, _ = depth_run
     work = tmp_path / "copy"
     shutil.copytree(out, work)
     (work / "stage.json").unlink()  # as if the crash came before the marker
     name = scene.views[1].name
-    target = output_paths(work, name)["depth"]
+    target = view_paths(work, name)["depth"]
     target.write_bytes(target.read_bytes()[:100])  # a half-written file
-    untouched = output_paths(work, scene.views[2].name)["depth"].stat().st_mtime_ns
-    run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator())
-    assert np.array_equal(read_pfm(target), read_pfm(output_paths(out, name)["depth"]))
-    assert output_paths(work, scene.views[2].name)["depth"].stat().st_mtime_ns == untouched
+    untouched = view_paths(work, scene.views[2].name)["depth"].stat().st_mtime_ns
+    summary = run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator())
+    assert list(summary.computed) == [name] and len(summary.reused) == len(scene.views) - 1
+    assert np.array_equal(read_pfm(target), read_pfm(view_paths(out, name)["depth"]))
+    assert view_paths(work, scene.views[2].name)["depth"].stat().st_mtime_ns == untouched
     assert read_marker(work)["complete"]
 
 
 def test_shards_merge_without_an_extra_step(depth_run, tmp_path):
-    scene, out = depth_run
+    scene, out, _ = depth_run
     work = tmp_path / "sharded"
-    run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), shard=(0, 2))
-    assert read_marker(work) is None  # half the views: the stage is not complete yet
-    run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), shard=(1, 2))
-    assert read_marker(work)["complete"]
+    half = run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), shard=(0, 2))
+    assert read_marker(work) is None and not half.complete  # half the views: the stage is not complete yet
+    rest = run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), shard=(1, 2))
+    assert read_marker(work)["complete"] and rest.complete and rest.depth_maps == len(scene.views)
     for v in scene.views:
-        assert np.array_equal(read_pfm(output_paths(work, v.name)["depth"]), read_pfm(output_paths(out, v.name)["depth"]))
+        assert np.array_equal(read_pfm(view_paths(work, v.name)["depth"]), read_pfm(view_paths(out, v.name)["depth"]))
 
 
 def _infer_cmd(scene_dir, out):
@@ -178,3 +191,30 @@ def test_bad_workspaces_give_clear_errors(scene_dir, tmp_path):
     (tmp_path / "nothing_here").mkdir()
     with pytest.raises(WorkspaceError, match="images"):
         load_scene_for_depth(tmp_path / "nothing_here", 4)
+
+
+def test_fuse_with_more_sources_than_infer_uses_the_full_ranked_lists(scene_dir, tmp_path, capsys):
+    """scene.json keeps every ranked source, so `fuse --num-sources 4` after `infer --num-src 2` checks 4."""
+    from cli.main import main
+    from mvsrecon.depth.workspace import load
+    from mvsrecon.stage import marker_path
+
+    ws = tmp_path / "ws"
+    main(["infer", str(scene_dir), "--out", str(ws), "--num-src", "2", "--estimator", "planesweep", "--threads", "1"])
+    scene = load(ws)
+    assert all(len(v.sources) == len(scene.views) - 1 for v in scene.views)  # every view ranks all the others
+    assert all(len(json.loads(record_path(ws, v.name).read_text())["sources"]) == 2 for v in scene.views)
+    out = ws / "four.ply"
+    main(["fuse", str(ws), "--num-sources", "4", "--out", str(out), "--device", "cpu"])
+    marker = json.loads(marker_path(out).read_text())
+    assert marker["config"]["fusion"]["num_sources"] == 4 and marker["summary"]["num_src"] == 4
+    assert {v["sources"] for v in marker["summary"]["per_view"]} == {4} and not marker["summary"]["warnings"]
+    # more than the scene has: all 5 others are used, and the summary says why not more
+    out = ws / "eight.ply"
+    capsys.readouterr()
+    main(["fuse", str(ws), "--num-sources", "8", "--out", str(out), "--device", "cpu"])
+    summary = json.loads(marker_path(out).read_text())["summary"]
+    assert summary["num_src"] == len(scene.views) - 1
+    assert summary["warnings"] == ["--num-sources 8: the workspace has 6 views with depth maps, so each view was "
+                                   "checked against at most 5 others"]
+    assert summary["warnings"][0] in capsys.readouterr().out

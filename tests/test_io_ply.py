@@ -184,3 +184,18 @@ def test_reads_files_written_by_open3d(tmp_path):
     d = read_ply(tmp_path / "box.ply")
     np.testing.assert_array_equal(d["faces"], np.asarray(box.triangles))
     np.testing.assert_allclose(d["xyz"], np.asarray(box.vertices))
+
+
+def test_vis_file_layout_is_colmaps(tmp_path):
+    import struct
+
+    from mvsrecon.io.vis import read_vis, vis_path, write_vis
+
+    path = write_vis(vis_path(tmp_path / "f.ply"), np.array([2, 0, 1]), np.array([3, 4, 7]))
+    assert path.name == "f.ply.vis"
+    # uint64 point count, then per point uint32 count and that many uint32 image indices
+    assert path.read_bytes() == struct.pack("<Q", 3) + struct.pack("<6I", 2, 3, 4, 0, 1, 7)
+    assert [v.tolist() for v in read_vis(path)] == [[3, 4], [], [7]]
+    (tmp_path / "bad.vis").write_bytes(path.read_bytes()[:-4])
+    with pytest.raises(FormatError, match="truncated"):
+        read_vis(tmp_path / "bad.vis")

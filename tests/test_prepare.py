@@ -83,9 +83,10 @@ def test_view_selection_picks_expected_sources_in_order():
     assert scene.views[5].sources == []
     assert all(5 not in [j for j, _ in v.sources] for v in scene.views[:5])
     assert any("share no sparse point" in w for w in report.warnings)
-    # num_src cuts the list, keeping the best
-    prepare_scene(scene, PrepareConfig(num_src=2, min_points=5))
-    assert [j for j, _ in scene.views[0].sources] == [1, 2]
+    # num_src cuts the report's list, not the view's full ranking
+    report = prepare_scene(scene, PrepareConfig(num_src=2, min_points=5))
+    assert [j for j, _ in scene.views[0].sources] == [1, 2, 3, 4]
+    assert [name for name, _ in report.views[0]["sources"]] == ["01.png", "02.png"]
 
 
 def test_vectorised_scores_match_the_brute_force_loop():
@@ -103,9 +104,9 @@ def test_vectorised_scores_match_the_brute_force_loop():
         got[a, b] = s
         got[b, a] = s
         assert np.allclose(got, ref)
-    sources = rank_sources(len(angles), a, b, s, num_src=4)
+    sources = rank_sources(len(angles), a, b, s)
     for i, src in enumerate(sources):
-        expected = [j for j in np.argsort(-ref[i], kind="stable") if ref[i, j] > 0][:4]
+        expected = [j for j in np.argsort(-ref[i], kind="stable") if ref[i, j] > 0]
         assert [j for j, _ in src] == expected
 
 
@@ -120,9 +121,9 @@ def test_view_selection_scales_to_thousands_of_views():
     obs_view, obs_point = key % n_views, key // n_views
     start = time.perf_counter()
     a, b, s = pair_scores(centers, points, obs_view, obs_point)
-    sources = rank_sources(n_views, a, b, s, num_src=10)
+    sources = rank_sources(n_views, a, b, s)
     seconds = time.perf_counter() - start
-    assert len(sources) == n_views and max(len(x) for x in sources) == 10
+    assert len(sources) == n_views and sum(len(x) for x in sources) == 2 * len(s)
     assert seconds < 30, f"view selection took {seconds:.1f} s for ~1.5M point pairs"
 
 
@@ -180,7 +181,8 @@ def test_scene_without_points_keeps_its_ranges_or_fails_clearly():
         v.depth_range = (1.0, 2.0)
     scene.views[0].sources = [(1, 3.0)] * 12
     report = prepare_scene(scene, PrepareConfig(num_src=10))
-    assert len(scene.views[0].sources) == 10 and scene.views[1].depth_range == (1.0, 2.0)
+    assert len(scene.views[0].sources) == 12 and scene.views[1].depth_range == (1.0, 2.0)
+    assert len(report.views[0]["sources"]) == 10
     assert "kept its own" in report.warnings[0]
 
 

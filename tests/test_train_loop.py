@@ -75,11 +75,11 @@ def test_train_resume_export_and_infer(scene, tmp_path):
     raw = torch.load(second.model_path, weights_only=True)
     assert set(raw) >= {"state_dict", "epoch"} and "encoder.conv00.conv.weight" in raw["state_dict"]
     installed = import_weights(second.model_path, "mvsformer-p", home=tmp_path / "home")
-    from mvsrecon.pipeline.depth_stage import DepthConfig
+    from mvsrecon.depth.stage import DepthConfig
     from mvsrecon.pipeline.infer import InferOptions, infer_workspace
 
     out = infer_workspace(DepthConfig(estimator="mvsformer-p", num_src=2), scene, tmp_path / "infer",
-                          options=InferOptions(device="cpu", weights=str(installed)))
+                          options=InferOptions(device="cpu", weights=str(installed))).out
     errors = []
     for gt_file in sorted((scene / "gt" / "depth").glob("*.pfm")):
         pred, gt = read_pfm(out / "depth" / gt_file.name), read_pfm(gt_file)

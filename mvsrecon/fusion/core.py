@@ -37,7 +37,9 @@ from ..errors import InputError, WorkspaceError
 from ..geometry.consistency import (MAX_SPREAD, DepthLookup, depth_lookup, dynamic_agreement, reproject,
                                     round_trip_maps, static_agreement)
 from ..scene.model import Scene
-from .workspace import MapCache, ViewBank, normal_path, views_with_depth
+from ..depth.workspace import normal_path, views_with_depth
+from ..stage import emit
+from .workspace import MapCache, ViewBank
 
 METHODS = ("dynamic", "static")
 MARK_SLACK = 1e-3
@@ -178,6 +180,11 @@ class FusionSummary:
     """What did the work: 'kernels' (compiled CPU kernels) or 'torch' (tensor operations on ``device``)."""
     peak_cache_bytes: int = 0
     per_view: list[dict[str, Any]] = field(default_factory=list)
+    num_src: int = 0
+    """Most source views a reference was checked against (fewer than asked when the ranked lists are shorter)."""
+    warnings: list[str] = field(default_factory=list)
+    reused: bool = False
+    """run_fusion found the cloud already made with these options (the marker's summary, returned)."""
 
     def fractions(self) -> dict[str, float]:
         """Fraction of the depth pixels removed by each test, and kept."""
@@ -306,9 +313,9 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
     number of views kept in memory between references (default: ``num_sources + 2``; the
-    kernels hold at least a reference and its sources at once). ``progress`` is an
-    optional callback ``progress(event, **info)`` with events "start" (total), "view" (name,
-    kept, seconds) and "end" (summary). ``threads`` sets the CPU threads (torch's and the
+    kernels hold at least a reference and its sources at once). ``progress`` gets
+    stage "fusion" events: start, then an item per reference view (``points`` kept,
+    ``seconds``); the stage (run_fusion) sends the end. ``threads`` sets the CPU threads (torch's and the
     kernels') for the run (None: the defaults, all cores). ``backend``: "kernels" (compiled CPU
     kernels, :mod:`.kernels`), "torch" (tensor operations, any device) or "auto" (kernels on
     the CPU, torch elsewhere); both make the same points up to float rounding. Returns the
@@ -345,12 +352,12 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
             if conf.voxel:
                 raise InputError("voxel merging needs the whole cloud", fix="call without parts_only")
             parts = parts or [FusedPoints.empty(with_normals)]
-            _finish(parts, summary, t0, progress)
+            _finish(parts, summary, t0)
             return parts, summary
         points = FusedPoints.concatenate(parts, with_normals)
     if conf.voxel:
         points = voxel_merge(points, conf.voxel)
-    _finish(points, summary, t0, progress)
+    _finish(points, summary, t0)
     return points, summary
 
 
@@ -399,8 +406,7 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
     marks = FusedPixels(scene)
     summary = FusionSummary(views_without_depth=len(scene.views) - len(have), device=str(dev), backend=backend)
     parts: list[FusedPoints] = []
-    if progress:
-        progress("start", total=len(have))
+    emit(progress, "fusion", "start", "views", total=len(have))
     for r in have:
         tv = time.perf_counter()
         view = scene.views[r]
@@ -422,19 +428,15 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
         seconds = time.perf_counter() - tv
         summary.per_view.append({"name": view.name, "sources": len(sources), "pixels": n_valid,
                                  "kept": kept_here, "seconds": round(seconds, 4)})
-        if progress:
-            progress("view", name=view.name, kept=kept_here, seconds=seconds)
+        emit(progress, "fusion", "item", view.name, "done", points=kept_here, seconds=seconds)
     summary.peak_cache_bytes = store.peak_bytes
     return parts, summary, want_normals
 
 
-def _finish(points: FusedPoints | list[FusedPoints], summary: FusionSummary, t0: float,
-            progress: Callable[..., Any] | None):
-    """Complete the summary with the number of points and the time, and report the end."""
+def _finish(points: FusedPoints | list[FusedPoints], summary: FusionSummary, t0: float):
+    """Complete the summary with the number of points and the time."""
     summary.points = len(points) if isinstance(points, FusedPoints) else sum(len(p) for p in points)
     summary.seconds = time.perf_counter() - t0
-    if progress:
-        progress("end", summary=summary)
 
 
 def _fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int], cache: MapCache,

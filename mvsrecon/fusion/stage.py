@@ -1,21 +1,23 @@
-"""The fusion stage: ``run_fusion(conf, workspace, out) -> Path`` with a ``stage.json`` marker.
+"""The fusion stage: ``run_fusion(conf, workspace, out) -> FusionSummary``.
 
-The stage folder is the folder of ``out`` (default ``WORKSPACE/fusion/fused.ply``). Its
-``stage.json`` records the fusion config, the output file name and the depth stage's config
-hash; a rerun with the same of all three is skipped, a different one is refused unless
-``overwrite``. The cloud and its ``.vis`` are written atomically, the marker last.
+The marker belongs to the cloud: ``OUT.stage.json`` beside ``OUT`` (default
+``WORKSPACE/fusion/fused.ply``), so clouds fused with different options can share a folder. It
+records the fusion config and the config hash of the depth stage that made the maps; a rerun with
+the same of both is skipped, a different one is refused unless ``overwrite``. The cloud and its
+``.vis`` are written atomically, the marker last.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
-from typing import Any, Callable
 
-from ..config import to_dict
-from ..errors import WorkspaceError
-from ..stage import check_stage, read_marker, write_marker
-from .core import FusionConfig, fuse_scene
-from .output import vis_path, write_fused
-from .workspace import load_scene
+from ..config import changed_keys, to_dict
+from ..depth.workspace import depth_stage_hash, load
+from ..errors import StageConfigError
+from ..io.vis import vis_path
+from ..stage import Progress, check_stage, emit, option_name, read_marker, write_marker
+from .core import FusionConfig, FusionSummary, fuse_scene
+from .output import write_fused
 
 STAGE = "fusion"
 
@@ -24,48 +26,65 @@ def default_output(workspace: str | Path) -> Path:
     return Path(workspace) / "fusion" / "fused.ply"
 
 
-def stage_config(conf: FusionConfig, workspace: Path, out: Path) -> dict[str, Any]:
-    """What the marker hashes: the fusion options, the output name and the depth maps' config."""
-    depth_marker = read_marker(workspace) or {}
-    return {"fusion": to_dict(conf), "output": out.name, "depth_stage": depth_marker.get("config_hash")}
+def _refuse_changed_depth(out: Path, sconf: dict, overwrite: bool) -> None:
+    """StageConfigError, in words, when ``out`` was fused from depth maps that have changed since."""
+    marker = read_marker(out)
+    if overwrite or not marker or marker.get("stage") != STAGE:
+        return
+    previous = marker.get("config", {})
+    if previous.get("depth_stage") == sconf["depth_stage"]:
+        return
+    keys = changed_keys(previous.get("fusion", {}), sconf["fusion"])
+    also = f" (and the options changed: {', '.join(option_name(k) for k in keys)})" if keys else ""
+    raise StageConfigError(f"the depth maps changed since this cloud was fused{also}", out,
+                           "pass --overwrite to fuse the new maps, or choose another --out")
+
+
+def _short_lists(summary: FusionSummary, num_sources: int) -> list[str]:
+    """Why some references were checked against fewer than ``num_sources`` sources, if they were."""
+    warnings = []
+    possible = min(num_sources, summary.views - 1)
+    if possible < num_sources:
+        warnings.append(f"--num-sources {num_sources}: the workspace has {summary.views} views with depth maps, "
+                        f"so each view was checked against at most {possible} others")
+    short = [v["sources"] for v in summary.per_view if v["sources"] < possible]
+    if short:
+        warnings.append(f"{len(short)} of {summary.views} views rank fewer than {possible} source views with a "
+                        f"depth map (fewest: {min(short)}) and were checked against those: scene.json ranks only "
+                        "the views that share sparse points with a view")
+    return warnings
 
 
 def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None = None, *,
                overwrite: bool = False, device: str | None = "auto", chunk: int = 1 << 20,
-               cache_size: int | None = None, progress: Callable[..., Any] | None = None,
-               threads: int | None = None, backend: str = "auto") -> Path:
+               cache_size: int | None = None, progress: Progress | None = None,
+               threads: int | None = None, backend: str = "auto") -> FusionSummary:
     """Fuse the depth maps of ``workspace`` into the binary PLY ``out`` (and ``out.vis``).
 
-    Returns the path of the cloud. The run's summary is in ``out.parent/stage.json``
-    (``summary``); ``progress(event, **info)`` receives "start", "view", "end" and, when the
-    stage is skipped, "skipped" (with the previous marker). ``device``, ``threads`` and
-    ``backend`` choose where and how the work runs (see :func:`fuse_scene`), not the result,
-    so they are not part of the stage config.
+    Returns the summary that the marker holds (``reused`` when the cloud was already made with
+    these options). ``progress`` gets stage "fusion" events: start, an item per reference view
+    (``points`` kept, ``seconds``), end. ``device``, ``threads`` and ``backend`` choose where and
+    how the work runs (see :func:`fuse_scene`), not the result, so they are not hashed.
     """
     conf.validate()
     workspace = Path(workspace)
     out = Path(out) if out is not None else default_output(workspace)
-    scene = load_scene(workspace)
-    stage_dir = out.parent
-    marker = read_marker(stage_dir)
-    if marker is not None and marker.get("stage") != STAGE:
-        raise WorkspaceError(f"the output folder holds the '{marker.get('stage')}' stage; fusion would overwrite "
-                             "its marker", stage_dir,
-                             f"write the cloud into its own folder, e.g. --out {default_output(workspace)}")
-    sconf = stage_config(conf, workspace, out)
-    state = check_stage(stage_dir, STAGE, sconf, overwrite=overwrite)
+    scene = load(workspace)
+    sconf = {"fusion": to_dict(conf), "depth_stage": depth_stage_hash(workspace)}
+    _refuse_changed_depth(out, sconf, overwrite)
+    state = check_stage(out, STAGE, sconf, overwrite=overwrite)
     if state.done and out.is_file() and vis_path(out).is_file():
-        if progress:
-            progress("skipped", marker=state.previous)
-        return out
+        names = {f.name for f in dataclasses.fields(FusionSummary)}
+        summary = FusionSummary(**{k: v for k, v in state.previous.get("summary", {}).items() if k in names})
+        summary.reused = True
+        emit(progress, STAGE, "end", status="skipped", summary=summary)
+        return summary
     # without voxel merging the cloud is written part by part, never copied whole
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
                                  progress=progress, threads=threads, backend=backend, parts_only=not conf.voxel)
     write_fused(out, points)
-    normals = (points[0] if isinstance(points, list) else points).normals is not None
-    info = to_dict(summary)
-    info.pop("per_view", None)
-    info["fractions"] = summary.fractions()
-    info["normals"] = normals
-    write_marker(stage_dir, STAGE, sconf, inputs={"workspace": workspace, "output": out}, summary=info)
-    return out
+    summary.num_src = max((v["sources"] for v in summary.per_view), default=0)
+    summary.warnings = _short_lists(summary, conf.num_sources)
+    write_marker(out, STAGE, sconf, inputs={"workspace": workspace}, summary=summary)
+    emit(progress, STAGE, "end", summary=summary)
+    return summary

@@ -1,9 +1,6 @@
-"""Reading a depth workspace for fusion: which views have maps, and a bounded cache of them.
-
-A depth workspace (what the depth stage writes) holds ``scene.json`` and, per view NAME (the
-image's file name), ``depth/NAME.pfm`` (z-depth, 0 = invalid), ``confidence/NAME.pfm`` (in
-[0, 1]) and ``normal/NAME.pfm`` (unit normals in the camera frame, optional). Images are read
-from each view's ``image_path`` (resized to the view's size when they differ).
+"""The maps of a depth workspace (:mod:`mvsrecon.depth.workspace`) as fusion holds them: a bounded
+cache of torch tensors (:class:`MapCache`) or fixed slots of arrays for the CPU kernels
+(:class:`ViewBank`). Images are resized to their view's size when they differ.
 """
 from __future__ import annotations
 
@@ -14,49 +11,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import FormatError, WorkspaceError
+from ..depth.workspace import confidence_path, depth_path, image_file, normal_path
+from ..errors import FormatError
 from ..geometry.consistency import MAX_SPREAD
 from ..scene.model import Scene, View
-
-
-def depth_path(root: Path, name: str) -> Path:
-    return Path(root) / "depth" / f"{name}.pfm"
-
-
-def confidence_path(root: Path, name: str) -> Path:
-    return Path(root) / "confidence" / f"{name}.pfm"
-
-
-def normal_path(root: Path, name: str) -> Path:
-    return Path(root) / "normal" / f"{name}.pfm"
-
-
-def load_scene(root: str | Path) -> Scene:
-    """The scene of a depth workspace (``scene.json``), or a WorkspaceError saying what to run."""
-    root = Path(root)
-    path = root / "scene.json"
-    if not root.is_dir():
-        raise WorkspaceError("the depth workspace folder does not exist", root,
-                             "pass the folder that the depth stage wrote (`mvsrecon depth ... --out DIR`)")
-    if not path.is_file():
-        raise WorkspaceError("this folder is not a depth workspace (no scene.json)", root,
-                             "pass the folder that the depth stage wrote (`mvsrecon depth ... --out DIR`)")
-    from ..scene.io import load_scene_json
-
-    scene = load_scene_json(path)
-    if scene.root is None:
-        scene.root = root
-    return scene
-
-
-def views_with_depth(scene: Scene, root: Path) -> list[int]:
-    """Indices of the views that have a depth map; a WorkspaceError when none has."""
-    have = [i for i, v in enumerate(scene.views) if depth_path(root, v.name).is_file()]
-    if not have:
-        raise WorkspaceError(
-            f"no depth maps in this workspace (none of the {len(scene.views)} views has depth/NAME.pfm)",
-            Path(root) / "depth", "run the depth stage first (`mvsrecon depth`), or pass the folder it wrote")
-    return have
 
 
 @dataclass
@@ -72,10 +30,6 @@ class ViewMaps:
     in the camera frame (C = 7, else 4): what a fused point averages, in one row per pixel."""
 
     _as_source: dict = field(default_factory=dict, repr=False)
-
-    @property
-    def has_normals(self) -> bool:
-        return self.attr.shape[-1] == 7
 
     def as_source(self, min_confidence: float | None = None, max_spread: float = MAX_SPREAD):
         """(depth (1,H,W), DepthLookup of it with ``max_spread``) as a source view reads it,
@@ -100,13 +54,6 @@ class ViewMaps:
         return sum(t.numel() * t.element_size() for t in tensors)
 
 
-def _resolve_image(view: View, root: Path) -> Path:
-    p = Path(view.image_path)
-    if p.is_absolute() or p.exists():
-        return p
-    return Path(root) / p
-
-
 def read_view_arrays(view: View, root: Path, *, want_normals: bool,
                      out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -123,7 +70,7 @@ def read_view_arrays(view: View, root: Path, *, want_normals: bool,
         out = (np.zeros(shape, np.float32), np.zeros((*shape, 3), np.uint8),
                np.zeros((*shape, 4 if want_normals else 1), np.float32))
     depth, rgb, attr = out
-    fix = ("rerun the depth stage with --overwrite so that the maps match scene.json "
+    fix = ("rerun `mvsrecon infer WORKSPACE --overwrite` so that the maps match scene.json "
            "(every map must have the size of its view)")
     native = lambda a: a if a.dtype.isnative else a.astype(np.float32)  # noqa: E731   big-endian PFMs
     path = depth_path(root, view.name)
@@ -145,7 +92,7 @@ def read_view_arrays(view: View, root: Path, *, want_normals: bool,
         if n_raw.shape != (*shape, 3):
             raise FormatError(f"normal map has shape {n_raw.shape}, expected ({view.height}, {view.width}, 3) "
                               f"for view {view.name}", npath, fix)
-    img = read_image(_resolve_image(view, root))
+    img = read_image(image_file(view, root))
     if img.shape[:2] != shape:
         import cv2
 
@@ -219,9 +166,8 @@ class ViewBank:
         B = self.slots
 
         # np.zeros (calloc), not np.empty: numpy asks for transparent huge pages on the large
-        # blocks np.empty takes from malloc, and where the kernel backs them slowly (this VM:
-        # 1.4-4.6 s to first write 0.9 GB, against 0.1 s for calloc'd memory), the first touch of
-        # the bank cost more than the fusion itself
+        # blocks np.empty takes from malloc, and where the kernel backs them slowly the first
+        # touch of the bank costs more than the fusion itself
         self.depth = np.zeros((B, Hm, Wm), dtype)
         self.inv = np.zeros((B, Hm, Wm), dtype)  # signed: see kernels.signed_inverse
         self.rgb = np.zeros((B, Hm, Wm, 3), np.uint8)

@@ -5,7 +5,7 @@ Layout of OUT (each stage in its own folder with its own ``stage.json``)::
     OUT/stage.json, database.db, sparse/      the SfM stage (mvsrecon.pipeline.sfm_stage)
     OUT/dense/                                COLMAP dense workspace (undistorted images, PINHOLE model)
     OUT/dense/stage.json, depth/, stereo/...  the depth stage fills the same workspace
-    OUT/fusion/stage.json, fused.ply(.vis)    the fusion stage
+    OUT/fusion/fused.ply(.vis, .stage.json)   the fusion stage
     OUT/fused.ply, OUT/fused.ply.vis          copies of the final cloud
 
 Every stage skips when its marker matches, resumes when it is unfinished, and refuses a changed
@@ -23,7 +23,7 @@ from typing import Any, Callable
 
 from ..errors import InputError
 from ..io.atomic import atomic_path
-from .depth_stage import DepthConfig
+from ..depth.stage import DepthConfig
 from .infer import InferOptions, infer_workspace
 from ..stage import read_marker
 
@@ -73,7 +73,8 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
                  depth_progress: Callable[..., Any] | None = None,
                  fusion_progress: Callable[..., Any] | None = None) -> RunResult:
     """Run the stages up to ``until`` (sfm, infer or fuse) on the photos in ``images``."""
-    from ..fusion import FusionConfig, run_fusion, vis_path
+    from ..fusion import FusionConfig, run_fusion
+    from ..io.vis import vis_path
     from ..sfm import SfMConfig
     from .sfm_stage import run_sfm
 
@@ -102,22 +103,22 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
 
     t0 = time.perf_counter()
     dense = out / "dense"
-    infer_workspace(conf.depth, dense, dense, options=options, overwrite=overwrite, progress=depth_progress)
+    depth = infer_workspace(conf.depth, dense, dense, options=options, overwrite=overwrite, progress=depth_progress)
     result.seconds["depth"] = time.perf_counter() - t0
-    depth_marker = read_marker(dense) or {}
-    result.estimator = depth_marker.get("config", {}).get("estimator", "")
-    result.depth_maps = int(depth_marker.get("summary", {}).get("depth_maps", 0))
+    result.estimator, result.depth_maps = depth.estimator, depth.depth_maps
     if until == "infer":
         return result
 
     t0 = time.perf_counter()
     fusion_conf = conf.fusion or FusionConfig(num_sources=conf.depth.num_src)
-    cloud = run_fusion(fusion_conf, dense, out / "fusion" / "fused.ply", overwrite=overwrite,
-                       device=options.device, progress=fusion_progress)
+    cloud = out / "fusion" / "fused.ply"
+    fused = run_fusion(fusion_conf, dense, cloud, overwrite=overwrite, device=options.device,
+                       progress=fusion_progress)
     final = out / "fused.ply"
     for src, dst in ((cloud, final), (vis_path(cloud), vis_path(final))):
         publish_copy(src, dst)
     result.seconds["fusion"] = time.perf_counter() - t0
-    result.points = int((read_marker(cloud.parent) or {}).get("summary", {}).get("points", 0))
+    result.points = fused.points
+    result.warnings += fused.warnings
     result.cloud = final
     return result

@@ -71,12 +71,6 @@ def _describe(path: Path) -> str:
     return "found: " + ", ".join(entries[:15]) + (" ..." if len(entries) > 15 else "")
 
 
-def resolve_workspace(path: str | Path) -> tuple[str, Path]:
-    """(kind, root folder) of a workspace; see :func:`find_workspace`."""
-    ws = find_workspace(path)
-    return ws.kind, ws.root
-
-
 def find_workspace(path: str | Path) -> Workspace:
     """Detect the layout of ``path`` (module docstring); WorkspaceError saying what is missing."""
     from ..stage import read_marker  # noqa: PLC0415

@@ -18,9 +18,10 @@ between the two viewing rays::
 
     score(i, j) = Σ_p exp(-(θ_p - θ0)² / (2 σ²)),  σ = σ1 if θ_p <= θ0 else σ2
 
-(θ0 = 5°, σ1 = 1, σ2 = 10). Each view keeps its ``num_src`` best-scoring sources (views sharing
-no point get no score and are never sources). The sum is vectorised over all (point, view, view)
-triples in bounded-memory chunks, so thousands of views and a million observations take seconds.
+(θ0 = 5°, σ1 = 1, σ2 = 10). Each view keeps every view it shares a point with, best score first
+(views sharing no point are never sources): its full ranked list, which each consumer cuts to its
+own count (``num_src``). The sum is vectorised over all (point, view, view) triples in
+bounded-memory chunks, so thousands of views and a million observations take seconds.
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ class PrepareConfig:
     """Options of scene preparation (hashed into the prepare stage's ``stage.json``)."""
 
     num_src: int = 10
-    """Source views kept per reference view (best view-selection scores first)."""
+    """Best-ranked sources per view that the report lists and whose points give a depth range to a
+    view observing fewer than ``min_points`` (every view keeps its full ranked list)."""
     theta0: float = 5.0
     """View selection: the preferred triangulation angle in degrees (MVSNet: 5)."""
     sigma1: float = 1.0
@@ -161,9 +163,8 @@ def pair_scores(centers: np.ndarray, points: np.ndarray, obs_view: np.ndarray, o
     return uk // n, uk % n, score
 
 
-def rank_sources(num_views: int, a: np.ndarray, b: np.ndarray, score: np.ndarray,
-                 num_src: int) -> list[list[tuple[int, float]]]:
-    """The ``num_src`` best sources of each view from symmetric pair scores (a, b, score) (E,).
+def rank_sources(num_views: int, a: np.ndarray, b: np.ndarray, score: np.ndarray) -> list[list[tuple[int, float]]]:
+    """The ranked sources of each view from symmetric pair scores (a, b, score) (E,).
 
     Returns, per view, [(source index, score), ...] by decreasing score (ties: lower index
     first); pairs whose score is zero are dropped.
@@ -175,12 +176,8 @@ def rank_sources(num_views: int, a: np.ndarray, b: np.ndarray, score: np.ndarray
     rows, cols, s = rows[keep], cols[keep], s[keep]
     order = np.lexsort((cols, -s, rows))
     rows, cols, s = rows[order], cols[order], s[order]
-    counts = np.bincount(rows, minlength=num_views)
-    starts = np.cumsum(counts) - counts
-    rank = np.arange(len(rows)) - np.repeat(starts, counts)
-    top = rank < num_src
     out: list[list[tuple[int, float]]] = [[] for _ in range(num_views)]
-    for r, c, v in zip(rows[top].tolist(), cols[top].tolist(), s[top].tolist()):
+    for r, c, v in zip(rows.tolist(), cols.tolist(), s.tolist()):
         out[r].append((c, v))
     return out
 
@@ -193,7 +190,7 @@ class PrepareReport:
     """Per-view results and warnings of :func:`prepare_scene`."""
 
     views: list[dict[str, Any]] = field(default_factory=list)
-    """One entry per view: name, near, far, num_points, range_from, sources [[name, score]]."""
+    """One entry per view: name, near, far, num_points, range_from, its best ``num_src`` sources [[name, score]]."""
     warnings: list[str] = field(default_factory=list)
     pairs_scored: int = 0
     """View pairs that share at least one sparse point."""
@@ -219,8 +216,8 @@ def prepare_scene(scene: Scene, conf: PrepareConfig | None = None) -> PrepareRep
     """Set ``depth_range`` and ``sources`` of every view of ``scene`` in place; return the report.
 
     Needs the sparse points (``scene.points`` and each view's ``point_ids``). A scene without
-    them (e.g. read from an MVSNet folder) keeps the ranges and sources it already has, cut to
-    ``num_src``; WorkspaceError if it has none.
+    them (e.g. read from an MVSNet folder) keeps the ranges and sources it already has;
+    WorkspaceError if it has none.
     """
     conf = conf or PrepareConfig()
     conf.validate()
@@ -231,10 +228,8 @@ def prepare_scene(scene: Scene, conf: PrepareConfig | None = None) -> PrepareRep
     obs_view, obs_point = observations(scene)
     if len(obs_view) == 0:
         if all(v.depth_range is not None for v in scene.views):
-            for v in scene.views:
-                v.sources = list(v.sources)[:conf.num_src]
             report.warnings.append("the workspace has no sparse points: kept its own depth ranges and source views")
-            report.views = [_view_entry(v, names, 0, "workspace") for v in scene.views]
+            report.views = [_view_entry(v, names, 0, "workspace", conf.num_src) for v in scene.views]
             return report
         raise WorkspaceError("the workspace has no sparse points and no depth ranges, so depth ranges and "
                              "source views cannot be computed", scene.root,
@@ -245,7 +240,7 @@ def prepare_scene(scene: Scene, conf: PrepareConfig | None = None) -> PrepareRep
     a, b, score = pair_scores(camera_centers(T), points, obs_view, obs_point,
                               conf.theta0, conf.sigma1, conf.sigma2)
     report.pairs_scored = int(len(score))
-    sources = rank_sources(len(scene.views), a, b, score, conf.num_src)
+    sources = rank_sources(len(scene.views), a, b, score)
     for v, src in zip(scene.views, sources):
         v.sources = src
     lonely = [names[i] for i, s in enumerate(sources) if not s]
@@ -271,7 +266,8 @@ def prepare_scene(scene: Scene, conf: PrepareConfig | None = None) -> PrepareRep
         else:
             pending.append(i)
     for i in pending:
-        neighbour_ids = np.unique(np.concatenate([splits[j] for j, _ in sources[i]] or [np.zeros(0, np.int64)]))
+        neighbours = sources[i][:conf.num_src]
+        neighbour_ids = np.unique(np.concatenate([splits[j] for j, _ in neighbours] or [np.zeros(0, np.int64)]))
         z = _in_image(scene, i, points[neighbour_ids])
         how = "neighbours' points"
         if len(z) < conf.min_points:
@@ -296,11 +292,11 @@ def prepare_scene(scene: Scene, conf: PrepareConfig | None = None) -> PrepareRep
                                + (" ..." if len(pending) > 10 else ""))
     for i, v in enumerate(scene.views):
         v.depth_range = ranges[i]
-    report.views = [_view_entry(v, names, num_points[i], origin[i]) for i, v in enumerate(scene.views)]
+    report.views = [_view_entry(v, names, num_points[i], origin[i], conf.num_src) for i, v in enumerate(scene.views)]
     return report
 
 
-def _view_entry(v, names: list[str], num_points: int, origin: str) -> dict[str, Any]:
+def _view_entry(v, names: list[str], num_points: int, origin: str, num_src: int) -> dict[str, Any]:
     near, far = v.depth_range
     return {"name": v.name, "near": float(near), "far": float(far), "num_points": int(num_points),
-            "range_from": origin, "sources": [[names[j], round(float(s), 4)] for j, s in v.sources]}
+            "range_from": origin, "sources": [[names[j], round(float(s), 4)] for j, s in v.sources[:num_src]]}

@@ -1,15 +1,12 @@
-"""A depth workspace made from a synthetic scene's ground truth (optionally corrupted).
+"""A depth workspace (:mod:`mvsrecon.depth.workspace`) made from a synthetic scene's ground truth.
 
 Used by the fusion tests and ``bench/fusion.py``: it lets fusion run on exact depth maps, or on
 exact maps plus relative Gaussian noise and a fraction of gross outliers, with the GT surface
 to measure against. With ``colmap=True`` it also writes the COLMAP dense layout that
-``pycolmap.stereo_fusion`` reads (``images/``, ``sparse/``, ``stereo/depth_maps``,
-``stereo/normal_maps``, ``stereo/fusion.cfg``, ``stereo/patch-match.cfg``).
+``pycolmap.stereo_fusion`` reads (``input_type="photometric"``).
 """
 from __future__ import annotations
 
-import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -36,16 +33,19 @@ def corrupt_depth(depth: np.ndarray, rng: np.random.Generator, *, noise: float =
 
 
 def gt_depth_workspace(synthetic_dir: str | Path, out: str | Path, *, noise: float = 0.0, outliers: float = 0.0,
-                       seed: int = 0, num_sources: int = 10, colmap: bool = False) -> Scene:
+                       seed: int = 0, num_src: int = 10, colmap: bool = False) -> Scene:
     """Write a depth workspace under ``out`` from the synthetic scene in ``synthetic_dir``.
 
-    Sources come from MVSNet view selection on the scene's sparse points; confidences are 1
-    except at outliers (0.3, so ``--conf 0.5`` would drop them: pass ``--conf 0`` to test the
-    geometric checks alone). Returns the scene (as written to ``out/scene.json``).
+    Sources come from MVSNet view selection on the scene's sparse points (``num_src`` of them in
+    COLMAP's ``patch-match.cfg``); confidences are 1 except at outliers (0.3, so ``--conf 0.5``
+    would drop them: pass ``--conf 0`` to test the geometric checks alone). Returns the scene (as
+    written to ``out/scene.json``).
     """
+    from ..depth import workspace
     from ..io.colmap_dense import write_colmap_array
+    from ..io.images import read_image
     from ..io.pfm import read_pfm, write_pfm
-    from ..scene.io import load_scene, save_scene_json
+    from ..scene.io import load_scene
     from ..scene.prepare import PrepareConfig, prepare_scene
 
     src, out = Path(synthetic_dir), Path(out)
@@ -53,10 +53,8 @@ def gt_depth_workspace(synthetic_dir: str | Path, out: str | Path, *, noise: flo
         raise WorkspaceError("not a synthetic scene (no gt/depth or sparse/)", src,
                              "make one with `mvsrecon synthetic OUT`")
     scene = load_scene(src / "sparse", image_dir=src / "images")
-    prepare_scene(scene, PrepareConfig(num_src=num_sources))
+    prepare_scene(scene, PrepareConfig(num_src=num_src))
     rng = np.random.default_rng(seed)
-    for sub in ("depth", "confidence", "normal"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
     for v in scene.views:
         depth = read_pfm(src / "gt" / "depth" / f"{v.name}.pfm")
         n_world = read_pfm(src / "gt" / "normal" / f"{v.name}.pfm")
@@ -64,25 +62,15 @@ def gt_depth_workspace(synthetic_dir: str | Path, out: str | Path, *, noise: flo
         conf = np.where(is_out, 0.3, 1.0).astype(np.float32)
         n_cam = (n_world.reshape(-1, 3) @ v.R.T).reshape(n_world.shape).astype(np.float32)
         n_cam[noisy <= 0] = 0
-        write_pfm(out / "depth" / f"{v.name}.pfm", noisy)
-        write_pfm(out / "confidence" / f"{v.name}.pfm", conf)
-        write_pfm(out / "normal" / f"{v.name}.pfm", n_cam)
+        paths = workspace.view_paths(out, v.name)
+        write_pfm(paths["depth"], noisy)
+        write_pfm(paths["confidence"], conf)
+        write_pfm(paths["normal"], n_cam)
         if colmap:
-            write_colmap_array(out / "stereo" / "depth_maps" / f"{v.name}.geometric.bin", noisy)
-            write_colmap_array(out / "stereo" / "normal_maps" / f"{v.name}.geometric.bin", n_cam)
+            write_colmap_array(paths["colmap_depth"], noisy)
+            write_colmap_array(paths["colmap_normal"], n_cam)
     if colmap:
-        from ..io.colmap_model import write_colmap_model
-
-        shutil.copytree(src / "images", out / "images", dirs_exist_ok=True)
-        # COLMAP's MVS code lifts pixel (col, row) through K as is, i.e. it treats integer pixel
-        # coordinates as pixel centres, like us; our COLMAP writer adds the 0.5 of COLMAP's SfM
-        # convention, so take it off here for the model that stereo fusion reads.
-        mvs = Scene(views=[replace(v, K=v.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]))
-                           for v in scene.views], points=scene.points, point_colors=scene.point_colors)
-        write_colmap_model(mvs, out / "sparse")
-        names = [v.name for v in scene.views]
-        (out / "stereo" / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
-        (out / "stereo" / "patch-match.cfg").write_text("".join(
-            f"{v.name}\n{', '.join(scene.views[s].name for s, _ in v.sources[:num_sources])}\n" for v in scene.views))
-    save_scene_json(scene, out / "scene.json")
+        workspace.write_colmap_workspace(out, scene, [v.name for v in scene.views], num_src,
+                                         lambda k: read_image(scene.views[k].image_path))
+    workspace.write_scene(out, scene)
     return scene

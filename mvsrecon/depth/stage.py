@@ -1,0 +1,274 @@
+"""The depth stage: one depth estimator over every view of a scene, cached per view, resumable.
+
+``run_depth(conf, scene, out, estimator=...)`` fills the depth workspace ``out`` (layout in
+:mod:`.workspace`): ``scene.json`` first, then per view its maps and last its record, so a view
+counts as done only when its record matches the stage config and every file still has the
+recorded checksum (a file left corrupt by a crash is detected and the view redone); when every
+view is settled, the COLMAP ``stereo/`` export and the stage marker. Views are independent:
+``shard=(i, n)`` processes every n-th view, so n machines can share one output folder.
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from ..config import config_hash, to_dict
+from ..errors import EstimationError, InputError
+from ..geometry.warp import resize_intrinsics
+from ..scene.model import Scene, View
+from ..stage import Progress, check_stage, emit, write_marker
+from . import workspace
+from .base import DepthEstimator, DepthResult, ViewData
+
+STAGE = "depth"
+
+
+@dataclass
+class DepthConfig:
+    """Options of the depth stage that determine its outputs (hashed into stage.json)."""
+
+    estimator: str = "auto"
+    """Depth estimator: auto (MVSFormer when weights are installed, else planesweep),
+    mvsformer, mvsformer-p or planesweep."""
+    num_src: int = 10
+    """Number of ranked source views per reference view."""
+    max_size: int | None = None
+    """Cap on the longer image side (K scaled with it); None = native resolution."""
+
+
+@dataclass
+class DepthSummary:
+    """What one call of :func:`run_depth` did; the stage marker's summary."""
+
+    out: Path
+    estimator: str
+    """The estimator that ran (``auto`` resolved)."""
+    settings: dict[str, Any]
+    """Its settings, hashed with the config."""
+    views: int = 0
+    """Views in the scene."""
+    depth_maps: int = 0
+    """Views known to have a finished depth map: this call's, or every usable view once complete."""
+    computed: dict[str, float] = field(default_factory=dict)
+    """Views computed by this call, with their seconds."""
+    reused: list[str] = field(default_factory=list)
+    """Views whose finished outputs were kept."""
+    skipped: dict[str, str] = field(default_factory=dict)
+    """Views that cannot get a depth map, with the reason."""
+    failed: dict[str, str] = field(default_factory=dict)
+    """Views whose estimation failed, with the error."""
+    seconds: float = 0.0
+    complete: bool = False
+    """Every usable view has its depth map (the marker is written)."""
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def scaled_camera(view: View, max_size: int | None) -> tuple[int, int, np.ndarray]:
+    """(width, height, K) of ``view`` after capping its longer side at ``max_size``.
+
+    Scaling maps pixel centres ``x -> s (x + 0.5) - 0.5`` (top-left pixel centre at 0), so
+    ``fx, fy`` scale by ``s`` and ``c -> s (c + 0.5) - 0.5``. Sizes round to the nearest pixel and
+    ``s`` is the per-axis ratio of the new to the old size.
+    """
+    w, h = view.width, view.height
+    if not max_size or max(w, h) <= max_size:
+        return w, h, view.K.copy()
+    s = max_size / max(w, h)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    return nw, nh, resize_intrinsics(torch.from_numpy(view.K), (w, h), (nw, nh)).numpy()
+
+
+def scale_scene(scene: Scene, max_size: int | None) -> Scene:
+    """A copy of ``scene`` with sizes and K capped at ``max_size``."""
+    views = []
+    for v in scene.views:
+        w, h, K = scaled_camera(v, max_size)
+        views.append(replace(v, width=w, height=h, K=K, sources=list(v.sources)))
+    return Scene(views=views, points=scene.points, point_colors=scene.point_colors, root=scene.root)
+
+
+class ImageCache:
+    """Loads view images on demand, resized to the stage's sizes, keeping at most ``capacity``
+    (memory bounded whatever the number of views)."""
+
+    def __init__(self, scene: Scene, capacity: int = 24):
+        self.scene = scene
+        self.capacity = max(1, capacity)
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def image(self, index: int) -> np.ndarray:
+        """(H,W,3) uint8 RGB of view ``index`` at its scene size."""
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        from ..io.images import read_image
+
+        view = self.scene.views[index]
+        img = read_image(view.image_path)
+        if img.shape[:2] != (view.height, view.width):
+            import cv2
+
+            img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
+        self._cache[index] = img
+        while len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        return img
+
+    def view_data(self, index: int) -> ViewData:
+        view = self.scene.views[index]
+        return ViewData(image=self.image(index), K=view.K, T=view.T, name=view.name)
+
+
+class LazySources(Sequence[ViewData]):
+    """The ranked sources of one reference as a sequence that loads each image on access."""
+
+    def __init__(self, cache: ImageCache, indices: Sequence[int]):
+        self.cache, self.indices = cache, list(indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return LazySources(self.cache, self.indices[i])
+        return self.cache.view_data(self.indices[i])
+
+
+# ----------------------------------------------------------------------------- one view
+
+
+def sanitize(result: DepthResult, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(depth, confidence, normal) of an estimator's result as written: non-finite values -> 0,
+    depth <= 0 invalid, confidence clamped to [0, 1] and 0 where invalid, normals from the depth
+    (through ``K``) when the estimator gives none."""
+    depth = np.nan_to_num(np.asarray(result.depth, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    depth[depth < 0] = 0
+    conf = np.clip(np.nan_to_num(np.asarray(result.confidence, np.float32), nan=0.0), 0.0, 1.0)
+    conf[depth <= 0] = 0
+    if result.normal is None:
+        from ..geometry.normals import normals_from_depth
+
+        return depth, conf, normals_from_depth(torch.from_numpy(depth), torch.from_numpy(K.astype(np.float32))).numpy()
+    normal = np.nan_to_num(np.asarray(result.normal, np.float32), nan=0.0)
+    normal[depth <= 0] = 0
+    return depth, conf, normal
+
+
+def unusable(view: View) -> str | None:
+    """Why a view cannot get a depth map (no sources, no depth range), or None."""
+    if not view.sources:
+        return "no usable source views"
+    if view.depth_range is None:
+        return "no depth range"
+    near, far = view.depth_range
+    if not (np.isfinite(near) and np.isfinite(far)) or near <= 0 or far <= near:
+        return f"invalid depth range {near:.4g}..{far:.4g}"
+    return None
+
+
+def _jsonable_info(info: dict) -> dict:
+    try:
+        json.dumps(info)
+        return info
+    except TypeError:
+        return {k: (v if isinstance(v, (int, float, str, bool, type(None), list)) else str(v))
+                for k, v in info.items()}
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def _resolve_shard(shard: tuple[int, int] | None) -> tuple[int, int]:
+    if shard is None:
+        return 0, 1
+    i, n = shard
+    if n < 1 or not 0 <= i < n:
+        raise InputError(f"invalid shard {i}/{n}", fix="use --shard i/n with 0 <= i < n, e.g. --shard 0/4")
+    return i, n
+
+
+def stage_config(conf: DepthConfig, estimator: DepthEstimator) -> dict[str, Any]:
+    """What the marker and every view record hash: the options with ``auto`` resolved to the
+    estimator that runs (so auto and its choice are the same stage), and that estimator's settings."""
+    return {"depth": to_dict(replace(conf, estimator=estimator.name)), "settings": dict(estimator.settings())}
+
+
+def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: DepthEstimator,
+              overwrite: bool = False, shard: tuple[int, int] | None = None, cache_size: int = 24,
+              progress: Progress | None = None) -> DepthSummary:
+    """Estimate depth for every view of ``scene`` with its first ``num_src`` sources into ``out``.
+
+    ``estimator`` is already built (see :func:`mvsrecon.depth.factory.make_estimator`); its name
+    and settings are hashed with ``conf``, so a rerun with another estimator or other settings is
+    refused unless ``overwrite``. ``progress`` gets stage "depth" events: start, an item per view
+    of this shard (done with ``seconds``, reused, skipped or failed with ``reason``), end.
+    """
+    out = Path(out)
+    if conf.num_src < 1:
+        raise InputError(f"--num-src must be at least 1 (got {conf.num_src})")
+    i_shard, n_shard = _resolve_shard(shard)
+    sconf = stage_config(conf, estimator)
+    state = check_stage(out, STAGE, sconf, overwrite=overwrite)
+    summary = DepthSummary(out=out, estimator=estimator.name, settings=sconf["settings"], views=len(scene.views))
+    if state.done:
+        summary.skipped = {v.name: unusable(v) for v in scene.views if unusable(v)}
+        summary.reused = [v.name for v in scene.views if v.name not in summary.skipped]
+        summary.depth_maps, summary.complete = len(summary.reused), True
+        emit(progress, STAGE, "end", status="skipped", summary=summary)
+        return summary
+    stage_hash = config_hash(sconf)
+    scaled = scale_scene(scene, conf.max_size)
+    workspace.write_scene(out, scaled)
+    cache = ImageCache(scaled, capacity=cache_size)
+    mine = [k for k in range(len(scaled.views)) if k % n_shard == i_shard]
+    t_start = time.perf_counter()
+    emit(progress, STAGE, "start", "views", total=len(mine), estimator=estimator.name)
+    for k in mine:
+        view = scaled.views[k]
+        if not overwrite and workspace.view_is_done(out, view.name, stage_hash):
+            summary.reused.append(view.name)
+            emit(progress, STAGE, "item", view.name, "reused")
+            continue
+        reason = unusable(view)
+        if reason:
+            summary.skipped[view.name] = reason
+            emit(progress, STAGE, "item", view.name, "skipped", reason=reason)
+            continue
+        t0 = time.perf_counter()
+        src_idx = [s for s, _ in view.sources[:conf.num_src]]
+        try:
+            result = estimator.estimate(cache.view_data(k), LazySources(cache, src_idx), view.depth_range)
+        except EstimationError as e:
+            summary.failed[view.name] = e.message
+            emit(progress, STAGE, "item", view.name, "failed", reason=e.message)
+            continue
+        seconds = time.perf_counter() - t0
+        record = {
+            "view": view.name, "config_hash": stage_hash, "estimator": estimator.name,
+            "settings": summary.settings, "depth_range": list(view.depth_range),
+            "sources": [scaled.views[s].name for s in src_idx], "seconds": round(seconds, 3),
+            "size": [view.width, view.height], "info": _jsonable_info(result.info),
+        }
+        workspace.write_view(out, view, *sanitize(result, view.K), record)
+        summary.computed[view.name] = seconds
+        emit(progress, STAGE, "item", view.name, "done", seconds=seconds)
+    summary.seconds = time.perf_counter() - t_start
+    # the marker vouches for the whole stage, so it is written only when every view is settled
+    usable = [v.name for v in scaled.views if not unusable(v)]
+    summary.depth_maps = len(summary.computed) + len(summary.reused)
+    if usable and all(workspace.view_is_done(out, name, stage_hash) for name in usable):
+        workspace.write_colmap_workspace(out, scaled, usable, conf.num_src, cache.image)
+        summary.skipped = {v.name: unusable(v) for v in scaled.views if unusable(v)}
+        summary.depth_maps, summary.complete = len(usable), True
+        write_marker(out, STAGE, sconf, inputs={"scene": scene.root or ""}, summary=summary)
+    emit(progress, STAGE, "end", summary=summary)
+    return summary
