@@ -33,11 +33,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..depth.workspace import normal_path, views_with_depth
 from ..errors import InputError, WorkspaceError
 from ..geometry.consistency import (MAX_SPREAD, DepthLookup, depth_lookup, dynamic_agreement, reproject,
                                     round_trip_maps, static_agreement)
 from ..scene.model import Scene
-from ..depth.workspace import normal_path, views_with_depth
 from ..stage import emit
 from .workspace import MapCache, ViewBank
 
@@ -313,9 +313,9 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
     number of views kept in memory between references (default: ``num_sources + 2``; the
-    kernels hold at least a reference and its sources at once). ``progress`` gets
-    stage "fusion" events: start, then an item per reference view (``points`` kept,
-    ``seconds``); the stage (run_fusion) sends the end. ``threads`` sets the CPU threads (torch's and the
+    kernels hold at least a reference and its sources at once). ``progress`` gets stage
+    "fusion" events: start, then an item per reference view (``points`` kept, ``seconds``); the
+    stage (run_fusion) sends the end. ``threads`` sets the CPU threads (torch's and the
     kernels') for the run (None: the defaults, all cores). ``backend``: "kernels" (compiled CPU
     kernels, :mod:`.kernels`), "torch" (tensor operations, any device) or "auto" (kernels on
     the CPU, torch elsewhere); both make the same points up to float rounding. Returns the
