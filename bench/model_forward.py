@@ -170,7 +170,7 @@ def child(args) -> None:
 
 def run_config(args, variant, H, W, S, policy) -> dict:
     cmd = [os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
-           "--width", str(W), "--num-sources", str(S), "--policy", policy, "--threads", str(args.threads),
+           "--width", str(W), "--num-src", str(S), "--policy", policy, "--threads", str(args.threads),
            "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup),
            "--official-ref", args.official_ref]
     if args.amp:
@@ -252,7 +252,7 @@ def main() -> None:
     ap.add_argument("--variant", help=argparse.SUPPRESS)
     ap.add_argument("--height", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--width", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--num-sources", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--num-src", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--policy", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:

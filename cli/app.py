@@ -10,12 +10,25 @@ import sys
 import traceback
 
 import typer
+import typer.core
 from rich.console import Console
 
 from mvsrecon import __version__
 from mvsrecon.errors import MvsreconError
 
+COMMAND_ORDER = ("run", "sfm", "prepare", "infer", "fuse", "mesh", "eval", "preview", "weights", "train", "synthetic")
+
+
+class _Commands(typer.core.TyperGroup):
+    """Lists commands in the order a user meets them (typer lists groups such as eval last)."""
+
+    def list_commands(self, ctx):  # noqa: ANN001
+        names = super().list_commands(ctx)
+        return sorted(names, key=lambda n: COMMAND_ORDER.index(n) if n in COMMAND_ORDER else len(COMMAND_ORDER))
+
+
 app = typer.Typer(
+    cls=_Commands,
     name="mvsrecon",
     help="Turn a folder of photos into a dense coloured 3D point cloud (SfM + MVSFormer + fusion).",
     no_args_is_help=True,
@@ -26,6 +39,8 @@ console = Console()
 err_console = Console(stderr=True)
 
 _state = {"debug": False}
+PLANESWEEP_NOTE = ("[dim]depth maps came from the weights-free plane-sweep estimator; for MVSFormer install weights "
+                   "with `mvsrecon weights import FILE --variant mvsformer`[/]")
 # click's ClickException, found through typer's own re-export, so that it is the class typer raises
 # whether typer uses click itself or a vendored copy of it
 _CLICK_ERRORS = typer.BadParameter.__mro__[2]

@@ -14,10 +14,11 @@ import pytest
 import torch
 
 from fusion_scene import make_workspace
+from mvsrecon.depth.workspace import load
 from mvsrecon.fusion import FusedPoints, FusionConfig, fuse_scene, kernels
 from mvsrecon.fusion.kernel_backend import relative_maps
 from mvsrecon.fusion.types import FusedPixels
-from mvsrecon.fusion.workspace import ViewBank, load_scene
+from mvsrecon.fusion.workspace import ViewBank
 from mvsrecon.geometry.consistency import MAX_SPREAD, depth_lookup, reproject
 from mvsrecon.io.images import read_image, write_image
 from mvsrecon.io.pfm import read_pfm, write_pfm
@@ -134,11 +135,11 @@ def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread
 
 def test_backends_agree_on_a_rendered_scene(tmp_path):
     """Edges, occlusions and outliers of a rendered scene (the plane workspace has none)."""
-    from mvsrecon.fusion.gt_workspace import gt_depth_workspace
+    from mvsrecon.synthetic.gt_workspace import gt_depth_workspace
 
     run_synthetic(SyntheticConfig(seed=2, views=5, width=96, height=72), tmp_path / "scene")
     gt_depth_workspace(tmp_path / "scene", tmp_path / "ws", noise=5e-4, outliers=0.05, seed=1)
-    scene = load_scene(tmp_path / "ws")
+    scene = load(tmp_path / "ws")
     a, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="kernels")
     b, _ = fuse_scene(FusionConfig(conf=0.0), scene, tmp_path / "ws", device="cpu", backend="torch")
     common, ia, ib = _matched(a, b)
@@ -221,7 +222,8 @@ def test_backends_agree_when_the_views_differ_in_size(tmp_path):
 
 
 def test_the_cloud_written_part_by_part_is_the_same_file(tmp_path):
-    from mvsrecon.fusion.output import vis_path, write_fused, write_vis
+    from mvsrecon.fusion.output import write_fused
+    from mvsrecon.io.vis import vis_path, write_vis
 
     scene, _ = make_workspace(tmp_path / "ws", n=5, noise=1e-3, seed=4)
     parts, summary = fuse_scene(FusionConfig(), scene, tmp_path / "ws", device="cpu", chunk=4000, parts_only=True)

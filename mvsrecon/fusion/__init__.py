@@ -1,9 +1,21 @@
-"""Depth-map fusion: consistency checking and point fusion (``run_fusion``)."""
-from .core import fuse_scene
-from .output import read_vis, vis_path, write_fused, write_vis
-from .stage import STAGE, default_output, run_fusion
-from .types import FusedPoints, FusionConfig, FusionSummary
-from .voxel import voxel_merge
+"""Depth-map fusion: consistency checking and point fusion (``run_fusion``).
 
-__all__ = ["FusedPoints", "FusionConfig", "FusionSummary", "STAGE", "default_output", "fuse_scene", "read_vis",
-           "run_fusion", "vis_path", "voxel_merge", "write_fused", "write_vis"]
+The names below load their modules on first use, so that importing ``mvsrecon.fusion.config``
+(the command line does, to build its options) does not import torch.
+"""
+from __future__ import annotations
+
+import importlib
+
+_NAMES = {"fuse_scene": "core", "write_fused": "output", "STAGE": "stage", "default_output": "stage",
+          "run_fusion": "stage", "FusedPoints": "types", "FusionSummary": "types", "FusionConfig": "config",
+          "voxel_merge": "voxel"}
+
+
+def __getattr__(name: str):
+    if name in _NAMES:
+        return getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = sorted(_NAMES)

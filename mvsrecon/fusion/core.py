@@ -29,12 +29,15 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..depth.workspace import normal_path, views_with_depth
 from ..errors import InputError, WorkspaceError
 from ..scene.model import Scene
+from ..stage import emit
 from . import torch_backend
-from .types import FusedPixels, FusedPoints, FusionConfig, FusionSummary
+from .types import FusedPixels, FusedPoints, FusionSummary
+from .config import FusionConfig
 from .voxel import voxel_merge
-from .workspace import MapCache, ViewBank, normal_path, views_with_depth
+from .workspace import MapCache, ViewBank
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -51,8 +54,8 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
 
     ``chunk`` bounds the number of (pixel, source) pairs processed at once; ``cache_size`` the
     number of views kept in memory between references (default: ``num_src + 2``; the kernels
-    hold at least a reference and its sources). ``progress(event, **info)``: events "start"
-    (total), "view" (name, kept, seconds) and "end" (summary). ``threads``: the CPU threads of
+    hold at least a reference and its sources). ``progress`` gets stage "fusion" events: start,
+    then an item per reference view (``points`` kept, ``seconds``); the stage sends the end. ``threads``: the CPU threads of
     the run (None: as they are). ``backend``: "kernels" (compiled, CPU), "torch" (any device) or
     "auto" (kernels on the CPU, torch elsewhere). Returns the points and a
     :class:`FusionSummary`; with ``parts_only`` the points as a list of parts in order (what
@@ -82,8 +85,6 @@ def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: st
                 points = voxel_merge(points, conf.voxel)
     summary.points = len(points) if isinstance(points, FusedPoints) else sum(len(p) for p in points)
     summary.seconds = time.perf_counter() - t0
-    if progress:
-        progress("end", summary=summary)
     return points, summary
 
 
@@ -146,12 +147,13 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
     marks = FusedPixels(scene)
     summary = FusionSummary(views_without_depth=len(scene.views) - len(have), device=str(dev), backend=backend)
     parts: list[FusedPoints] = []
-    if progress:
-        progress("start", total=len(have))
+    emit(progress, "fusion", "start", "views", total=len(have))
+    counts = []
     for r in have:
         tv = time.perf_counter()
         view = scene.views[r]
         sources = [int(s) for s, _ in view.sources if int(s) in have_set and int(s) != r][:conf.num_src]
+        counts.append(len(sources))
         part, (n_valid, n_conf, n_cand, kept_here) = (
             kernel_backend.fuse_reference(conf, scene, r, sources, store, marks, chunk) if backend == "kernels"
             else torch_backend.fuse_reference(conf, scene, r, sources, store, marks, dev, dtype, want_normals, chunk))
@@ -163,7 +165,9 @@ def _fuse_views(conf: FusionConfig, scene: Scene, root: Path, dev: torch.device,
         summary.already_fused += n_conf - n_cand
         summary.inconsistent += n_cand - kept_here
         summary.kept += kept_here
-        if progress:
-            progress("view", name=view.name, kept=kept_here, seconds=time.perf_counter() - tv)
+        emit(progress, "fusion", "item", view.name, "done", points=kept_here, seconds=time.perf_counter() - tv)
     summary.peak_cache_bytes = store.peak_bytes
+    possible = min(conf.num_src, len(have) - 1)
+    summary.num_src, summary.fewest_sources = max(counts, default=0), min(counts, default=0)
+    summary.short_views = sum(c < possible for c in counts)
     return parts, summary, want_normals

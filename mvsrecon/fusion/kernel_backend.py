@@ -8,7 +8,8 @@ import torch
 from ..geometry.consistency import round_trip_maps
 from ..scene.model import Scene
 from . import kernels
-from .types import MARK_SLACK, FusedPixels, FusedPoints, FusionConfig
+from .types import MARK_SLACK, FusedPixels, FusedPoints
+from .config import FusionConfig
 from .workspace import ViewBank
 
 

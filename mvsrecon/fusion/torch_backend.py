@@ -8,7 +8,8 @@ import torch.nn.functional as F
 
 from ..geometry.consistency import DepthLookup, depth_lookup, dynamic_agreement, reproject, static_agreement
 from ..scene.model import Scene
-from .types import MARK_SLACK, FusedPixels, FusedPoints, FusionConfig
+from .types import MARK_SLACK, FusedPixels, FusedPoints
+from .config import FusionConfig
 from .workspace import MapCache
 
 

@@ -5,7 +5,7 @@ Layout of OUT (each stage in its own folder with its own ``stage.json``)::
     OUT/stage.json, database.db, sparse/      the SfM stage (mvsrecon.sfm)
     OUT/dense/                                COLMAP dense workspace (undistorted images, PINHOLE model)
     OUT/dense/stage.json, depth/, stereo/...  the depth stage fills the same workspace
-    OUT/fusion/stage.json, fused.ply(.vis)    the fusion stage
+    OUT/fusion/fused.ply(.vis, .stage.json)   the fusion stage
     OUT/fused.ply, OUT/fused.ply.vis          copies of the final cloud
 
 Every stage skips when its marker matches, resumes when it is unfinished, and refuses a changed
@@ -19,13 +19,16 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
 
+from ..depth.stage import DepthConfig, DepthSummary
 from ..errors import InputError
+from ..fusion import FusionConfig, FusionSummary, run_fusion
 from ..io.atomic import atomic_path
-from .depth_stage import DepthConfig
+from ..io.vis import vis_path
+from ..scene.prepare import PrepareConfig
+from ..sfm import SfMConfig, SfMSummary, run_sfm
+from ..stage import Progress
 from .infer import InferOptions, infer_workspace
-from ..stage import Progress, read_marker
 
 UNTIL = ("sfm", "infer", "fuse")
 
@@ -34,27 +37,24 @@ UNTIL = ("sfm", "infer", "fuse")
 class RunConfig:
     """The options of every stage of a run."""
 
-    sfm: Any = None
-    """mvsrecon.sfm.SfMConfig (default options when None)."""
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+    prepare: PrepareConfig = field(default_factory=PrepareConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
-    fusion: Any = None
-    """mvsrecon.fusion.FusionConfig (default options, with num_src = depth.num_src, when None)."""
+    fusion: FusionConfig = field(default_factory=FusionConfig)
 
 
 @dataclass
-class RunResult:
-    """What a run produced, for the final summary."""
+class RunSummary:
+    """What a run did: each stage's own summary (None for a stage it did not reach), the seconds
+    each stage took, and where the outputs are."""
 
     out: Path
-    registered: int = 0
-    images: int = 0
-    depth_maps: int = 0
-    points: int = 0
-    estimator: str = ""
+    workspace: Path
+    sfm: SfMSummary | None = None
+    depth: DepthSummary | None = None
+    fusion: FusionSummary | None = None
     seconds: dict[str, float] = field(default_factory=dict)
     cloud: Path | None = None
-    workspace: Path | None = None
-    warnings: list[str] = field(default_factory=list)
 
 
 def publish_copy(src: Path, dst: Path) -> bool:
@@ -69,13 +69,9 @@ def publish_copy(src: Path, dst: Path) -> bool:
 
 
 def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until: str = "fuse",
-                 overwrite: bool = False, options: InferOptions | None = None, progress: Progress | None = None,
-                 depth_progress: Callable[..., Any] | None = None,
-                 fusion_progress: Callable[..., Any] | None = None) -> RunResult:
+                 overwrite: bool = False, options: InferOptions | None = None,
+                 progress: Progress | None = None) -> RunSummary:
     """Run the stages up to ``until`` (sfm, infer or fuse) on the photos in ``images``."""
-    from ..fusion import FusionConfig, run_fusion, vis_path
-    from ..sfm import SfMConfig, run_sfm
-
     if until not in UNTIL:
         raise InputError(f"unknown --until '{until}'", fix=f"use one of: {', '.join(UNTIL)}")
     images, out = Path(images), Path(out)
@@ -83,39 +79,29 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
         raise InputError("the output folder must not be the photo folder or inside it", out,
                          "choose an output folder outside the photos")
     options = options or InferOptions()
-    sfm_conf = conf.sfm or SfMConfig()
-    if options.threads:
-        sfm_conf.threads = options.threads
-    result = RunResult(out=out)
+    dense = out / "dense"
+    result = RunSummary(out=out, workspace=dense)
 
     t0 = time.perf_counter()
-    sfm_summary = run_sfm(sfm_conf, images, out, overwrite=overwrite, progress=progress)
+    result.sfm = run_sfm(conf.sfm, images, out, overwrite=overwrite, progress=progress)
     result.seconds["sfm"] = time.perf_counter() - t0
-    result.registered = sfm_summary.registered
-    result.images = sfm_summary.images
-    result.warnings += sfm_summary.warnings
-    result.workspace = out / "dense"
     if until == "sfm":
         return result
 
     t0 = time.perf_counter()
-    dense = out / "dense"
-    infer_workspace(conf.depth, dense, dense, options=options, overwrite=overwrite, progress=depth_progress)
+    result.depth = infer_workspace(conf.depth, dense, dense, prepare=conf.prepare, options=options,
+                                   overwrite=overwrite, progress=progress)
     result.seconds["depth"] = time.perf_counter() - t0
-    depth_marker = read_marker(dense) or {}
-    result.estimator = depth_marker.get("config", {}).get("estimator", "")
-    result.depth_maps = int(depth_marker.get("summary", {}).get("depth_maps", 0))
     if until == "infer":
         return result
 
     t0 = time.perf_counter()
-    fusion_conf = conf.fusion or FusionConfig(num_src=conf.depth.num_src)
-    cloud = run_fusion(fusion_conf, dense, out / "fusion" / "fused.ply", overwrite=overwrite,
-                       device=options.device, progress=fusion_progress)
+    cloud = out / "fusion" / "fused.ply"
+    result.fusion = run_fusion(conf.fusion, dense, cloud, overwrite=overwrite, device=options.device,
+                               progress=progress)
     final = out / "fused.ply"
     for src, dst in ((cloud, final), (vis_path(cloud), vis_path(final))):
         publish_copy(src, dst)
     result.seconds["fusion"] = time.perf_counter() - t0
-    result.points = int((read_marker(cloud.parent) or {}).get("summary", {}).get("points", 0))
     result.cloud = final
     return result
