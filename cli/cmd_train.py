@@ -1,18 +1,13 @@
 """`mvsrecon train [CONFIG] [key=value ...] --out RUN [--resume]`: train MVSFormer with the official recipe."""
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from .app import app, console, err_console
-
-PLAIN_EVERY_S = 10.0
-"""Off a terminal, a progress line at most this often (and at the first and last step)."""
+from .progress import ProgressView
 
 
 def split_specs(specs: list[str]) -> tuple[str | None, list[str]]:
@@ -24,37 +19,6 @@ def split_specs(specs: list[str]) -> tuple[str | None, list[str]]:
         raise InputError(f"more than one config given: {', '.join(config)}",
                          fix="pass one preset or config file, then key=value options")
     return (config[0] if config else None), [s for s in specs if "=" in s]
-
-
-class TrainProgress:
-    """Draws the trainer's events: a rich bar on a terminal, else a plain line every ``PLAIN_EVERY_S``."""
-
-    def __init__(self, console: Console):
-        self.console, self.bar, self.task, self.last_line = console, None, None, 0.0
-
-    def __call__(self, event) -> None:
-        if event.kind == "start" and self.console.is_terminal:
-            self.bar = Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(),
-                                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                                console=self.console)
-            self.bar.start()
-            self.task = self.bar.add_task("train", total=event.total, completed=event.done, info="")
-        elif event.kind == "item":
-            i = event.info
-            text = (f"loss {i['loss']:.4f}  lr {i['lrs'].get('cnn', 0.0):.2e}  {i['samples_per_s']:.2f} samples/s  "
-                    f"{i['size'][0]}x{i['size'][1]}")
-            if self.bar is not None:
-                self.bar.update(self.task, completed=event.done, info=text)
-            elif time.monotonic() - self.last_line >= PLAIN_EVERY_S or event.done == event.total:
-                self.last_line = time.monotonic()
-                self.console.print(f"train step {event.done}/{event.total}  {text}", highlight=False)
-        elif event.kind == "end":
-            self.close()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-            self.bar = None
 
 
 @app.command("train")
@@ -88,12 +52,8 @@ def train_cmd(
     marker = read_marker(out) if resume and config_spec is None else None
     conf = load_config(marker["config"] if marker else config_spec, overrides)
     opts = TrainOptions(device=device, amp=amp, workers=workers, threads=threads, stop_at_step=stop_at_step)
-    bar = TrainProgress(err_console) if progress else None
-    try:
-        s = train(conf, out, resume=resume, options=opts, progress=bar)
-    finally:
-        if bar is not None:
-            bar.close()
+    with ProgressView(err_console) as view:
+        s = train(conf, out, resume=resume, options=opts, progress=view if progress else None)
 
     table = Table(title=f"training ({s.seconds:.1f} s)", show_header=False)
     table.add_row("variant / data", f"{s.variant} / {s.dataset}")

@@ -42,10 +42,15 @@ def _item_text(ev: Event, points: int) -> str:
     """What a finished item shows beside the bar: its time, the running point count, or its status."""
     if ev.status not in ("", "done"):
         return f"{ev.name}: {ev.status}"
+    i = ev.info
     parts = [ev.name]
-    if "seconds" in ev.info:
-        parts.append(f"{ev.info['seconds']:.1f} s")
-    if "points" in ev.info:
+    if "loss" in i:
+        parts.append(f"loss {i['loss']:.4f}")
+    if "samples_per_s" in i:
+        parts.append(f"{i['samples_per_s']:.2f} samples/s")
+    if "seconds" in i:
+        parts.append(f"{i['seconds']:.1f} s")
+    if "points" in i:
         parts.append(f"{points:,} points")
     return "  ".join(parts)
 
@@ -83,7 +88,7 @@ class ProgressView:
         pass
 
     def _on_start(self, ev: Event) -> None:
-        self._loop = {"stage": ev.stage, "what": ev.name or "items", "total": ev.total, "done": 0, "points": 0,
+        self._loop = {"stage": ev.stage, "what": ev.name or "items", "total": ev.total, "done": ev.done or 0, "points": 0,
                       "t0": time.perf_counter(), "last": ""}
         if self.plain:
             self._line(f"{ev.stage}: {ev.total} {self._loop['what']} to do")
@@ -91,20 +96,20 @@ class ProgressView:
             return
         bar = self._ensure_bar()
         self._loop["task"] = bar.add_task(f"[bold]{ev.stage}[/] {self._loop['what']}", total=ev.total, last="",
-                                          failed=False, opaque=False)
+                                          completed=self._loop["done"], failed=False, opaque=False)
 
     def _on_item(self, ev: Event) -> None:
         loop = self._loop
         if not loop:
             return
-        loop["done"] += 1
+        loop["done"] = ev.done if ev.done is not None else loop["done"] + 1
         loop["points"] += int(ev.info.get("points", 0))
         loop["last"] = _item_text(ev, loop["points"])
         if self.plain:
             if time.perf_counter() - self._last_print >= self.min_interval or loop["done"] == loop["total"]:
                 self._line(self._loop_state())
         elif self._bar is not None:
-            self._bar.update(loop["task"], advance=1, last=loop["last"])
+            self._bar.update(loop["task"], completed=loop["done"], last=loop["last"])
 
     def _on_step(self, ev: Event) -> None:
         key = (ev.stage, ev.name)
