@@ -47,34 +47,21 @@ def _cli_type(hint: Any) -> Any:
     return hint
 
 
-def config_fields(*configs: type, exclude: tuple[str, ...] = ()) -> dict[str, dataclasses.Field]:
-    """The option fields of ``configs`` by field name, the first config's field where names repeat."""
-    fields: dict[str, dataclasses.Field] = {}
-    for cls in configs:
-        for f in dataclasses.fields(cls):
-            if f.name not in exclude and f.init and not f.name.startswith("_"):
-                fields.setdefault(f.name, f)
-    return fields
-
-
 def config_parameters(*configs: type, exclude: tuple[str, ...] = ()) -> list[inspect.Parameter]:
-    """One keyword parameter with a ``typer.Option`` per field of ``configs``."""
-    params = []
-    hints: dict[str, Any] = {}
-    docs: dict[str, str] = {}
-    panels: dict[str, str] = {}
+    """One keyword parameter with a ``typer.Option`` per field of ``configs`` (the first config's
+    field, help and panel where names repeat)."""
+    fields: dict[str, tuple[dataclasses.Field, Any, str, str]] = {}
     for cls in configs:
-        hints = {**typing.get_type_hints(cls), **hints}
-        docs = {**field_docs(cls), **docs}
-        panels = {**{f.name: panel_of(cls) for f in dataclasses.fields(cls)}, **panels}
-    for name, f in config_fields(*configs, exclude=exclude).items():
-        default, flag, hint = _default(f), flag_of(f), hints[name]
-        if hint is bool:
-            decls = [f"--{flag}"] if not default else [f"--{flag}/--no-{flag}"]
-        else:
-            decls = [f"--{flag}"]
-        option = typer.Option(default, *decls, help=docs.get(name, ""), show_default=default not in (None, "", ...),
-                              rich_help_panel=panels[name])
+        hints, docs = typing.get_type_hints(cls), field_docs(cls)
+        for f in dataclasses.fields(cls):
+            if f.name not in exclude and f.init:
+                fields.setdefault(f.name, (f, hints[f.name], docs.get(f.name, ""), panel_of(cls)))
+    params = []
+    for name, (f, hint, doc, panel) in fields.items():
+        default, flag = _default(f), flag_of(f)
+        decls = [f"--{flag}/--no-{flag}"] if hint is bool and default else [f"--{flag}"]
+        option = typer.Option(default, *decls, help=doc, show_default=default not in (None, "", ...),
+                              rich_help_panel=panel)
         params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=_cli_type(hint)))
     return params
 

@@ -1,15 +1,11 @@
-"""Config helpers: dataclass configs, strict construction from dicts, stable hashing."""
+"""Config helpers: JSON form and stable hashing of dataclass configs, changed keys, field docstrings."""
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
-
-from .errors import InputError
-
-T = TypeVar("T")
+from typing import Any, Mapping
 
 
 def _jsonable(value: Any) -> Any:
@@ -38,18 +34,6 @@ def config_hash(conf: Any) -> str:
     """Stable sha256 (first 16 hex digits) of a config's canonical JSON."""
     text = json.dumps(to_dict(conf), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
-    """Build dataclass ``cls`` from ``data``; unknown keys are an error (strict configs)."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise InputError(
-            f"unknown option(s) for {cls.__name__}: {', '.join(unknown)}",
-            fix=f"valid options are: {', '.join(sorted(names))}",
-        )
-    return cls(**dict(data))
 
 
 def changed_keys(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> list[str]:

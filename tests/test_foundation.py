@@ -3,8 +3,8 @@ from dataclasses import dataclass
 
 import pytest
 
-from mvsrecon.config import changed_keys, config_hash, from_dict, to_dict
-from mvsrecon.errors import InputError, MvsreconError, StageConfigError
+from mvsrecon.config import changed_keys, config_hash, to_dict
+from mvsrecon.errors import MvsreconError, StageConfigError
 from mvsrecon.io.atomic import atomic_path, write_json_atomic
 from mvsrecon.stage import check_stage, read_marker, write_marker
 
@@ -19,12 +19,6 @@ def test_config_hash_is_stable_and_sensitive():
     assert config_hash(Conf()) == config_hash(Conf())
     assert config_hash(Conf()) != config_hash(Conf(a=2))
     assert to_dict(Conf(b="y")) == {"a": 1, "b": "y"}
-
-
-def test_from_dict_rejects_unknown_keys():
-    assert from_dict(Conf, {"a": 3}).a == 3
-    with pytest.raises(InputError, match="unknown option"):
-        from_dict(Conf, {"c": 1})
 
 
 def test_changed_keys_nested():

@@ -8,7 +8,7 @@ import pytest
 
 from mvsrecon.errors import InputError, WorkspaceError
 from mvsrecon.stage import write_marker
-from mvsrecon.scene.importer import detect_workspace, find_workspace, import_workspace
+from mvsrecon.scene.importer import find_workspace, import_workspace
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def synthetic(tmp_path_factory):
 
 
 def test_colmap_sparse_workspace(synthetic):
-    assert detect_workspace(synthetic) == "colmap_sparse"
+    assert find_workspace(synthetic).kind == "colmap_sparse"
     scene = import_workspace(synthetic)
     assert len(scene.views) == 5 and scene.points is not None and len(scene.points) > 100
     assert all(len(v.point_ids) > 20 for v in scene.views)
@@ -45,13 +45,13 @@ def test_dense_and_mvsnet_workspaces(synthetic, tmp_path):
     from mvsrecon.sfm.colmap import undistort
 
     dense = undistort(synthetic / "sparse", synthetic / "images", tmp_path / "dense")
-    assert detect_workspace(dense) == "colmap_dense"
+    assert find_workspace(dense).kind == "colmap_dense"
     scene = import_workspace(dense)
     assert len(scene.views) == 5 and scene.views[0].image_path.parent == dense / "images"
 
     out = tmp_path / "mvsnet"
     run_prepare(PrepareConfig(num_src=3), dense, out)
-    assert detect_workspace(out) == "mvsnet"
+    assert find_workspace(out).kind == "mvsnet"
     mv = import_workspace(out)
     assert [v.name for v in mv.views] == [v.name for v in scene.views]
     assert all(v.depth_range is not None for v in mv.views)
@@ -107,14 +107,14 @@ def test_unknown_layout_says_what_is_missing(tmp_path):
     (tmp_path / "images").mkdir()
     (tmp_path / "notes.txt").write_text("hi")
     with pytest.raises(WorkspaceError) as e:
-        detect_workspace(tmp_path)
+        find_workspace(tmp_path).kind
     text = str(e.value)
     assert "stereo/" in text and "sparse/ or sparse/0/" in text and "cams/" in text and "pair.txt" in text
     assert "notes.txt" in text  # says what it found
     with pytest.raises(InputError, match="not found"):
-        detect_workspace(tmp_path / "nope")
+        find_workspace(tmp_path / "nope").kind
     with pytest.raises(InputError, match="got a file"):
-        detect_workspace(tmp_path / "notes.txt")
+        find_workspace(tmp_path / "notes.txt").kind
 
 
 def test_exif_rotated_images_are_refused(synthetic, tmp_path):

@@ -14,10 +14,6 @@ from typing import Any, Iterator
 from ..errors import InputError
 
 
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temp path next to ``path``; on success fsync it and rename it to ``path``.

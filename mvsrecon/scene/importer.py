@@ -118,14 +118,6 @@ def find_workspace(path: str | Path) -> Workspace:
               "folder (cams/, pair.txt, images/), or run `mvsrecon sfm` on the photos first")
 
 
-def detect_workspace(path: str | Path) -> str:
-    """Which layout ``path`` is: ``"colmap_dense"``, ``"colmap_sparse"`` or ``"mvsnet"``.
-
-    Raises WorkspaceError listing, for every layout, what the folder lacks.
-    """
-    return find_workspace(path).kind
-
-
 def _files_digest(files: list[Path], root: Path) -> str:
     h = hashlib.sha256()
     for p in files:
