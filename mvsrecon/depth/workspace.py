@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import InputError, WorkspaceError
 from ..scene.model import Scene, View
-from ..utils.hashing import sha256_file
+from ..utils.files import sha256_file
 
 SCENE = "scene.json"
 RUN_INFER = "run `mvsrecon infer WORKSPACE` first (or pass the --out folder it wrote)"

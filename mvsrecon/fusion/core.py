@@ -33,17 +33,12 @@ from ..depth.workspace import normal_path, views_with_depth
 from ..errors import InputError, WorkspaceError
 from ..scene.model import Scene
 from ..stage import emit
+from ..utils.device import resolve_device
 from . import torch_backend
 from .types import FusedPixels, FusedPoints, FusionSummary
 from .config import FusionConfig
 from .voxel import voxel_merge
 from .workspace import MapCache, ViewBank
-
-
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 def fuse_scene(conf: FusionConfig, scene: Scene, root: str | Path, *, device: str | torch.device | None = "auto",

@@ -86,11 +86,6 @@ class FusionSummary:
     reused: bool = False
     """run_fusion found the cloud already made with these options (the marker's summary, returned)."""
 
-    def fractions(self) -> dict[str, float]:
-        """Fraction of the depth pixels removed by each test, and kept."""
-        n = max(1, self.pixels)
-        return {"low_confidence": self.low_confidence / n, "already_fused": self.already_fused / n,
-                "inconsistent": self.inconsistent / n, "kept": self.kept / n}
 
 
 class FusedPixels:
