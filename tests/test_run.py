@@ -58,7 +58,7 @@ def test_run_then_eval_reaches_the_f_score_bar(sample_like_scene, tmp_path):
     assert (out / "fused.ply").stat().st_mtime_ns == before
     # the same folder with another config is refused, naming the option
     r = mvsrecon("run", scene / "images", out, "--num-src", "5", check=False)
-    assert r.returncode == 2 and "num_src" in r.stderr and "--overwrite" in r.stderr
+    assert r.returncode == 2 and "--num-src" in r.stderr and "--overwrite" in r.stderr
 
 
 @pytest.mark.slow
