@@ -33,7 +33,7 @@ def infer(
 
     with ProgressView(console) as view:
         summary = infer_workspace(build(DepthConfig, values), workspace, out, prepare=build(PrepareConfig, values),
-                                  options=build(InferOptions, values), overwrite=overwrite, progress=view)
+                                  options=build(InferOptions, values), overwrite=overwrite, progress=view).depth
     console.print(depth_table(summary))
     if summary.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)

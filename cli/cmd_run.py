@@ -40,6 +40,8 @@ def run_cmd(
     table.add_column("", style="bold")
     table.add_column("")
     table.add_row("images registered", f"{result.sfm.registered} / {result.sfm.images}")
+    if result.prepare is not None:
+        table.add_row("scene preparation", f"{len(result.prepare.views)} views, {result.prepare.pairs_scored} scored pairs")
     if result.depth is not None:
         table.add_row("depth maps", f"{result.depth.depth_maps} ({result.depth.estimator})")
     if result.fusion is not None:

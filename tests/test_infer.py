@@ -220,3 +220,21 @@ def test_fuse_with_more_sources_than_infer_uses_the_full_ranked_lists(scene_dir,
     assert summary["warnings"] == ["--num-src 8: the workspace has 6 views with depth maps, so each view was "
                                    "checked against at most 5 others"]
     assert summary["warnings"][0] in capsys.readouterr().out
+
+
+def test_preparation_is_a_cached_stage_of_infer(scene_dir, tmp_path):
+    from mvsrecon.pipeline.infer import infer_workspace
+    from mvsrecon.pipeline.options import InferOptions
+
+    out = tmp_path / "ws"
+    opts = InferOptions(device="cpu", threads=1)
+    conf = DepthConfig(estimator="planesweep", num_src=2)
+    first = infer_workspace(conf, scene_dir, out, options=opts)
+    assert first.prepare is not None and len(first.prepare.views) == 6
+    assert read_marker(out / "prepare")["summary"]["pairs_scored"] == first.prepare.pairs_scored
+    events = []
+    again = infer_workspace(conf, scene_dir, out, options=opts, progress=events.append)
+    assert to_dict(again.prepare) == to_dict(first.prepare) and again.depth.reused
+    assert any(e.stage == "prepare" and e.kind == "end" and e.status == "skipped" for e in events)
+    with pytest.raises(StageConfigError, match="changed: --depth-margin"):
+        infer_workspace(conf, scene_dir, out, prepare=PrepareConfig(num_src=2, depth_margin=0.5), options=opts)

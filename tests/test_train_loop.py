@@ -96,7 +96,7 @@ def test_train_resume_export_and_infer(scene, tmp_path):
     from mvsrecon.pipeline.infer import InferOptions, infer_workspace
 
     out = infer_workspace(DepthConfig(estimator="mvsformer-p", num_src=2), scene, tmp_path / "infer",
-                          options=InferOptions(device="cpu", weights=str(installed))).out
+                          options=InferOptions(device="cpu", weights=str(installed))).depth.out
     errors = []
     for gt_file in sorted((scene / "gt" / "depth").glob("*.pfm")):
         pred, gt = read_pfm(out / "depth" / gt_file.name), read_pfm(gt_file)

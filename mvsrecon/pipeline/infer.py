@@ -7,14 +7,17 @@ ranges, view selection) when the imported scene lacks them, builds the estimator
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import torch
 
+from ..config import to_dict
 from ..depth.stage import DepthConfig, DepthSummary, run_depth
 from ..scene.model import Scene
-from ..scene.prepare import PrepareConfig, PrepareReport
-from ..stage import Progress, emit
+from ..scene.prepare import PrepareConfig
+from ..scene.stage import STAGE as PREPARE, PrepareSummary
+from ..stage import Progress, Steps, check_stage, emit, write_marker
 from .options import InferOptions, parse_shard
 
 
@@ -23,37 +26,66 @@ def needs_preparation(scene: Scene) -> bool:
     return any(v.depth_range is None or not v.sources for v in scene.views)
 
 
-def load_scene_for_depth(workspace: str | Path, conf: PrepareConfig, progress: Progress | None = None
-                         ) -> tuple[Scene, PrepareReport | None]:
-    """The workspace as a Scene with depth ranges and ranked sources.
+def load_scene_for_depth(workspace: str | Path, conf: PrepareConfig, progress: Progress | None = None, *,
+                         cache: str | Path | None = None, overwrite: bool = False
+                         ) -> tuple[Scene, PrepareSummary | None]:
+    """The workspace as a Scene with depth ranges and ranked sources, and the preparation's summary
+    (None when the workspace already had them).
 
-    Returns (scene, the preparation report, or None when the workspace already had them); the
-    preparation reports as stage "prepare" (a step, then its warnings as messages).
+    With ``cache``, preparation is the "prepare" stage of that folder (``stage.json`` and the
+    prepared ``scene.json``, hashed on ``conf`` and the workspace's model files): a rerun reads
+    the prepared scene back, a changed ``conf`` is refused unless ``overwrite``. The scene is
+    always the one read back from ``scene.json`` (an exact round trip), so a resumed run sees the
+    same scene as an uninterrupted one.
     """
-    from ..scene.importer import import_workspace
+    from ..scene.importer import find_workspace, import_workspace, workspace_fingerprint
+    from ..scene.io import load_scene_json, save_scene_json
     from ..scene.prepare import prepare_scene
 
     scene = import_workspace(workspace)
     if not needs_preparation(scene):
         return scene, None
-    step = "depth ranges and view selection"
-    emit(progress, "prepare", "step", step, "begin")
-    report = prepare_scene(scene, conf)
-    emit(progress, "prepare", "step", step, "end")
-    emit(progress, "prepare", "message",
-         f"scene prepared: {len(report.views)} views, {report.pairs_scored} scored pairs", "info")
+    if cache is not None:
+        cache = Path(cache)
+        stage_conf = {**to_dict(conf), "input_workspace": workspace_fingerprint(find_workspace(workspace))}
+        state = check_stage(cache, PREPARE, stage_conf, overwrite=overwrite)
+        if state.done and (cache / "scene.json").is_file():
+            stored = state.previous.get("summary", {})
+            summary = PrepareSummary(**{f.name: stored[f.name] for f in fields(PrepareSummary) if f.name in stored})
+            emit(progress, PREPARE, "end", status="skipped", summary=summary)
+            return load_scene_json(cache / "scene.json"), summary
+    with Steps(progress, PREPARE) as steps:
+        steps.begin("depth ranges and view selection")
+        report = prepare_scene(scene, conf)
     for warning in report.warnings:
-        emit(progress, "prepare", "message", warning, "warning")
-    return scene, report
+        emit(progress, PREPARE, "message", warning, "warning")
+    summary = PrepareSummary(views=report.views, warnings=report.warnings, pairs_scored=report.pairs_scored,
+                             times=steps.times)
+    if cache is not None:
+        save_scene_json(scene, cache / "scene.json")
+        write_marker(cache, PREPARE, stage_conf, inputs={"workspace": Path(workspace).resolve()}, summary=summary)
+        scene = load_scene_json(cache / "scene.json")
+    emit(progress, PREPARE, "end", summary=summary)
+    return scene, summary
+
+
+@dataclass
+class InferSummary:
+    """What ``infer`` did: scene preparation (None when the workspace had ranges and sources) and
+    the depth stage, each its stage's own summary."""
+
+    prepare: PrepareSummary | None
+    depth: DepthSummary
 
 
 def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | None = None, *,
                     prepare: PrepareConfig | None = None, options: InferOptions | None = None,
-                    overwrite: bool = False, progress: Progress | None = None) -> DepthSummary:
-    """Depth maps for every view of ``workspace`` into ``out`` (default: the workspace itself);
-    ``prepare`` prepares a workspace without depth ranges or source views (default: its defaults).
+                    overwrite: bool = False, progress: Progress | None = None) -> InferSummary:
+    """Depth maps for every view of ``workspace`` into ``out`` (default: the workspace itself).
 
-    ``options.threads`` sets torch's thread count for the call only.
+    A workspace without depth ranges or source views is prepared first with ``prepare`` (default:
+    its defaults with ``conf.num_src``), as the cached stage ``OUT/prepare``. ``options.threads``
+    sets torch's thread count for the call only.
     """
     from ..depth.factory import make_estimator
 
@@ -63,11 +95,12 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
         torch.set_num_threads(options.threads)
     try:
         shard = parse_shard(options.shard)
-        scene, _ = load_scene_for_depth(workspace, prepare or PrepareConfig(num_src=conf.num_src), progress)
+        out = Path(out) if out is not None else Path(workspace)
+        scene, prepared = load_scene_for_depth(workspace, prepare or PrepareConfig(num_src=conf.num_src), progress,
+                                               cache=out / "prepare", overwrite=overwrite)
         estimator = make_estimator(conf.estimator, device=options.device, weights=options.weights,
                                    autocast=options.autocast)
-        out = Path(out) if out is not None else Path(workspace)
-        return run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard,
-                         progress=progress)
+        depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard, progress=progress)
+        return InferSummary(prepared, depth)
     finally:
         torch.set_num_threads(threads)

@@ -4,6 +4,7 @@ Layout of OUT (each stage in its own folder with its own ``stage.json``)::
 
     OUT/stage.json, database.db, sparse/      the SfM stage (mvsrecon.sfm)
     OUT/dense/                                COLMAP dense workspace (undistorted images, PINHOLE model)
+    OUT/dense/prepare/                        scene preparation (depth ranges, ranked sources)
     OUT/dense/stage.json, depth/, stereo/...  the depth stage fills the same workspace
     OUT/fusion/fused.ply(.vis, .stage.json)   the fusion stage
     OUT/fused.ply, OUT/fused.ply.vis          copies of the final cloud
@@ -26,6 +27,7 @@ from ..fusion import FusionConfig, FusionSummary, run_fusion
 from ..io.atomic import atomic_path
 from ..io.vis import vis_path
 from ..scene.prepare import PrepareConfig
+from ..scene.stage import PrepareSummary
 from ..sfm import SfMConfig, SfMSummary, run_sfm
 from ..stage import Progress
 from .infer import InferOptions, infer_workspace
@@ -51,6 +53,7 @@ class RunSummary:
     out: Path
     workspace: Path
     sfm: SfMSummary | None = None
+    prepare: PrepareSummary | None = None
     depth: DepthSummary | None = None
     fusion: FusionSummary | None = None
     seconds: dict[str, float] = field(default_factory=dict)
@@ -89,8 +92,9 @@ def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until:
         return result
 
     t0 = time.perf_counter()
-    result.depth = infer_workspace(conf.depth, dense, dense, prepare=conf.prepare, options=options,
-                                   overwrite=overwrite, progress=progress)
+    inferred = infer_workspace(conf.depth, dense, dense, prepare=conf.prepare, options=options,
+                               overwrite=overwrite, progress=progress)
+    result.prepare, result.depth = inferred.prepare, inferred.depth
     result.seconds["depth"] = time.perf_counter() - t0
     if until == "infer":
         return result
