@@ -50,7 +50,7 @@ from ..geometry.normals import normals_from_depth
 from ..geometry.warp import (grid_rays, inside_grid, inside_image, project_inverse_depths,
                              resize_intrinsics, sample_grid, source_rays)
 from .base import DepthResult, ViewData
-from .ncc import box_mean, insert_best_k, ncc, reference_windows
+from .ncc import RefWindows, box_mean, insert_best_k, ncc, reference_windows
 
 ALGORITHM_VERSION = 1
 """Bumped whenever a change alters the output for the same settings (part of settings())."""
@@ -97,7 +97,11 @@ class PlaneSweepConfig:
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
     chunk_pixels: int = 1 << 18
-    """Hypotheses x pixels per chunk of work (speed and memory only, not the output)."""
+    """Hypotheses x pixels per chunk of work of the torch backend (speed and memory only, not
+    the output)."""
+    backend: str = "kernels"
+    """How the sweep runs: "kernels" (compiled CPU kernels, :mod:`.planesweep_kernels`) or
+    "torch" (tensor operations); the same output up to float rounding."""
 
     def validate(self) -> None:
         if (self.coarsest_scale < 1 or len(self.coarse_hypotheses) != 2 or min(self.coarse_hypotheses) < 2
@@ -112,6 +116,8 @@ class PlaneSweepConfig:
         if any(not -89.0 <= t <= 89.0 for t in self.tilts_deg) or self.chunk_pixels < 1:
             raise InputError("plane-sweep settings out of range",
                              fix="tilts_deg within [-89, 89], chunk_pixels >= 1")
+        if self.backend not in ("kernels", "torch"):
+            raise InputError(f"unknown plane-sweep backend {self.backend!r}", fix="use kernels or torch")
 
     def scales(self, width: int, height: int) -> list[int]:
         """Downsampling factor of each stage for a (width, height) reference, coarsest first."""
@@ -348,6 +354,7 @@ class PlaneSweepEstimator:
     def settings(self) -> dict[str, Any]:
         conf = to_dict(self.conf)
         conf.pop("chunk_pixels")  # speed and memory only
+        conf.pop("backend")
         return {"estimator": self.name, "version": ALGORITHM_VERSION, **conf,
                 "confidence_model": {k: v for k, v in CONFIDENCE_MODEL.items() if k != "fitted_on"}}
 
@@ -459,7 +466,11 @@ class PlaneSweepEstimator:
             Ws, Hs = _level_size(Ws0, Hs0, scale)
             grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
-            a, b = grid_rays(*source_rays(K_l, K_s, torch.from_numpy(s.T_rel), H, W), Ws, Hs)
+            T_rel = torch.from_numpy(s.T_rel)
+            if c.backend == "kernels":
+                _sweep_kernels(grey_s, K_l, K_s, T_rel, hyp, refw, c.min_std, q_lo, q_hi, prev is None, best, seen)
+                continue
+            a, b = grid_rays(*source_rays(K_l, K_s, T_rel, H, W), Ws, Hs)
             a, b = a.float(), b.float()  # (3,H,W), (3,)
             for j0 in range(0, D, chunk):
                 j1 = min(D, j0 + chunk)
@@ -473,18 +484,20 @@ class PlaneSweepEstimator:
                 insert_best_k(best[:, j0:j1], sim)
                 seen[j0:j1] += valid
 
-        score = best.mean(0)  # D,H,W
-        del best
-        if prev is None and c.aggregate_radius > 0:
-            score = box_mean(score, c.aggregate_radius)  # D,H,W
-        if prev is not None and c.shift_radius > 0:
-            r = c.shift_radius
-            score = F.max_pool2d(score.unsqueeze(0), 2 * r + 1, stride=1, padding=r)[0]  # D,H,W
-
-        families = [self._winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df])
-                    for i in range(0, D, Df)]
-        stage = families[0] if len(families) == 1 else _pick_family(families)
-        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": len(families),
+        if c.backend == "kernels":
+            mode, radius = (1, c.aggregate_radius) if prev is None else (2, c.shift_radius)
+            stage = _winners_kernels(best, seen, hyp, D // Df, mode if radius > 0 else 0, radius, c.temperature)
+        else:
+            score = best.mean(0)  # D,H,W
+            del best
+            if prev is None and c.aggregate_radius > 0:
+                score = box_mean(score, c.aggregate_radius)  # D,H,W
+            if prev is not None and c.shift_radius > 0:
+                r = c.shift_radius
+                score = F.max_pool2d(score.unsqueeze(0), 2 * r + 1, stride=1, padding=r)[0]  # D,H,W
+            families = [self._winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df]) for i in range(0, D, Df)]
+            stage = families[0] if len(families) == 1 else _pick_family(families)
+        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": D // Df,
                       "sources": len(used), "top_k": k, "chunk": chunk}
         return stage
 
@@ -554,6 +567,49 @@ class PlaneSweepEstimator:
         normal = normals_from_depth(depth, torch.from_numpy(K_ref).float())
         return (depth.numpy().astype(np.float32), conf.numpy().astype(np.float32),
                 normal.numpy().astype(np.float32), features)
+
+
+def _sweep_kernels(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
+                   hyp: torch.Tensor, refw: RefWindows, min_std: float, q_lo: float, q_hi: float,
+                   check_range: bool, best: torch.Tensor, seen: torch.Tensor) -> None:
+    """One source's NCC merged into ``best`` (k,D,H,W) and ``seen`` (D,H,W) in place by the
+    compiled kernel, on torch's number of threads: grey_s (Hs,Ws) the source at this stage's
+    size, K_ref, K_src (3,3) float64 at those sizes, T_rel (4,4), hyp (D,H,W) inverse depths;
+    with ``check_range`` hypotheses outside ``[q_lo, q_hi]`` (widened by 1e-4) carry no evidence."""
+    from . import planesweep_kernels as kern
+
+    M = (K_src @ T_rel[:3, :3] @ torch.linalg.inv(K_ref)).numpy()  # 3,3
+    bv = (K_src @ T_rel[:3, 3]).numpy()  # 3
+    lo, hi = np.float32(q_lo * (1 - 1e-4)), np.float32(q_hi * (1 + 1e-4))  # compared in float32, as torch does
+    D, H, _ = hyp.shape
+    args = (grey_s.contiguous().numpy(), M, bv, hyp.contiguous().numpy())
+    tail = (refw.image.contiguous().numpy(), refw.mean.contiguous().numpy(), refw.inv_std.contiguous().numpy(),
+            refw.radius, min_std, lo, hi, check_range, NO_EVIDENCE, best.numpy(), seen.numpy())
+    threads = torch.get_num_threads()
+    kern.run_tasks(kern.sweep_source, [args + blk + tail for blk in kern.split_work(D, H, threads, refw.radius)],
+                   threads)
+
+
+def _winners_kernels(best: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, families: int, mode: int,
+                     radius: int, temperature: float) -> _Stage:
+    """The torch path's mean of the best-k, box or max filter (mode 1 / 2, 0: none),
+    :meth:`PlaneSweepEstimator._winner` per family and :func:`_pick_family`, by the compiled
+    kernels: best (k,D,H,W) (overwritten), seen (D,H,W), hyp (D,H,W) -> a _Stage."""
+    from . import planesweep_kernels as kern
+
+    k, D, H, W = best.shape
+    b = best.numpy()
+    score = b[1] if k > 1 else np.empty((D, H, W), np.float32)  # D,H,W
+    threads = torch.get_num_threads()
+    per = max(1, D // (8 * threads))
+    kern.run_tasks(kern.filter_scores, [(b, d, min(D, d + per), mode, radius, score) for d in range(0, D, per)],
+                   threads)
+    out = [np.empty((H, W), np.float32) for _ in range(5)]  # q, score, mass, n_valid, step
+    edges = np.linspace(0, H, min(H, 8 * threads) + 1).round().astype(int)
+    kern.run_tasks(kern.pick_winners, [(score, seen.numpy(), hyp.numpy(), families, temperature, int(y0), int(y1),
+                                        *out) for y0, y1 in zip(edges[:-1], edges[1:]) if y1 > y0], threads)
+    q, s0, mass, nv, step = (torch.from_numpy(a) for a in out)
+    return _Stage(q=q, score=s0, mass=mass, n_valid=nv, step=step)
 
 
 def _pick_family(families: list[_Stage]) -> _Stage:

@@ -1,0 +1,326 @@
+"""Compiled CPU kernels of the plane sweep (numba).
+
+:func:`sweep_source` does, for one source and a block of (hypothesis, row) work, what the torch
+path does per chunk of hypotheses with whole tensors (project, ``grid_sample``, box-filter NCC,
+mask, best-k): per hypothesis it walks down the rows, warps each row of the source once into a
+ring of the ``2r+1`` rows that the current windows span, keeps the windows' column sums of
+``s``, ``s^2`` and ``s * ref`` (float64, added as a row enters and subtracted as it leaves), and
+for each output row slides the window along x, so every (pixel, hypothesis) costs one bilinear
+sample and a few adds, and nothing per hypothesis is as large as the image.
+
+The kernels release the GIL (``nogil``) instead of using numba's parallel loops:
+:func:`run_tasks` hands blocks to a few Python threads that each take the next block when done.
+On a machine shared with other processes a thread that the system pauses then delays only its
+own block (OpenMP's static split would make every other thread wait for it), and an idle thread
+sleeps in a lock instead of spinning; no process-wide threading state is touched.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+
+import numpy as np
+from numba import njit
+
+# IEEE semantics but for the order of operations (as the fusion kernels; no 'nnan'/'ninf').
+_FAST = {"nsz", "arcp", "contract", "reassoc"}
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out):
+    """Reference row ``yy`` warped through its inverse depths ``hrow`` (W,) from the source
+    ``flat`` (Hs*Ws,): bilinear samples into ``s_out`` (border repeated, as ``grid_sample``
+    with ``padding_mode="border"``), the samples times the reference row ``rrow`` into
+    ``sr_out``, and into ``ok_out`` whether the sample is valid (in front of the source, inside
+    it, and with ``check_range`` its inverse depth inside ``[lo, hi]``)."""
+    xmax, ymax = Ws - 1.0, Hs - 1.0
+    c0 = M[0, 1] * yy + M[0, 2]
+    c1 = M[1, 1] * yy + M[1, 2]
+    c2 = M[2, 1] * yy + M[2, 2]
+    W = hrow.shape[0]
+    for x in range(W):  # projection (vectorises), then sampling (gathers: scalar)
+        q = np.float64(hrow[x])
+        w = M[2, 0] * x + c2 + bv[2] * q
+        iw = 1.0 / max(w, 1e-6)
+        px = (M[0, 0] * x + c0 + bv[0] * q) * iw
+        py = (M[1, 0] * x + c1 + bv[1] * q) * iw
+        good = (w > 1e-6) & (px >= 0.0) & (px <= xmax) & (py >= 0.0) & (py <= ymax)
+        if check_range:
+            good = good & (hrow[x] >= lo) & (hrow[x] <= hi)
+        ok_out[x] = good
+        s_out[x] = min(max(px, 0.0), xmax)
+        sr_out[x] = min(max(py, 0.0), ymax)
+    for x in range(W):
+        px, py = s_out[x], sr_out[x]
+        x0 = min(int(px), Ws - 2)
+        y0 = min(int(py), Hs - 2)
+        fx, fy = px - x0, py - y0
+        i = y0 * Ws + x0
+        top = flat[i] + fx * (flat[i + 1] - flat[i])
+        bot = flat[i + Ws] + fx * (flat[i + Ws + 1] - flat[i + Ws])
+        v = top + fy * (bot - top)
+        s_out[x] = v
+        sr_out[x] = v * rrow[x]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, radius, min_std, lo, hi,
+                 check_range, no_evidence, best, seen):
+    """Merge one source's windowed NCC into the running best-k, for hypotheses d0..d1-1 and
+    reference rows y0..y1-1.
+
+    src (Hs,Ws) float32 grey source; M (3,3), bv (3,) float64: the source pixel of reference
+    pixel u = (x, y, 1) at inverse depth q is ``(M u + q bv)`` dehomogenised (``K_s R K_r^-1``,
+    ``K_s t``); hyp (D,H,W) float32 inverse depths; ref, ref_mean, ref_inv_std (H,W) the
+    reference's centred grey image and window statistics (:func:`.ncc.reference_windows`).
+    NCC as :func:`.ncc.ncc` over ``(2 radius + 1)^2`` windows cut to the image, ``no_evidence``
+    where the sample is invalid (see :func:`_warp_row`; ``lo``, ``hi`` float32). best (k,D,H,W)
+    float32 sorted largest first, updated in place; seen (D,H,W) uint8 += valid.
+    """
+    H, W = ref.shape
+    Hs, Ws = src.shape
+    flat = src.ravel()
+    k = best.shape[0]
+    r = radius
+    R = 2 * r + 1
+    ring_s = np.empty((R, W))  # the warped rows the windows span (row yy in slot yy % R) ...
+    ring_sr = np.empty((R, W))  # ... times the reference
+    ring_ok = np.empty((R, W), np.bool_)
+    c_s = np.empty(W)  # column sums over the window's rows of s, s^2, s * ref
+    c_ss = np.empty(W)
+    c_sr = np.empty(W)
+    p_s = np.empty(W + 1)  # their prefix sums along the row
+    p_ss = np.empty(W + 1)
+    p_sr = np.empty(W + 1)
+    sim = np.empty(W, np.float32)
+    b_s = np.empty(W)
+    b_ss = np.empty(W)
+    b_sr = np.empty(W)
+    inv_nx = np.empty(W)
+    for x in range(W):
+        inv_nx[x] = 1.0 / (min(x + r, W - 1) - max(x - r, 0) + 1)
+    var_min = min_std * min_std
+    for d in range(d0, d1):
+        c_s[:] = 0.0
+        c_ss[:] = 0.0
+        c_sr[:] = 0.0
+        for y in range(y0, y1):
+            first = y == y0
+            for yy in range(max(0, y - r) if first else y + r, min(H, y + r + 1)):  # rows entering
+                s = yy % R
+                if not first and yy - R >= 0:  # the row leaving the window has the same slot
+                    _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
+                _warp_row(flat, Hs, Ws, M, bv, hyp[d, yy], yy, lo, hi, check_range, ref[yy], ring_s[s],
+                          ring_sr[s], ring_ok[s])
+                for x in range(W):
+                    v = ring_s[s, x]
+                    c_s[x] += v
+                    c_ss[x] += v * v
+                    c_sr[x] += ring_sr[s, x]
+            if not first and y + r >= H and y - r - 1 >= 0:  # near the bottom the window only shrinks
+                s = (y - r - 1) % R
+                _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
+            inv_ny = 1.0 / (min(y + r, H - 1) - max(y - r, 0) + 1)
+            a, b, c = 0.0, 0.0, 0.0
+            p_s[0], p_ss[0], p_sr[0] = 0.0, 0.0, 0.0
+            for x in range(W):  # prefix sums along the row; the window ending at x is complete
+                a += c_s[x]
+                b += c_ss[x]
+                c += c_sr[x]
+                p_s[x + 1], p_ss[x + 1], p_sr[x + 1] = a, b, c
+                xo = x - r
+                if xo >= 0:
+                    lo_i = max(xo - r, 0)
+                    f = inv_ny * inv_nx[xo]
+                    b_s[xo] = (a - p_s[lo_i]) * f
+                    b_ss[xo] = (b - p_ss[lo_i]) * f
+                    b_sr[xo] = (c - p_sr[lo_i]) * f
+            for xo in range(max(W - r, 0), W):
+                lo_i = max(xo - r, 0)
+                f = inv_ny * inv_nx[xo]
+                b_s[xo] = (a - p_s[lo_i]) * f
+                b_ss[xo] = (b - p_ss[lo_i]) * f
+                b_sr[xo] = (c - p_sr[lo_i]) * f
+            _ncc_row(b_s, b_ss, b_sr, ref_mean[y], ref_inv_std[y], ring_ok[y % R], var_min, no_evidence, sim)
+            okr = ring_ok[y % R]
+            srow = seen[d, y]
+            for x in range(W):
+                srow[x] += okr[x]
+            for i in range(k):  # insert into the sorted best-k: 2k-1 max/min per pixel, no branches
+                brow = best[i, d, y]
+                for x in range(W):
+                    bb = brow[x]
+                    v = sim[x]
+                    brow[x] = max(bb, v)
+                    sim[x] = min(bb, v)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _ncc_row(m_s, m_ss, m_sr, mrow, irow, okr, var_min, no_evidence, sim):
+    """sim (W,) float32: NCC of windows with means m_s, m_ss, m_sr (W,) of s, s^2, s * ref."""
+    for x in range(sim.shape[0]):
+        mean_s = m_s[x]
+        var_s = m_ss[x] - mean_s * mean_s
+        cov = m_sr[x] - mean_s * mrow[x]
+        v = min(max(cov / math.sqrt(max(var_s, var_min)) * irow[x], -1.0), 1.0)
+        v = v if var_s >= var_min else 0.0  # a flat warped window carries no evidence
+        sim[x] = np.float32(v) if okr[x] else np.float32(no_evidence)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always", fastmath=_FAST)
+def _sub_row(s_row, sr_row, c_s, c_ss, c_sr):
+    """Remove one warped row from the window's column sums."""
+    for x in range(s_row.shape[0]):
+        v = s_row[x]
+        c_s[x] -= v
+        c_ss[x] -= v * v
+        c_sr[x] -= sr_row[x]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def filter_scores(best, d0, d1, mode, radius, out):
+    """The aggregated score of hypotheses d0..d1-1: the mean of the best-k (written over
+    ``best[0]``), then with mode 1 its mean over each ``(2 radius + 1)^2`` window cut to the
+    image (``box_mean``), with mode 2 its maximum there (``max_pool2d`` with -inf padding), with
+    mode 0 unfiltered; into out (D,H,W) float32, which may be ``best[1]`` (read only through
+    ``best[0]`` once the mean is taken)."""
+    k, _, H, W = best.shape
+    r = radius if mode else 0
+    R = 2 * r + 1
+    ring = np.empty((R, W))  # the rows of the window, filtered along x
+    acc = np.empty(W)
+    for d in range(d0, d1):
+        if k > 1:
+            inv_k = 1.0 / k
+            for y in range(H):
+                for x in range(W):
+                    t = 0.0
+                    for i in range(k):
+                        t += best[i, d, y, x]
+                    best[0, d, y, x] = np.float32(t * inv_k)
+        score = best[0, d]
+        for y in range(-r, H):
+            yy = y + r  # the row entering the window
+            if yy < H:
+                row, slot = score[yy], ring[yy % R]
+                for x in range(W):
+                    lo_x, hi_x = max(x - r, 0), min(x + r, W - 1)
+                    if mode == 2:
+                        m = -np.inf
+                        for j in range(lo_x, hi_x + 1):
+                            m = max(m, np.float64(row[j]))
+                        slot[x] = m
+                    else:
+                        t = 0.0
+                        for j in range(lo_x, hi_x + 1):
+                            t += row[j]
+                        slot[x] = t / (hi_x - lo_x + 1)
+            if y < 0:
+                continue
+            lo_y, hi_y = max(y - r, 0), min(y + r, H - 1)
+            acc[:] = ring[lo_y % R]
+            for yy in range(lo_y + 1, hi_y + 1):
+                slot = ring[yy % R]
+                for x in range(W):
+                    acc[x] = max(acc[x], slot[x]) if mode == 2 else acc[x] + slot[x]
+            inv_n = 1.0 if mode == 2 else 1.0 / (hi_y - lo_y + 1)
+            orow = out[d, y]
+            for x in range(W):
+                orow[x] = np.float32(acc[x] * inv_n)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def pick_winners(score, seen, hyp, families, temperature, y0, y1, q_out, score_out, mass_out, nv_out, step_out):
+    """Winner-take-all of rows y0..y1-1, as ``PlaneSweepEstimator._winner`` and ``_pick_family``:
+    per family of ``D / families`` consecutive hypotheses of score (D,H,W) float32, the best
+    hypothesis (the first of equals), refined by a parabola through its neighbours, with the
+    soft-max mass (temperature) within one step of it and the sources that see it (seen
+    (D,H,W)); then per pixel the family whose winner scores best. hyp (D,H,W) float32 inverse
+    depths with a uniform step per pixel. Writes q_out, score_out, mass_out, nv_out, step_out (H,W)."""
+    D, H, W = score.shape
+    Df = D // families
+    top = np.empty(W)
+    arg = np.empty(W, np.int64)
+    den = np.empty(W)
+    inv_t = 1.0 / temperature
+    for y in range(y0, y1):
+        for f in range(families):
+            base = f * Df
+            top[:] = score[base, y]
+            arg[:] = 0
+            for j in range(1, Df):
+                row = score[base + j, y]
+                for x in range(W):
+                    if row[x] > top[x]:
+                        top[x] = row[x]
+                        arg[x] = j
+            den[:] = 0.0
+            for j in range(Df):
+                row = score[base + j, y]
+                for x in range(W):
+                    den[x] += math.exp((row[x] - top[x]) * inv_t)
+            for x in range(W):
+                i = arg[x]
+                im, ip = base + max(i - 1, 0), base + min(i + 1, Df - 1)
+                s0, sm, sp = top[x], np.float64(score[im, y, x]), np.float64(score[ip, y, x])
+                if f > 0 and not s0 > score_out[y, x]:
+                    continue
+                step = abs(np.float64(hyp[base + 1, y, x]) - hyp[base, y, x]) if Df > 1 else 0.0
+                curv = sm - 2.0 * s0 + sp  # < 0 at a strict maximum
+                offset = 0.0
+                if i > 0 and i < Df - 1 and curv < -1e-6:
+                    offset = min(max(0.5 * (sm - sp) / curv, -0.5), 0.5)
+                mass = 1.0
+                if i > 0:
+                    mass += math.exp((sm - s0) * inv_t)
+                if i < Df - 1:
+                    mass += math.exp((sp - s0) * inv_t)
+                q_out[y, x] = np.float32(hyp[base + i, y, x] + offset * step)
+                score_out[y, x] = np.float32(s0)
+                mass_out[y, x] = np.float32(min(max(mass / den[x], 0.0), 1.0))
+                nv_out[y, x] = seen[base + i, y, x]
+                step_out[y, x] = np.float32(step)
+
+
+def run_tasks(fn, tasks: list[tuple], threads: int) -> None:
+    """Call ``fn(*task)`` for every task on ``threads`` threads, each taking the next task when
+    it is done with one (``fn`` should release the GIL). Exceptions propagate."""
+    threads = max(1, min(int(threads), len(tasks)))
+    if threads == 1:
+        for t in tasks:
+            fn(*t)
+        return
+    counter = itertools.count()
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            i = next(counter)  # itertools.count hands each index to one thread
+            while i < len(tasks) and not errors:
+                fn(*tasks[i])
+                i = next(counter)
+        except BaseException as e:  # noqa: BLE001 (re-raised in the caller)
+            errors.append(e)
+
+    pool = [threading.Thread(target=work, daemon=True) for _ in range(threads - 1)]
+    for t in pool:
+        t.start()
+    work()
+    for t in pool:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
+def split_work(D: int, H: int, threads: int, radius: int) -> list[tuple[int, int, int, int]]:
+    """Blocks (d0, d1, y0, y1) covering D hypotheses x H rows: whole columns of hypotheses while
+    there are enough of them for every thread to take several blocks, else bands of rows (each
+    band re-warps the ``radius`` rows above it, so bands stay tall)."""
+    want = 8 * max(1, threads)
+    if D >= want:
+        per = D // want
+        return [(d, min(D, d + per), 0, H) for d in range(0, D, per)]
+    bands = max(1, min(math.ceil(want / D), H // max(8 * radius, 32)))
+    edges = np.linspace(0, H, bands + 1).round().astype(int)
+    return [(d, d + 1, int(a), int(b)) for d in range(D) for a, b in zip(edges[:-1], edges[1:]) if b > a]
