@@ -13,10 +13,12 @@ import torch.nn.functional as F
 import planesweep_scene as S
 from mvsrecon.depth.base import DepthEstimator, ViewData
 from mvsrecon.depth.ncc import box_mean, insert_best_k, ncc, reference_windows
-from mvsrecon.depth.planesweep import (PlaneSweepConfig, PlaneSweepEstimator, overlap_and_parallax,
+from mvsrecon.depth.planesweep import (PlaneSweepConfig, PlaneSweepEstimator, _grey, _sweep_kernels, _sweep_torch,
+                                       _winners_kernels, _winners_torch, overlap_and_parallax,
                                        tilted_plane_hypotheses)
+from mvsrecon.depth.planesweep_kernels import run_tasks, split_work
 from mvsrecon.errors import EstimationError, InputError
-from mvsrecon.geometry.warp import project_inverse_depths, source_rays
+from mvsrecon.geometry.warp import project_inverse_depths, resize_intrinsics, source_rays
 
 FAST = {"coarse_hypotheses": (24, 48), "tilts_deg": (), "fine_hypotheses": 8}
 """A cheap configuration for tests that are not about the default's accuracy."""
@@ -93,6 +95,7 @@ def test_is_a_depth_estimator():
     assert s["estimator"] == "planesweep" and "version" in s and "chunk_pixels" not in s
     assert PlaneSweepEstimator(band=3.0).settings() != s
     assert PlaneSweepEstimator(chunk_pixels=1000).settings() == s
+    assert PlaneSweepEstimator(backend="torch").settings() == s and "backend" not in s
 
 
 def test_bad_settings_are_input_errors():
@@ -102,6 +105,8 @@ def test_bad_settings_are_input_errors():
         PlaneSweepEstimator(coarse_hypotheses=(64, 8))
     with pytest.raises(TypeError):
         PlaneSweepEstimator(no_such_option=1)
+    with pytest.raises(InputError, match="backend"):
+        PlaneSweepEstimator(backend="cuda")
 
 
 def test_scales_adapt_to_the_image_size():
@@ -144,8 +149,8 @@ def test_plane_scene_accuracy_and_outputs(planes):
 def test_chunking_does_not_change_the_result(planes):
     views, depths = planes
     rng = S.loose_range(depths[0])
-    a = PlaneSweepEstimator(**FAST).estimate(views[0], views[1:3], rng)
-    b = PlaneSweepEstimator(**FAST, chunk_pixels=5000).estimate(views[0], views[1:3], rng)
+    a = PlaneSweepEstimator(**FAST, backend="torch").estimate(views[0], views[1:3], rng)
+    b = PlaneSweepEstimator(**FAST, backend="torch", chunk_pixels=5000).estimate(views[0], views[1:3], rng)
     assert np.array_equal(a.depth, b.depth) and np.array_equal(a.confidence, b.confidence)
 
 
@@ -274,6 +279,115 @@ def test_overlap_and_parallax_by_hand():
     assert 0.5 < overlap < 1.0
     assert parallax == pytest.approx(100 * 0.5 * 0.4, rel=1e-6)  # f * baseline * (q_hi - q_lo)
     assert overlap_and_parallax(K, K, np.eye(4), (100, 80), (100, 80), 0.1, 0.5)[1] == 0.0
+
+
+# ----------------------------------------------------------------------------- the two backends
+
+
+@pytest.fixture(scope="module")
+def sweep_case():
+    """A 64 x 48 reference, two sources (one of another size) and per-pixel hypotheses around
+    the true inverse depth, some outside the range and some behind a source."""
+    views, depths = S.make_views(64, 48, 3, seed=2)
+    ref = _grey(views[0].image, "ref")
+    K = torch.from_numpy(views[0].K)
+    srcs = []
+    for v, size in ((views[1], (64, 48)), (views[2], (40, 30))):
+        grey = F.interpolate(_grey(v.image, "src")[None, None], size=size[::-1], mode="bilinear",
+                             align_corners=False, antialias=True)[0, 0]
+        K_s = resize_intrinsics(torch.from_numpy(v.K), (64, 48), size)
+        srcs.append((grey, K_s, torch.from_numpy(v.T @ np.linalg.inv(views[0].T))))
+    q_true = torch.from_numpy(1.0 / depths[0]).float()  # H,W
+    t = torch.linspace(-0.3, 0.3, 12).reshape(12, 1, 1)
+    hyp = q_true * (1 + t)  # 12,H,W: two families of 6
+    hyp[3, :5] = -1.0  # rays that miss a tilted family
+    hyp[8, -4:] = -0.3  # behind the cameras
+    rng = (float(q_true.min()) * 0.9, float(q_true.max()) * 1.1)
+    return ref, K, srcs, hyp, rng
+
+
+def _sweep(backend, case, k, threads=1, in_range=True):
+    ref, K, srcs, hyp, rng = case
+    refw = reference_windows(ref, 3, 0.01)
+    best = torch.full((k,) + tuple(hyp.shape), 0.0)
+    seen = torch.zeros(hyp.shape, dtype=torch.uint8)
+    sweep = {"torch": _sweep_torch, "kernels": _sweep_kernels}[backend]
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for grey, K_s, T_rel in srcs:
+            sweep(grey, K, K_s, T_rel, hyp, rng if in_range else None, refw, 0.01, 1000, best, seen)
+    finally:
+        torch.set_num_threads(before)
+    return best, seen
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_kernel_sweep_matches_torch(sweep_case, k):
+    """Warp, windowed NCC and best-k of the kernel and of the tensor path agree to float32 round-off."""
+    best_t, seen_t = _sweep("torch", sweep_case, k)
+    best_k, seen_k = _sweep("kernels", sweep_case, k)
+    assert 0.3 < (seen_t == 2).float().mean() < 0.95 and (seen_t == 0).any()  # valid and invalid samples
+    assert (seen_k != seen_t).float().mean() < 1e-3  # only where a sample lands on a source's border (measured 0)
+    same = (seen_k == seen_t).expand_as(best_t)
+    assert (best_t[same] != 0).float().mean() > 0.3
+    assert (best_k[same] - best_t[same]).abs().max() < 2e-5  # measured 2.6e-6
+    assert torch.equal(best_k, best_k.sort(dim=0, descending=True).values)
+    # per pixel and hypothesis the blocks are independent: the thread count changes nothing
+    assert all(torch.equal(a, b) for a, b in zip(_sweep("kernels", sweep_case, k, threads=3), (best_k, seen_k)))
+    # without a range, the out-of-range hypotheses count where they land inside a source
+    assert (_sweep("kernels", sweep_case, k, in_range=False)[1] > seen_k).any()
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2])
+@pytest.mark.parametrize("families", [1, 2])
+def test_kernel_winners_match_torch(sweep_case, mode, families):
+    best, seen = _sweep("torch", sweep_case, 2)
+    hyp = sweep_case[3]
+    a = _winners_torch(best.mean(0), seen, hyp, families, mode, 2, 0.05)
+    b = _winners_kernels(best.clone(), seen, hyp, families, mode, 2, 0.05)
+    rel = (a.q - b.q).abs() / a.q.abs()
+    assert rel.max() < (1e-5 if mode == 1 else 1e-6)  # the box filter's sums round differently
+    assert (a.score - b.score).abs().max() < (1e-5 if mode == 1 else 1e-7)
+    assert (a.mass - b.mass).abs().max() < 1e-4
+    assert torch.equal(a.n_valid, b.n_valid)
+    assert torch.allclose(a.step, b.step, rtol=1e-6, atol=0)
+
+
+def test_backends_agree_on_a_scene(planes):
+    """The whole estimate (two stages, two plane families) of both backends: the same depth to
+    float round-off (a near tie at the first stage may go the other way at a few pixels; measured:
+    none, the largest difference 9e-6 relative, in the confidence 2e-5)."""
+    views, depths = planes
+    rng = S.loose_range(depths[0])
+    conf = {"coarse_hypotheses": (24, 48), "fine_hypotheses": 8}
+    a = PlaneSweepEstimator(**conf, backend="kernels").estimate(views[0], views[1:], rng)
+    b = PlaneSweepEstimator(**conf, backend="torch").estimate(views[0], views[1:], rng)
+    assert [s["hypotheses"] for s in a.info["stages"]] == [s["hypotheses"] for s in b.info["stages"]]
+    assert len(a.info["stages"]) == 2 and a.info["stages"][0]["families"] == 2
+    valid = (a.depth > 0) & (b.depth > 0)
+    assert valid.mean() > 0.9 and ((a.depth > 0) == (b.depth > 0)).mean() > 0.999
+    rel = np.abs(a.depth - b.depth)[valid] / b.depth[valid]
+    assert (rel > 1e-5).mean() < 1e-3
+    assert (np.abs(a.confidence - b.confidence) > 1e-3).mean() < 1e-3
+
+
+def test_run_tasks_takes_every_task_once_and_raises():
+    done = []
+    run_tasks(lambda i: done.append(i), [(i,) for i in range(50)], threads=3)
+    assert sorted(done) == list(range(50))
+
+    def fail(i):
+        if i == 7:
+            raise ValueError("task 7")
+
+    with pytest.raises(ValueError, match="task 7"):
+        run_tasks(fail, [(i,) for i in range(20)], threads=2)
+    blocks = split_work(16, 100, 2, 3)
+    assert sorted((d, y0) for d0, d1, y0, y1 in blocks for d in range(d0, d1)) == [(d, 0) for d in range(16)]
+    bands = split_work(4, 100, 4, 3)  # few hypotheses: bands of rows
+    assert all(y1 - y0 >= 24 for _, _, y0, y1 in bands)
+    assert sorted((d0, y) for d0, _, y0, y1 in bands for y in range(y0, y1)) == [(d, y) for d in range(4) for y in range(100)]
 
 
 # ----------------------------------------------------------------------------- rendered scenes

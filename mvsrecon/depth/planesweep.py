@@ -456,7 +456,7 @@ class PlaneSweepEstimator:
         D = hyp.shape[0]
         in_range = None  # finer stages stay inside the range by construction
         if prev is None:
-            in_range = (hyp >= q_lo * (1 - 1e-4)) & (hyp <= q_hi * (1 + 1e-4))  # D,H,W
+            in_range = (q_lo * (1 - 1e-4), q_hi * (1 + 1e-4))
 
         best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
         seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W sources that see each hypothesis
@@ -466,37 +466,16 @@ class PlaneSweepEstimator:
             Ws, Hs = _level_size(Ws0, Hs0, scale)
             grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
-            T_rel = torch.from_numpy(s.T_rel)
-            if c.backend == "kernels":
-                _sweep_kernels(grey_s, K_l, K_s, T_rel, hyp, refw, c.min_std, q_lo, q_hi, prev is None, best, seen)
-                continue
-            a, b = grid_rays(*source_rays(K_l, K_s, T_rel, H, W), Ws, Hs)
-            a, b = a.float(), b.float()  # (3,H,W), (3,)
-            for j0 in range(0, D, chunk):
-                j1 = min(D, j0 + chunk)
-                grid, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
-                valid = in_front & inside_grid(grid)  # d,H,W
-                if in_range is not None:
-                    valid &= in_range[j0:j1]
-                warped = sample_grid(grey_s.unsqueeze(0), grid)[:, 0]  # d,H,W
-                del grid
-                sim = ncc(refw, warped, c.min_std).masked_fill_(~valid, NO_EVIDENCE)  # d,H,W
-                insert_best_k(best[:, j0:j1], sim)
-                seen[j0:j1] += valid
-
+            sweep = _sweep_kernels if c.backend == "kernels" else _sweep_torch
+            sweep(grey_s, K_l, K_s, torch.from_numpy(s.T_rel), hyp, in_range, refw, c.min_std, chunk, best, seen)
+        radius = c.aggregate_radius if prev is None else c.shift_radius
+        mode = 0 if radius == 0 else 1 if prev is None else 2
         if c.backend == "kernels":
-            mode, radius = (1, c.aggregate_radius) if prev is None else (2, c.shift_radius)
-            stage = _winners_kernels(best, seen, hyp, D // Df, mode if radius > 0 else 0, radius, c.temperature)
+            stage = _winners_kernels(best, seen, hyp, D // Df, mode, radius, c.temperature)
         else:
             score = best.mean(0)  # D,H,W
             del best
-            if prev is None and c.aggregate_radius > 0:
-                score = box_mean(score, c.aggregate_radius)  # D,H,W
-            if prev is not None and c.shift_radius > 0:
-                r = c.shift_radius
-                score = F.max_pool2d(score.unsqueeze(0), 2 * r + 1, stride=1, padding=r)[0]  # D,H,W
-            families = [self._winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df]) for i in range(0, D, Df)]
-            stage = families[0] if len(families) == 1 else _pick_family(families)
+            stage = _winners_torch(score, seen, hyp, D // Df, mode, radius, c.temperature)
         stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": D // Df,
                       "sources": len(used), "top_k": k, "chunk": chunk}
         return stage
@@ -516,28 +495,6 @@ class PlaneSweepEstimator:
         centre = torch.maximum(torch.minimum(q, q_hi - half), q_lo + half)  # H,W
         t = torch.linspace(-1.0, 1.0, D).reshape(D, 1, 1)  # D,1,1
         return centre + t * half  # D,H,W
-
-    def _winner(self, score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor) -> _Stage:
-        """Winner-take-all with parabola refinement: score (D,H,W), n_valid (D,H,W), hyp (D,H,W)
-        inverse depths with a per-pixel uniform step -> a _Stage."""
-        D = score.shape[0]
-        idx = score.argmax(0, keepdim=True)  # 1,H,W
-        im, ip = (idx - 1).clamp(min=0), (idx + 1).clamp(max=D - 1)  # 1,H,W
-        s0, sm, sp = score.gather(0, idx)[0], score.gather(0, im)[0], score.gather(0, ip)[0]  # H,W
-        q0 = hyp.gather(0, idx)[0]  # H,W
-        step = (hyp[1] - hyp[0]).abs() if D > 1 else torch.zeros_like(q0)  # H,W
-        has_m, has_p = idx[0] > 0, idx[0] < D - 1  # H,W
-        curv = sm - 2.0 * s0 + sp  # H,W, < 0 at a strict maximum
-        inner = has_m & has_p & (curv < -1e-6)
-        offset = torch.where(inner, 0.5 * (sm - sp) / curv.clamp(max=-1e-6), torch.zeros_like(s0))
-        q = q0 + offset.clamp(-0.5, 0.5) * step  # H,W
-
-        prob = torch.softmax(score / self.conf.temperature, dim=0)  # D,H,W
-        mass = prob.gather(0, idx)[0]
-        mass = mass + torch.where(has_m, prob.gather(0, im)[0], torch.zeros_like(mass))
-        mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
-        nv = n_valid.gather(0, idx)[0].float()  # H,W
-        return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
 
     def _finish(self, stages: list[_Stage], grey_ref: torch.Tensor, K_ref: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, torch.Tensor]:
@@ -569,32 +526,68 @@ class PlaneSweepEstimator:
                 normal.numpy().astype(np.float32), features)
 
 
+def _sweep_torch(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
+                 hyp: torch.Tensor, in_range: tuple[float, float] | None, refw: RefWindows, min_std: float,
+                 chunk: int, best: torch.Tensor, seen: torch.Tensor) -> None:
+    """One source's NCC merged into ``best`` (k,D,H,W) and ``seen`` (D,H,W) in place: grey_s
+    (Hs,Ws) the source at this stage's size, K_ref, K_src (3,3) float64 at those sizes, T_rel
+    (4,4), hyp (D,H,W) inverse depths (``chunk`` at a time); hypotheses outside ``in_range``
+    (lo, hi) when given carry no evidence."""
+    D, H, W = hyp.shape
+    Hs, Ws = grey_s.shape
+    a, b = grid_rays(*source_rays(K_ref, K_src, T_rel, H, W), Ws, Hs)
+    a, b = a.float(), b.float()  # (3,H,W), (3,)
+    for j0 in range(0, D, chunk):
+        j1 = min(D, j0 + chunk)
+        grid, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
+        valid = in_front & inside_grid(grid)  # d,H,W
+        if in_range is not None:
+            valid &= (hyp[j0:j1] >= in_range[0]) & (hyp[j0:j1] <= in_range[1])
+        warped = sample_grid(grey_s.unsqueeze(0), grid)[:, 0]  # d,H,W
+        del grid
+        sim = ncc(refw, warped, min_std).masked_fill_(~valid, NO_EVIDENCE)  # d,H,W
+        insert_best_k(best[:, j0:j1], sim)
+        seen[j0:j1] += valid
+
+
 def _sweep_kernels(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
-                   hyp: torch.Tensor, refw: RefWindows, min_std: float, q_lo: float, q_hi: float,
-                   check_range: bool, best: torch.Tensor, seen: torch.Tensor) -> None:
-    """One source's NCC merged into ``best`` (k,D,H,W) and ``seen`` (D,H,W) in place by the
-    compiled kernel, on torch's number of threads: grey_s (Hs,Ws) the source at this stage's
-    size, K_ref, K_src (3,3) float64 at those sizes, T_rel (4,4), hyp (D,H,W) inverse depths;
-    with ``check_range`` hypotheses outside ``[q_lo, q_hi]`` (widened by 1e-4) carry no evidence."""
+                   hyp: torch.Tensor, in_range: tuple[float, float] | None, refw: RefWindows, min_std: float,
+                   chunk: int, best: torch.Tensor, seen: torch.Tensor) -> None:
+    """:func:`_sweep_torch` by the compiled kernel (``chunk`` unused), on torch's number of threads."""
     from . import planesweep_kernels as kern
 
     M = (K_src @ T_rel[:3, :3] @ torch.linalg.inv(K_ref)).numpy()  # 3,3
     bv = (K_src @ T_rel[:3, 3]).numpy()  # 3
-    lo, hi = np.float32(q_lo * (1 - 1e-4)), np.float32(q_hi * (1 + 1e-4))  # compared in float32, as torch does
+    lo, hi = (np.float32(v) for v in (in_range or (0.0, 0.0)))  # compared in float32, as torch does
     D, H, _ = hyp.shape
     args = (grey_s.contiguous().numpy(), M, bv, hyp.contiguous().numpy())
     tail = (refw.image.contiguous().numpy(), refw.mean.contiguous().numpy(), refw.inv_std.contiguous().numpy(),
-            refw.radius, min_std, lo, hi, check_range, NO_EVIDENCE, best.numpy(), seen.numpy())
+            refw.radius, min_std, lo, hi, in_range is not None, NO_EVIDENCE, best.numpy(), seen.numpy())
     threads = torch.get_num_threads()
     kern.run_tasks(kern.sweep_source, [args + blk + tail for blk in kern.split_work(D, H, threads, refw.radius)],
                    threads)
 
 
+def _winners_torch(score: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, families: int, mode: int,
+                   radius: int, temperature: float) -> _Stage:
+    """A stage's result from its sweep: score (D,H,W) the mean of the best-k, seen (D,H,W),
+    hyp (D,H,W) of ``families`` plane families of D / families hypotheses each. With mode 1 the
+    score is box-filtered over windows of ``radius`` (the first stage), with mode 2 it is the
+    maximum there (shiftable windows, finer stages), with mode 0 taken as it is; then
+    :func:`_winner` per family, and per pixel the family that scores best."""
+    if mode == 1:
+        score = box_mean(score, radius)  # D,H,W
+    elif mode == 2:
+        score = F.max_pool2d(score.unsqueeze(0), 2 * radius + 1, stride=1, padding=radius)[0]  # D,H,W
+    Df = hyp.shape[0] // families
+    stages = [_winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df], temperature) for i in range(0, hyp.shape[0], Df)]
+    return stages[0] if len(stages) == 1 else _pick_family(stages)
+
+
 def _winners_kernels(best: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, families: int, mode: int,
                      radius: int, temperature: float) -> _Stage:
-    """The torch path's mean of the best-k, box or max filter (mode 1 / 2, 0: none),
-    :meth:`PlaneSweepEstimator._winner` per family and :func:`_pick_family`, by the compiled
-    kernels: best (k,D,H,W) (overwritten), seen (D,H,W), hyp (D,H,W) -> a _Stage."""
+    """:func:`_winners_torch` of ``best.mean(0)`` by the compiled kernels, from best (k,D,H,W)
+    itself (overwritten: the mean, then the filtered score, go into it)."""
     from . import planesweep_kernels as kern
 
     k, D, H, W = best.shape
@@ -610,6 +603,30 @@ def _winners_kernels(best: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, 
                                         *out) for y0, y1 in zip(edges[:-1], edges[1:]) if y1 > y0], threads)
     q, s0, mass, nv, step = (torch.from_numpy(a) for a in out)
     return _Stage(q=q, score=s0, mass=mass, n_valid=nv, step=step)
+
+
+def _winner(score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor, temperature: float) -> _Stage:
+    """Winner-take-all with parabola refinement: score (D,H,W), n_valid (D,H,W), hyp (D,H,W)
+    inverse depths with a per-pixel uniform step -> a _Stage (soft-max mass at ``temperature``)."""
+    D = score.shape[0]
+    idx = score.argmax(0, keepdim=True)  # 1,H,W
+    im, ip = (idx - 1).clamp(min=0), (idx + 1).clamp(max=D - 1)  # 1,H,W
+    s0, sm, sp = score.gather(0, idx)[0], score.gather(0, im)[0], score.gather(0, ip)[0]  # H,W
+    q0 = hyp.gather(0, idx)[0]  # H,W
+    step = (hyp[1] - hyp[0]).abs() if D > 1 else torch.zeros_like(q0)  # H,W
+    has_m, has_p = idx[0] > 0, idx[0] < D - 1  # H,W
+    curv = sm - 2.0 * s0 + sp  # H,W, < 0 at a strict maximum
+    inner = has_m & has_p & (curv < -1e-6)
+    offset = torch.where(inner, 0.5 * (sm - sp) / curv.clamp(max=-1e-6), torch.zeros_like(s0))
+    q = q0 + offset.clamp(-0.5, 0.5) * step  # H,W
+
+    prob = torch.softmax(score / temperature, dim=0)  # D,H,W
+    mass = prob.gather(0, idx)[0]
+    mass = mass + torch.where(has_m, prob.gather(0, im)[0], torch.zeros_like(mass))
+    mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
+    nv = n_valid.gather(0, idx)[0].float()  # H,W
+    return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
+
 
 
 def _pick_family(families: list[_Stage]) -> _Stage:
