@@ -1,14 +1,26 @@
-"""Plane-sweep depth benchmark: time per view, peak memory and accuracy on rendered scenes.
+"""Plane-sweep depth benchmark: time per view, peak memory and accuracy on rendered scenes,
+for the compiled kernels (the CPU default) and the tensor path (the CUDA path, on the CPU here).
 
-Each configuration runs in its own subprocess (``torch`` limited to ``--threads``), so its peak
-memory (VmHWM from /proc/self/status, which includes reading the scene) is its own. The scenes
-are the synthetic generator's ``objects`` scenes (``--views`` views, cached under ``--work``),
-prepared as the pipeline prepares them (depth ranges from the sparse points, MVSNet view
-selection with ``--sources`` sources); the reference is the middle view. Accuracy is against
+Each run is its own subprocess (``--threads`` threads), so its peak memory (VmHWM from
+/proc/self/status, which includes reading the scene) is its own; the start-up (imports, numba's
+cache) is timed apart. The backends take turns, size after size and repeat after repeat, so that
+a change in the machine's load hits both alike; every row carries the 1-minute load average at
+its start. With ``--load`` every configuration runs a second time beside one CPU-bound process
+(a busy loop) on the same cores: how much a competing job slows the estimator (with
+``--threads`` cores and one busy process, a fair scheduler leaves the estimator ``threads / (threads
++ 1)`` of them). The children run on the first ``--threads`` cores (``os.sched_setaffinity``), so
+the contention is the same on any machine; ``--omp-wait-policy`` is the children's
+``OMP_WAIT_POLICY`` (what the CLI sets).
+
+The scenes are the synthetic generator's ``objects`` scenes (``--views`` views, cached under
+``--work``), prepared as the pipeline prepares them (depth ranges from the sparse points, MVSNet
+view selection with ``--sources`` sources); the reference is the middle view. Sizes above 1 MP
+are rendered smaller and enlarged (``--upsample``, see :func:`scene_case`). Accuracy is against
 the exact GT depth: the coverage kept at ``conf >= 0.5`` (fraction of GT pixels), the median
 relative error of those pixels, of all pixels, and the fraction of all pixels within 1 %.
 
-    python bench/depth_planesweep.py [--sizes 640x480 1600x1200] [--sources 10] [--threads 2]
+    python bench/depth_planesweep.py [--sizes 640x480 1152x864 3072x2048] [--sources 10] [--threads 2] [--load]
+    python bench/depth_planesweep.py --sizes 640x480 --backends torch kernels --repeat 3
     python bench/depth_planesweep.py --calibrate     # refit the confidence model (see below)
 
 ``--calibrate`` renders ``objects``, ``room`` and ``facade`` scenes with seeds that the tests do
@@ -21,6 +33,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -81,53 +95,111 @@ def accuracy(depth: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> dict:
 # ----------------------------------------------------------------------------- speed table
 
 
+def upsample_for(size: tuple[int, int], arg: str) -> int:
+    """``--upsample``: a number, or "auto": the smallest power of two that renders at most 1 MP."""
+    if arg != "auto":
+        return int(arg)
+    n = 1
+    while size[0] * size[1] / (n * n) > 1.0e6 and size[0] % (2 * n) == 0 and size[1] % (2 * n) == 0:
+        n *= 2
+    return n
+
+
+def loadavg() -> float:
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+
+
 def child(args) -> None:
+    if args.cpus and hasattr(os, "sched_setaffinity"):  # before torch starts its thread pool
+        os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
+    t_start = time.perf_counter()
     import torch
 
     from mvsrecon.depth.planesweep import PlaneSweepEstimator
 
     torch.set_num_threads(args.threads)
+    if args.backend == "kernels":
+        from mvsrecon.depth.planesweep_kernels import warm_up
+
+        warm_up()
+    startup = time.perf_counter() - t_start
     w, h = (int(x) for x in args.child.split("x"))
     data, gts, views = scene_case(Path(args.work), "objects", args.seed, args.views, (w, h), args.sources,
-                                  args.upsample)
+                                  upsample_for((w, h), args.upsample))
     ref = len(views) // 2
     srcs = [data[i] for i, _ in views[ref].sources]
-    est = PlaneSweepEstimator()
+    est = PlaneSweepEstimator(backend=args.backend)
+    load = loadavg()
     t0, c0 = time.perf_counter(), time.process_time()
     res = est.estimate(data[ref], srcs, views[ref].depth_range)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-    out = {"size": args.child, "sources": len(srcs), "seconds": seconds, "cpu_seconds": cpu,
-           "peak_rss_mb": status_mb("VmHWM"), "stages": res.info["stages"],
-           **accuracy(res.depth, res.confidence, gts[ref])}
+    out = {"size": args.child, "backend": args.backend, "sources": len(srcs), "seconds": seconds, "cpu_seconds": cpu,
+           "startup_s": startup, "peak_rss_mb": status_mb("VmHWM"), "load_at_start": load,
+           "stages": res.info["stages"], **accuracy(res.depth, res.confidence, gts[ref])}
     emit(out)
+
+
+def busy_process(cpu: int | None) -> subprocess.Popen:
+    """One CPU-bound process (a busy loop), on core ``cpu`` when given."""
+    p = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(p.pid, {cpu})
+    return p
 
 
 def table(args) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    cores = None
+    if hasattr(os, "sched_getaffinity"):
+        allowed = sorted(os.sched_getaffinity(0))
+        cores = allowed[:args.threads] if len(allowed) >= args.threads else allowed
+    env = {"OMP_WAIT_POLICY": args.omp_wait_policy} if args.omp_wait_policy else {}
+    for size in args.sizes:  # render (cached) before anything is timed
+        w, h = (int(x) for x in size.split("x"))
+        scene_case(Path(args.work), "objects", args.seed, args.views, (w, h), args.sources,
+                   upsample_for((w, h), args.upsample))
     rows = []
-    for size in args.sizes:
-        cmd = [__file__, "--child", size, "--work", args.work, "--threads", str(args.threads),
-               "--sources", str(args.sources), "--views", str(args.views), "--seed", str(args.seed),
-               "--upsample", str(args.upsample)]
-        r = run_child(cmd, threads=args.threads)
-        if "error" in r:
-            print(r["stderr"], file=sys.stderr)
-            raise SystemExit(f"child for {size} failed")
-        rows.append(r)
-    up = f", rendered at 1/{args.upsample} and enlarged" if args.upsample > 1 else ""
-    t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.threads} threads{up}")
-    for col in ("size", "MP", "sources", "s / view", "CPU s", "peak MB", "hypotheses per stage",
-                "cov@0.5", "med err kept", "med err all", "<1 % all"):
+    for rep in range(args.repeat):
+        for size in args.sizes:
+            for loaded in ([False, True] if args.load else [False]):
+                for backend in args.backends:
+                    cmd = [__file__, "--child", size, "--backend", backend, "--work", args.work,
+                           "--threads", str(args.threads), "--sources", str(args.sources), "--views", str(args.views),
+                           "--seed", str(args.seed), "--upsample", args.upsample,
+                           "--cpus", ",".join(map(str, cores or []))]
+                    busy = busy_process(cores[0] if cores else None) if loaded else None
+                    try:
+                        r = run_child(cmd, threads=args.threads, env=env)
+                    finally:
+                        if busy is not None:
+                            busy.kill()
+                            busy.wait()
+                    if "error" in r:
+                        print(r["stderr"], file=sys.stderr)
+                        raise SystemExit(f"child for {size} {backend} failed")
+                    r["loaded"] = loaded
+                    rows.append(r)
+                    print(f"{size} {backend}{' + busy process' if loaded else ''}: {r['seconds']:.2f} s, "
+                          f"{r['peak_rss_mb']:.0f} MB, load {r['load_at_start']:.1f}", file=sys.stderr, flush=True)
+    policy = args.omp_wait_policy or os.environ.get("OMP_WAIT_POLICY", "(unset)")
+    t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.sources} sources, {args.threads} threads "
+                    f"on cores {cores}, OMP_WAIT_POLICY={policy}")
+    for col in ("size", "MP", "backend", "busy process", "s / view", "CPU s", "start-up s", "peak MB", "load",
+                "hypotheses per stage", "cov@0.5", "med err kept", "med err all", "<1 % all"):
         t.add_column(col, justify="right")
-    for r in rows:
+    for r in sorted(rows, key=lambda r: (args.sizes.index(r["size"]), r["loaded"], args.backends.index(r["backend"]))):
         w, h = (int(x) for x in r["size"].split("x"))
-        t.add_row(r["size"], f"{w * h / 1e6:.2f}", str(r["sources"]), f"{r['seconds']:.1f}", f"{r['cpu_seconds']:.1f}",
-                  f"{r['peak_rss_mb']:.0f}", " / ".join(f"{s['scale']}x:{s['hypotheses']}" for s in r["stages"]),
+        up = upsample_for((w, h), args.upsample)
+        t.add_row(r["size"] + (f" (1/{up})" if up > 1 else ""), f"{w * h / 1e6:.2f}", r["backend"],
+                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}", f"{r['cpu_seconds']:.2f}",
+                  f"{r['startup_s']:.1f}", f"{r['peak_rss_mb']:.0f}", f"{r['load_at_start']:.1f}",
+                  " / ".join(f"{s['scale']}x:{s['hypotheses']}" for s in r["stages"]),
                   f"{r['coverage_at_0.5']:.3f}", f"{100 * r['median_rel_err_kept']:.3f} %",
                   f"{100 * r['median_rel_err_all']:.3f} %", f"{r['within_1pct_all']:.3f}")
-    Console(width=200).print(t)
+    Console(width=220).print(t)
+    print("(1/N): rendered at 1/N of the size and enlarged; load: 1-minute load average at the run's start")
     print(f"machine: {machine_line(args.threads)}")
     print(json.dumps(rows))
 
@@ -206,13 +278,21 @@ def calibrate(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", nargs="+", default=["640x480", "1600x1200"])
+    ap.add_argument("--sizes", nargs="+", default=["640x480", "1152x864", "3072x2048"])
+    ap.add_argument("--backends", nargs="+", default=["torch", "kernels"], choices=["torch", "kernels"])
+    ap.add_argument("--repeat", type=int, default=1, help="rounds of every configuration (they take turns)")
+    ap.add_argument("--load", action="store_true", help="also run every configuration beside one busy process")
+    ap.add_argument("--omp-wait-policy", default="PASSIVE",
+                    help="OMP_WAIT_POLICY of the runs ('' keeps the environment's)")
     ap.add_argument("--sources", type=int, default=10)
     ap.add_argument("--views", type=int, default=11)
-    ap.add_argument("--upsample", type=int, default=1,
-                    help="render at size/N and enlarge (memory/time at sizes too slow to render, e.g. 4000x3000)")
+    ap.add_argument("--upsample", default="auto",
+                    help="render at size/N and enlarge (time/memory at sizes too slow to render); "
+                         "auto: the smallest power of two that renders at most 1 MP")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--backend", default="kernels", help=argparse.SUPPRESS)
+    ap.add_argument("--cpus", default="", help=argparse.SUPPRESS)
     ap.add_argument("--work", default="/tmp/mvsrecon_bench")
     ap.add_argument("--calibrate", action="store_true")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)

@@ -1,4 +1,4 @@
-"""A weights-free multi-view plane-sweep depth estimator (torch, CPU).
+"""A weights-free multi-view plane-sweep depth estimator (compiled CPU kernels, or torch).
 
 How it works, coarse to fine (scales 8x, 4x, 2x, 1x for a 1600 x 1200 view; the first stage is
 the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
@@ -13,9 +13,9 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    like the cascade of the MVSFormer network. Because every hypothesis of a band is the
    previous surface shifted in inverse depth, a window compares the reference with the source
    warped through that surface, so finer stages follow slanted surfaces too.
-2. **Photo-consistency.** For each source (accessed one at a time) and chunk of hypotheses the
-   source's grey image is warped into the reference with ``grid_sample``
-   (:mod:`mvsrecon.geometry.warp`) and compared with the reference by zero-mean NCC over a
+2. **Photo-consistency.** For each source (accessed one at a time) the source's grey image is
+   warped into the reference through every hypothesis (bilinear, ``grid_sample``'s sampling,
+   :mod:`mvsrecon.geometry.warp`) and compared with the reference by zero-mean NCC over a
    ``(2r+1)^2`` window, computed with box filters (:mod:`mvsrecon.depth.ncc`).
 3. **Occlusion-robust aggregation.** Per pixel and hypothesis a running best-``k`` of the
    sources' NCC is kept and averaged, so a source that is occluded or out of view there does not
@@ -30,8 +30,14 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    model of cues from the cost curves, fitted on rendered scenes with exact ground truth.
 6. **Normals** from the depth map (:func:`mvsrecon.geometry.normals.normals_from_depth`).
 
-Memory is bounded: a stage holds ``k`` x hypotheses x pixels float32 scores; temporaries are
-made per chunk of hypotheses (``chunk_pixels``), one source at a time.
+Two backends compute the same thing (``backend``, up to float round-off): ``"kernels"``, the CPU
+default, runs steps 2-4 as compiled kernels (:mod:`.planesweep_kernels`: one pass per source that
+warps, correlates and merges into the best-k, and one that filters and picks the winners);
+``"torch"`` runs them as tensor operations. The tests hold the two to each other.
+
+Memory is bounded: a stage holds ``k`` x hypotheses x pixels float32 scores; the torch backend
+makes its temporaries per chunk of hypotheses (``chunk_pixels``), the kernels a few rows per
+thread, one source at a time.
 """
 from __future__ import annotations
 

@@ -5,14 +5,21 @@ path does per chunk of hypotheses with whole tensors (project, ``grid_sample``, 
 mask, best-k): per hypothesis it walks down the rows, warps each row of the source once into a
 ring of the ``2r+1`` rows that the current windows span, keeps the windows' column sums of
 ``s``, ``s^2`` and ``s * ref`` (float64, added as a row enters and subtracted as it leaves), and
-for each output row slides the window along x, so every (pixel, hypothesis) costs one bilinear
-sample and a few adds, and nothing per hypothesis is as large as the image.
+per output row takes the window sums from prefix sums of those along x; so every (pixel,
+hypothesis) costs one bilinear sample and a few adds, and nothing per hypothesis is as large as
+the image. :func:`filter_scores` and :func:`pick_winners` then do the torch path's mean of the
+best-k, box or max filter, winner-take-all and choice of plane family.
+
+The loops are written so that LLVM vectorises those without gathers: plain loop indices (an
+offset index gets numba's negative-index wraparound, a select per read) and
+``error_model="numpy"`` (Python's check for a division by zero is a branch per division).
 
 The kernels release the GIL (``nogil``) instead of using numba's parallel loops:
 :func:`run_tasks` hands blocks to a few Python threads that each take the next block when done.
 On a machine shared with other processes a thread that the system pauses then delays only its
-own block (OpenMP's static split would make every other thread wait for it), and an idle thread
-sleeps in a lock instead of spinning; no process-wide threading state is touched.
+own blocks (OpenMP's static split would make every other thread wait for it at the end of each
+loop), and an idle thread sleeps in a lock instead of spinning; no process-wide threading state
+(numba's threading layer, OpenMP settings) is touched.
 """
 from __future__ import annotations
 
@@ -315,8 +322,8 @@ def run_tasks(fn, tasks: list[tuple], threads: int) -> None:
 
 def split_work(D: int, H: int, threads: int, radius: int) -> list[tuple[int, int, int, int]]:
     """Blocks (d0, d1, y0, y1) covering D hypotheses x H rows: whole columns of hypotheses while
-    there are enough of them for every thread to take several blocks, else bands of rows (each
-    band re-warps the ``radius`` rows above it, so bands stay tall)."""
+    there are enough of them for every thread to take several blocks, else bands of rows (a band
+    warps the ``radius`` rows beyond each of its edges again, so bands stay tall)."""
     want = 8 * max(1, threads)
     if D >= want:
         per = D // want
@@ -324,3 +331,17 @@ def split_work(D: int, H: int, threads: int, radius: int) -> list[tuple[int, int
     bands = max(1, min(math.ceil(want / D), H // max(8 * radius, 32)))
     edges = np.linspace(0, H, bands + 1).round().astype(int)
     return [(d, d + 1, int(a), int(b)) for d in range(D) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def warm_up() -> None:
+    """Compile or load from numba's cache every kernel (the first call's start-up cost), with the
+    argument types the estimator passes."""
+    f32 = np.float32
+    src, ref = np.zeros((4, 4), f32), np.zeros((4, 4), f32)
+    hyp, seen = np.ones((2, 4, 4), f32), np.zeros((2, 4, 4), np.uint8)
+    best = np.zeros((2, 2, 4, 4), f32)
+    sweep_source(src, np.eye(3), np.ones(3), hyp, 0, 2, 0, 4, ref, ref, ref, 1, 0.01, f32(0), f32(1), True, 0.0,
+                 best, seen)
+    filter_scores(best, 0, 2, 1, 1, best[1])
+    out = [np.empty((4, 4), f32) for _ in range(5)]
+    pick_winners(best[1], seen, hyp, 1, 0.05, 0, 4, *out)
