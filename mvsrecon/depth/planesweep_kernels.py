@@ -35,18 +35,20 @@ _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
-def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out):
+def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out, idx):
     """Reference row ``yy`` warped through its inverse depths ``hrow`` (W,) from the source
     ``flat`` (Hs*Ws,): bilinear samples into ``s_out`` (border repeated, as ``grid_sample``
     with ``padding_mode="border"``), the samples times the reference row ``rrow`` into
     ``sr_out``, and into ``ok_out`` whether the sample is valid (in front of the source, inside
-    it, and with ``check_range`` its inverse depth inside ``[lo, hi]``)."""
+    it, and with ``check_range`` its inverse depth inside ``[lo, hi]``); idx (W,) uint64 scratch."""
     xmax, ymax = Ws - 1.0, Hs - 1.0
     c0 = M[0, 1] * yy + M[0, 2]
     c1 = M[1, 1] * yy + M[1, 2]
     c2 = M[2, 1] * yy + M[2, 2]
     W = hrow.shape[0]
-    for x in range(W):  # projection (vectorises), then sampling (gathers: scalar)
+    xm, ym = np.int32(Ws - 2), np.int32(Hs - 2)
+    ws = np.uint64(Ws)
+    for x in range(W):  # projection, the sample's top-left corner and its weights (vectorises)
         q = np.float64(hrow[x])
         w = M[2, 0] * x + c2 + bv[2] * q
         iw = 1.0 / max(w, 1e-6)
@@ -56,16 +58,20 @@ def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, s
         if check_range:
             good = good & (hrow[x] >= lo) & (hrow[x] <= hi)
         ok_out[x] = good
-        s_out[x] = min(max(px, 0.0), xmax)
-        sr_out[x] = min(max(py, 0.0), ymax)
-    for x in range(W):
-        px, py = s_out[x], sr_out[x]
-        x0 = min(int(px), Ws - 2)
-        y0 = min(int(py), Hs - 2)
-        fx, fy = px - x0, py - y0
-        i = y0 * Ws + x0
-        top = flat[i] + fx * (flat[i + 1] - flat[i])
-        bot = flat[i + Ws] + fx * (flat[i + Ws + 1] - flat[i + Ws])
+        px = min(max(px, 0.0), xmax)
+        py = min(max(py, 0.0), ymax)
+        x0 = min(np.int32(px), xm)
+        y0 = min(np.int32(py), ym)
+        s_out[x] = px - x0
+        sr_out[x] = py - y0
+        idx[x] = np.uint64(y0) * ws + np.uint64(x0)  # unsigned: no negative-index wraparound below
+    one = np.uint64(1)
+    for x in range(W):  # the samples (gathers: scalar)
+        i = idx[x]
+        j = i + ws
+        fx, fy = s_out[x], sr_out[x]
+        top = flat[i] + fx * (flat[i + one] - flat[i])
+        bot = flat[j] + fx * (flat[j + one] - flat[j])
         v = top + fy * (bot - top)
         s_out[x] = v
         sr_out[x] = v * rrow[x]
@@ -100,11 +106,12 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
     p_s = np.empty(W + 1)  # their prefix sums along the row
     p_ss = np.empty(W + 1)
     p_sr = np.empty(W + 1)
-    sim = np.empty(W, np.float32)
-    b_s = np.empty(W)
+    b_s = np.empty(W)  # the window means of s, s^2, s * ref
     b_ss = np.empty(W)
     b_sr = np.empty(W)
-    inv_nx = np.empty(W)
+    sim = np.empty(W, np.float32)  # a row's NCC
+    idx = np.empty(W, np.uint64)
+    inv_nx = np.empty(W)  # 1 / window width
     for x in range(W):
         inv_nx[x] = 1.0 / (min(x + r, W - 1) - max(x - r, 0) + 1)
     var_min = min_std * min_std
@@ -119,7 +126,7 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
                 if not first and yy - R >= 0:  # the row leaving the window has the same slot
                     _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
                 _warp_row(flat, Hs, Ws, M, bv, hyp[d, yy], yy, lo, hi, check_range, ref[yy], ring_s[s],
-                          ring_sr[s], ring_ok[s])
+                          ring_sr[s], ring_ok[s], idx)
                 for x in range(W):
                     v = ring_s[s, x]
                     c_s[x] += v
@@ -131,24 +138,14 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
             inv_ny = 1.0 / (min(y + r, H - 1) - max(y - r, 0) + 1)
             a, b, c = 0.0, 0.0, 0.0
             p_s[0], p_ss[0], p_sr[0] = 0.0, 0.0, 0.0
-            for x in range(W):  # prefix sums along the row; the window ending at x is complete
+            for x in range(W):  # prefix sums along the row (serial)
                 a += c_s[x]
                 b += c_ss[x]
                 c += c_sr[x]
                 p_s[x + 1], p_ss[x + 1], p_sr[x + 1] = a, b, c
-                xo = x - r
-                if xo >= 0:
-                    lo_i = max(xo - r, 0)
-                    f = inv_ny * inv_nx[xo]
-                    b_s[xo] = (a - p_s[lo_i]) * f
-                    b_ss[xo] = (b - p_ss[lo_i]) * f
-                    b_sr[xo] = (c - p_sr[lo_i]) * f
-            for xo in range(max(W - r, 0), W):
-                lo_i = max(xo - r, 0)
-                f = inv_ny * inv_nx[xo]
-                b_s[xo] = (a - p_s[lo_i]) * f
-                b_ss[xo] = (b - p_ss[lo_i]) * f
-                b_sr[xo] = (c - p_sr[lo_i]) * f
+            _window_means(p_s, b_s, r, inv_ny, inv_nx)
+            _window_means(p_ss, b_ss, r, inv_ny, inv_nx)
+            _window_means(p_sr, b_sr, r, inv_ny, inv_nx)
             _ncc_row(b_s, b_ss, b_sr, ref_mean[y], ref_inv_std[y], ring_ok[y % R], var_min, no_evidence, sim)
             okr = ring_ok[y % R]
             srow = seen[d, y]
@@ -161,6 +158,22 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
                     v = sim[x]
                     brow[x] = max(bb, v)
                     sim[x] = min(bb, v)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _window_means(p, out, r, inv_ny, inv_nx):
+    """out (W,): the window means along a row from its prefix sums p (W+1,): windows
+    [x - r, x + r] cut to the row, times inv_ny * inv_nx[x]."""
+    W = out.shape[0]
+    n = W - 2 * r
+    if n > 0:  # interior: plain indices (vectorises)
+        hi, lo, o, f = p[2 * r + 1:], p[:n], out[r:], inv_nx[r:]
+        for x in range(n):
+            o[x] = (hi[x] - lo[x]) * (inv_ny * f[x])
+    for x in range(min(r, W)):
+        out[x] = (p[min(x + r, W - 1) + 1] - p[0]) * (inv_ny * inv_nx[x])
+    for x in range(max(W - r, r, 0), W):
+        out[x] = (p[W] - p[max(x - r, 0)]) * (inv_ny * inv_nx[x])
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
@@ -197,44 +210,64 @@ def filter_scores(best, d0, d1, mode, radius, out):
     R = 2 * r + 1
     ring = np.empty((R, W))  # the rows of the window, filtered along x
     acc = np.empty(W)
+    inv_nx = np.empty(W)
+    for x in range(W):
+        inv_nx[x] = 1.0 / (min(x + r, W - 1) - max(x - r, 0) + 1)
+    inv_k = 1.0 / k
     for d in range(d0, d1):
         if k > 1:
-            inv_k = 1.0 / k
             for y in range(H):
                 for x in range(W):
-                    t = 0.0
-                    for i in range(k):
-                        t += best[i, d, y, x]
-                    best[0, d, y, x] = np.float32(t * inv_k)
-        score = best[0, d]
+                    acc[x] = best[0, d, y, x]
+                for i in range(1, k):
+                    for x in range(W):
+                        acc[x] += best[i, d, y, x]
+                for x in range(W):
+                    best[0, d, y, x] = np.float32(acc[x] * inv_k)
         for y in range(-r, H):
             yy = y + r  # the row entering the window
             if yy < H:
-                row, slot = score[yy], ring[yy % R]
-                for x in range(W):
-                    lo_x, hi_x = max(x - r, 0), min(x + r, W - 1)
-                    if mode == 2:
-                        m = -np.inf
-                        for j in range(lo_x, hi_x + 1):
-                            m = max(m, np.float64(row[j]))
-                        slot[x] = m
-                    else:
-                        t = 0.0
-                        for j in range(lo_x, hi_x + 1):
-                            t += row[j]
-                        slot[x] = t / (hi_x - lo_x + 1)
+                _filter_row(best[0, d, yy], ring[yy % R], r, mode, inv_nx)
             if y < 0:
                 continue
             lo_y, hi_y = max(y - r, 0), min(y + r, H - 1)
             acc[:] = ring[lo_y % R]
             for yy in range(lo_y + 1, hi_y + 1):
                 slot = ring[yy % R]
-                for x in range(W):
-                    acc[x] = max(acc[x], slot[x]) if mode == 2 else acc[x] + slot[x]
+                if mode == 2:
+                    for x in range(W):
+                        acc[x] = max(acc[x], slot[x])
+                else:
+                    for x in range(W):
+                        acc[x] += slot[x]
             inv_n = 1.0 if mode == 2 else 1.0 / (hi_y - lo_y + 1)
-            orow = out[d, y]
             for x in range(W):
-                orow[x] = np.float32(acc[x] * inv_n)
+                out[d, y, x] = np.float32(acc[x] * inv_n)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _filter_row(row, slot, r, mode, inv_nx):
+    """slot (W,) float64: the row's maximum (mode 2) or mean (else) over [x - r, x + r] cut to
+    the row; a pass per offset, each over plain indices (so that it vectorises)."""
+    W = row.shape[0]
+    for x in range(W):
+        slot[x] = row[x]
+    for j in range(1, r + 1):
+        ahead, lo_part = row[j:], slot[:max(W - j, 0)]  # x takes x + j
+        behind, hi_part = row[:max(W - j, 0)], slot[j:]  # x takes x - j
+        if mode == 2:
+            for x in range(lo_part.shape[0]):
+                lo_part[x] = max(lo_part[x], ahead[x])
+            for x in range(hi_part.shape[0]):
+                hi_part[x] = max(hi_part[x], behind[x])
+        else:
+            for x in range(lo_part.shape[0]):
+                lo_part[x] += ahead[x]
+            for x in range(hi_part.shape[0]):
+                hi_part[x] += behind[x]
+    if mode != 2:
+        for x in range(W):
+            slot[x] *= inv_nx[x]
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
