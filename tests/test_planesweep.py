@@ -314,9 +314,11 @@ def _sweep(backend, case, k, threads=1, in_range=True):
     sweep = {"torch": _sweep_torch, "kernels": _sweep_kernels}[backend]
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
+    lo, hi = rng
+    limits = None if not in_range else (lo, hi) if backend == "kernels" else (hyp >= lo) & (hyp <= hi)
     try:
         for grey, K_s, T_rel in srcs:
-            sweep(grey, K, K_s, T_rel, hyp, rng if in_range else None, refw, 0.01, 1000, best, seen)
+            sweep(grey, K, K_s, T_rel, hyp, limits, refw, 0.01, 1000, best, seen)
     finally:
         torch.set_num_threads(before)
     return best, seen

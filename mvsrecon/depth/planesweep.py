@@ -460,9 +460,11 @@ class PlaneSweepEstimator:
             hyp = self._band(prev, c.band, Df, (W, H), q_lo, q_hi)  # D,H,W
             k = min(c.top_k[1], len(used))
         D = hyp.shape[0]
+        sweep = _sweep_kernels if c.backend == "kernels" else _sweep_torch
         in_range = None  # finer stages stay inside the range by construction
         if prev is None:
-            in_range = (q_lo * (1 - 1e-4), q_hi * (1 + 1e-4))
+            lo, hi = q_lo * (1 - 1e-4), q_hi * (1 + 1e-4)
+            in_range = (lo, hi) if c.backend == "kernels" else (hyp >= lo) & (hyp <= hi)  # D,H,W
 
         best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
         seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W sources that see each hypothesis
@@ -472,7 +474,6 @@ class PlaneSweepEstimator:
             Ws, Hs = _level_size(Ws0, Hs0, scale)
             grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
-            sweep = _sweep_kernels if c.backend == "kernels" else _sweep_torch
             sweep(grey_s, K_l, K_s, torch.from_numpy(s.T_rel), hyp, in_range, refw, c.min_std, chunk, best, seen)
         radius = c.aggregate_radius if prev is None else c.shift_radius
         mode = 0 if radius == 0 else 1 if prev is None else 2
@@ -533,12 +534,12 @@ class PlaneSweepEstimator:
 
 
 def _sweep_torch(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
-                 hyp: torch.Tensor, in_range: tuple[float, float] | None, refw: RefWindows, min_std: float,
+                 hyp: torch.Tensor, in_range: torch.Tensor | None, refw: RefWindows, min_std: float,
                  chunk: int, best: torch.Tensor, seen: torch.Tensor) -> None:
     """One source's NCC merged into ``best`` (k,D,H,W) and ``seen`` (D,H,W) in place: grey_s
     (Hs,Ws) the source at this stage's size, K_ref, K_src (3,3) float64 at those sizes, T_rel
-    (4,4), hyp (D,H,W) inverse depths (``chunk`` at a time); hypotheses outside ``in_range``
-    (lo, hi) when given carry no evidence."""
+    (4,4), hyp (D,H,W) inverse depths (``chunk`` at a time); where ``in_range`` (D,H,W) bool is
+    given and false, no evidence."""
     D, H, W = hyp.shape
     Hs, Ws = grey_s.shape
     a, b = grid_rays(*source_rays(K_ref, K_src, T_rel, H, W), Ws, Hs)
@@ -548,7 +549,7 @@ def _sweep_torch(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor,
         grid, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
         valid = in_front & inside_grid(grid)  # d,H,W
         if in_range is not None:
-            valid &= (hyp[j0:j1] >= in_range[0]) & (hyp[j0:j1] <= in_range[1])
+            valid &= in_range[j0:j1]
         warped = sample_grid(grey_s.unsqueeze(0), grid)[:, 0]  # d,H,W
         del grid
         sim = ncc(refw, warped, min_std).masked_fill_(~valid, NO_EVIDENCE)  # d,H,W
@@ -559,7 +560,8 @@ def _sweep_torch(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor,
 def _sweep_kernels(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
                    hyp: torch.Tensor, in_range: tuple[float, float] | None, refw: RefWindows, min_std: float,
                    chunk: int, best: torch.Tensor, seen: torch.Tensor) -> None:
-    """:func:`_sweep_torch` by the compiled kernel (``chunk`` unused), on torch's number of threads."""
+    """:func:`_sweep_torch` by the compiled kernel, on torch's number of threads; ``in_range``
+    is (lo, hi) (hypotheses outside carry no evidence) or None; ``chunk`` is unused."""
     from . import planesweep_kernels as kern
 
     M = (K_src @ T_rel[:3, :3] @ torch.linalg.inv(K_ref)).numpy()  # 3,3
@@ -632,7 +634,6 @@ def _winner(score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor, tempe
     mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
     nv = n_valid.gather(0, idx)[0].float()  # H,W
     return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
-
 
 
 def _pick_family(families: list[_Stage]) -> _Stage:
