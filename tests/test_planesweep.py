@@ -333,7 +333,7 @@ def test_kernel_sweep_matches_torch(sweep_case, k):
     assert (seen_k != seen_t).float().mean() < 1e-3  # only where a sample lands on a source's border (measured 0)
     same = (seen_k == seen_t).expand_as(best_t)
     assert (best_t[same] != 0).float().mean() > 0.3
-    assert (best_k[same] - best_t[same]).abs().max() < 2e-5  # measured 2.6e-6
+    assert (best_k[same] - best_t[same]).abs().max() < 2e-5  # measured 5.6e-6
     assert torch.equal(best_k, best_k.sort(dim=0, descending=True).values)
     # per pixel and hypothesis the blocks are independent: the thread count changes nothing
     assert all(torch.equal(a, b) for a, b in zip(_sweep("kernels", sweep_case, k, threads=3), (best_k, seen_k)))
@@ -359,7 +359,7 @@ def test_kernel_winners_match_torch(sweep_case, mode, families):
 def test_backends_agree_on_a_scene(planes):
     """The whole estimate (two stages, two plane families) of both backends: the same depth to
     float round-off (a near tie at the first stage may go the other way at a few pixels; measured:
-    none, the largest difference 9e-6 relative, in the confidence 2e-5)."""
+    none, the largest difference 1.3e-5 relative, in the confidence 5e-4)."""
     views, depths = planes
     rng = S.loose_range(depths[0])
     conf = {"coarse_hypotheses": (24, 48), "fine_hypotheses": 8}

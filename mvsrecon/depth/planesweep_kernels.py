@@ -35,41 +35,48 @@ _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
-def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out, idx):
+def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out, idx, fxs, fys):
     """Reference row ``yy`` warped through its inverse depths ``hrow`` (W,) from the source
     ``flat`` (Hs*Ws,): bilinear samples into ``s_out`` (border repeated, as ``grid_sample``
     with ``padding_mode="border"``), the samples times the reference row ``rrow`` into
     ``sr_out``, and into ``ok_out`` whether the sample is valid (in front of the source, inside
-    it, and with ``check_range`` its inverse depth inside ``[lo, hi]``); idx (W,) uint64 scratch."""
-    xmax, ymax = Ws - 1.0, Hs - 1.0
-    c0 = M[0, 1] * yy + M[0, 2]
-    c1 = M[1, 1] * yy + M[1, 2]
-    c2 = M[2, 1] * yy + M[2, 2]
+    it, and with ``check_range`` its inverse depth inside ``[lo, hi]``). The projection runs in
+    float32, as the torch path's sampling grid does (8 lanes instead of 4). idx, fxs, fys (W,)
+    are scratch."""
+    f32 = np.float32
+    xmax, ymax = f32(Ws - 1.0), f32(Hs - 1.0)
+    c0 = f32(M[0, 1] * yy + M[0, 2])
+    c1 = f32(M[1, 1] * yy + M[1, 2])
+    c2 = f32(M[2, 1] * yy + M[2, 2])
+    m00, m10, m20 = f32(M[0, 0]), f32(M[1, 0]), f32(M[2, 0])
+    b0, b1, b2 = f32(bv[0]), f32(bv[1]), f32(bv[2])
+    eps, zero = f32(1e-6), f32(0.0)
     W = hrow.shape[0]
     xm, ym = np.int32(Ws - 2), np.int32(Hs - 2)
     ws = np.uint64(Ws)
     for x in range(W):  # projection, the sample's top-left corner and its weights (vectorises)
-        q = np.float64(hrow[x])
-        w = M[2, 0] * x + c2 + bv[2] * q
-        iw = 1.0 / max(w, 1e-6)
-        px = (M[0, 0] * x + c0 + bv[0] * q) * iw
-        py = (M[1, 0] * x + c1 + bv[1] * q) * iw
-        good = (w > 1e-6) & (px >= 0.0) & (px <= xmax) & (py >= 0.0) & (py <= ymax)
+        q = hrow[x]
+        xf = f32(x)
+        w = m20 * xf + c2 + b2 * q
+        iw = f32(1.0) / max(w, eps)
+        px = (m00 * xf + c0 + b0 * q) * iw
+        py = (m10 * xf + c1 + b1 * q) * iw
+        good = (w > eps) & (px >= zero) & (px <= xmax) & (py >= zero) & (py <= ymax)
         if check_range:
             good = good & (hrow[x] >= lo) & (hrow[x] <= hi)
         ok_out[x] = good
-        px = min(max(px, 0.0), xmax)
-        py = min(max(py, 0.0), ymax)
+        px = min(max(px, zero), xmax)
+        py = min(max(py, zero), ymax)
         x0 = min(np.int32(px), xm)
         y0 = min(np.int32(py), ym)
-        s_out[x] = px - x0
-        sr_out[x] = py - y0
-        idx[x] = np.uint64(y0) * ws + np.uint64(x0)  # unsigned: no negative-index wraparound below
+        fxs[x] = px - f32(x0)
+        fys[x] = py - f32(y0)
+        idx[x] = np.uint64(y0) * ws + np.uint64(x0)
     one = np.uint64(1)
     for x in range(W):  # the samples (gathers: scalar)
         i = idx[x]
         j = i + ws
-        fx, fy = s_out[x], sr_out[x]
+        fx, fy = fxs[x], fys[x]
         top = flat[i] + fx * (flat[i + one] - flat[i])
         bot = flat[j] + fx * (flat[j + one] - flat[j])
         v = top + fy * (bot - top)
@@ -97,8 +104,8 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
     k = best.shape[0]
     r = radius
     R = 2 * r + 1
-    ring_s = np.empty((R, W))  # the warped rows the windows span (row yy in slot yy % R) ...
-    ring_sr = np.empty((R, W))  # ... times the reference
+    ring_s = np.empty((R, W), np.float32)  # the warped rows the windows span (row yy in slot yy % R)...
+    ring_sr = np.empty((R, W), np.float32)  # ... times the reference
     ring_ok = np.empty((R, W), np.bool_)
     c_s = np.empty(W)  # column sums over the window's rows of s, s^2, s * ref
     c_ss = np.empty(W)
@@ -111,6 +118,8 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
     b_sr = np.empty(W)
     sim = np.empty(W, np.float32)  # a row's NCC
     idx = np.empty(W, np.uint64)
+    fxs = np.empty(W, np.float32)
+    fys = np.empty(W, np.float32)
     inv_nx = np.empty(W)  # 1 / window width
     for x in range(W):
         inv_nx[x] = 1.0 / (min(x + r, W - 1) - max(x - r, 0) + 1)
@@ -126,7 +135,7 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
                 if not first and yy - R >= 0:  # the row leaving the window has the same slot
                     _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
                 _warp_row(flat, Hs, Ws, M, bv, hyp[d, yy], yy, lo, hi, check_range, ref[yy], ring_s[s],
-                          ring_sr[s], ring_ok[s], idx)
+                          ring_sr[s], ring_ok[s], idx, fxs, fys)
                 for x in range(W):
                     v = ring_s[s, x]
                     c_s[x] += v
