@@ -387,9 +387,10 @@ def test_run_tasks_takes_every_task_once_and_raises():
         run_tasks(fail, [(i,) for i in range(20)], threads=2)
     blocks = split_work(16, 100, 2, 3)
     assert sorted((d, y0) for d0, d1, y0, y1 in blocks for d in range(d0, d1)) == [(d, 0) for d in range(16)]
-    bands = split_work(4, 100, 4, 3)  # few hypotheses: bands of rows
-    assert all(y1 - y0 >= 24 for _, _, y0, y1 in bands)
-    assert sorted((d0, y) for d0, _, y0, y1 in bands for y in range(y0, y1)) == [(d, y) for d in range(4) for y in range(100)]
+    bands = split_work(4, 100, 4, 3)  # few hypotheses: bands of rows, each tall enough
+    assert len(bands) > 4 and all(d1 == d0 + 1 and y1 - y0 >= 24 for d0, d1, y0, y1 in bands)
+    covered = sorted((d0, y) for d0, _, y0, y1 in bands for y in range(y0, y1))
+    assert covered == [(d, y) for d in range(4) for y in range(100)]
 
 
 # ----------------------------------------------------------------------------- rendered scenes
