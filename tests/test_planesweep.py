@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -385,6 +387,24 @@ def test_run_tasks_takes_every_task_once_and_raises():
 
     with pytest.raises(ValueError, match="task 7"):
         run_tasks(fail, [(i,) for i in range(20)], threads=2)
+
+
+def test_a_slow_thread_delays_only_its_own_tasks():
+    """On a shared machine one of the threads may get less of a core: the others take on the
+    tasks it has not started (a static split would leave half of them to it)."""
+    slow, count = [], {}
+
+    def task(i):
+        me = threading.get_ident()
+        if not slow:
+            slow.append(me)
+        count[me] = count.get(me, 0) + 1
+        time.sleep(0.1 if me == slow[0] else 0.005)
+
+    t0 = time.perf_counter()
+    run_tasks(task, [(i,) for i in range(24)], threads=2)
+    assert sum(count.values()) == 24 and count[slow[0]] <= 4
+    assert time.perf_counter() - t0 < 0.6  # a static split: 12 x 0.1 s
     blocks = split_work(16, 100, 2, 3)
     assert sorted((d, y0) for d0, d1, y0, y1 in blocks for d in range(d0, d1)) == [(d, 0) for d in range(16)]
     bands = split_work(4, 100, 4, 3)  # few hypotheses: bands of rows, each tall enough
