@@ -9,8 +9,9 @@ its start. With ``--load`` every configuration runs a second time beside one CPU
 (a busy loop) on the same cores: how much a competing job slows the estimator (with
 ``--threads`` cores and one busy process, a fair scheduler leaves the estimator ``threads / (threads
 + 1)`` of them). The children run on the first ``--threads`` cores (``os.sched_setaffinity``), so
-the contention is the same on any machine; ``--omp-wait-policy`` is the children's
-``OMP_WAIT_POLICY`` (what the CLI sets).
+the contention is the same on any machine. ``--omp-wait-policy`` is the children's
+``OMP_WAIT_POLICY`` (default PASSIVE, as the CLI should run: otherwise torch's idle OpenMP
+threads spin, and on a busy machine take the cores from the threads doing the work).
 
 The scenes are the synthetic generator's ``objects`` scenes (``--views`` views, cached under
 ``--work``), prepared as the pipeline prepares them (depth ranges from the sparse points, MVSNet
@@ -186,20 +187,29 @@ def table(args) -> None:
     policy = args.omp_wait_policy or os.environ.get("OMP_WAIT_POLICY", "(unset)")
     t = Table(title=f"plane sweep, objects scene seed {args.seed}, {args.sources} sources, {args.threads} threads "
                     f"on cores {cores}, OMP_WAIT_POLICY={policy}")
-    for col in ("size", "MP", "backend", "busy process", "s / view", "CPU s", "start-up s", "peak MB", "load",
-                "hypotheses per stage", "cov@0.5", "med err kept", "med err all", "<1 % all"):
+    def median_s(size, loaded, backend):
+        v = [r["seconds"] for r in rows if (r["size"], r["loaded"], r["backend"]) == (size, loaded, backend)]
+        return float(np.median(v)) if v else float("nan")
+
+    for col in ("size", "MP", "backend", "busy process", "s / view", "× torch", "× idle", "CPU s", "start-up s",
+                "peak MB", "load", "hypotheses per stage", "cov@0.5", "med err kept", "med err all", "<1 % all"):
         t.add_column(col, justify="right")
     for r in sorted(rows, key=lambda r: (args.sizes.index(r["size"]), r["loaded"], args.backends.index(r["backend"]))):
         w, h = (int(x) for x in r["size"].split("x"))
         up = upsample_for((w, h), args.upsample)
+        vs_torch = median_s(r["size"], r["loaded"], "torch") / r["seconds"]
+        vs_idle = r["seconds"] / median_s(r["size"], False, r["backend"])
         t.add_row(r["size"] + (f" (1/{up})" if up > 1 else ""), f"{w * h / 1e6:.2f}", r["backend"],
-                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}", f"{r['cpu_seconds']:.2f}",
+                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}", f"{vs_torch:.2f}",
+                  f"{vs_idle:.2f}" if r["loaded"] else "", f"{r['cpu_seconds']:.2f}",
                   f"{r['startup_s']:.1f}", f"{r['peak_rss_mb']:.0f}", f"{r['load_at_start']:.1f}",
                   " / ".join(f"{s['scale']}x:{s['hypotheses']}" for s in r["stages"]),
                   f"{r['coverage_at_0.5']:.3f}", f"{100 * r['median_rel_err_kept']:.3f} %",
                   f"{100 * r['median_rel_err_all']:.3f} %", f"{r['within_1pct_all']:.3f}")
     Console(width=220).print(t)
-    print("(1/N): rendered at 1/N of the size and enlarged; load: 1-minute load average at the run's start")
+    print("(1/N): rendered at 1/N of the size and enlarged; × torch: the median torch run's time over this one's "
+          "(same size and load); × idle: this run's time over the median idle run's (same backend); "
+          "load: 1-minute load average at the run's start")
     print(f"machine: {machine_line(args.threads)}")
     print(json.dumps(rows))
 

@@ -313,16 +313,13 @@ def _sweep(backend, case, k, threads=1, in_range=True):
     refw = reference_windows(ref, 3, 0.01)
     best = torch.full((k,) + tuple(hyp.shape), 0.0)
     seen = torch.zeros(hyp.shape, dtype=torch.uint8)
-    sweep = {"torch": _sweep_torch, "kernels": _sweep_kernels}[backend]
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
     lo, hi = rng
-    limits = None if not in_range else (lo, hi) if backend == "kernels" else (hyp >= lo) & (hyp <= hi)
-    try:
-        for grey, K_s, T_rel in srcs:
-            sweep(grey, K, K_s, T_rel, hyp, limits, refw, 0.01, 1000, best, seen)
-    finally:
-        torch.set_num_threads(before)
+    for grey, K_s, T_rel in srcs:
+        if backend == "kernels":
+            _sweep_kernels(grey, K, K_s, T_rel, hyp, (lo, hi) if in_range else None, refw, 0.01, threads, best, seen)
+        else:
+            limits = (hyp >= lo) & (hyp <= hi) if in_range else None
+            _sweep_torch(grey, K, K_s, T_rel, hyp, limits, refw, 0.01, 1000, best, seen)
     return best, seen
 
 
@@ -349,7 +346,7 @@ def test_kernel_winners_match_torch(sweep_case, mode, families):
     best, seen = _sweep("torch", sweep_case, 2)
     hyp = sweep_case[3]
     a = _winners_torch(best.mean(0), seen, hyp, families, mode, 2, 0.05)
-    b = _winners_kernels(best.clone(), seen, hyp, families, mode, 2, 0.05)
+    b = _winners_kernels(best.clone(), seen, hyp, families, mode, 2, 0.05, 2)
     rel = (a.q - b.q).abs() / a.q.abs()
     assert rel.max() < (1e-5 if mode == 1 else 1e-6)  # the box filter's sums round differently
     assert (a.score - b.score).abs().max() < (1e-5 if mode == 1 else 1e-7)

@@ -41,6 +41,7 @@ thread, one source at a time.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -370,7 +371,14 @@ class PlaneSweepEstimator:
 
     def estimate_with_features(self, ref: ViewData, sources: Sequence[ViewData],
                                depth_range: tuple[float, float]) -> tuple[DepthResult, torch.Tensor]:
-        """:meth:`estimate`, plus the (F,H,W) confidence cues (for calibration)."""
+        """:meth:`estimate`, plus the (F,H,W) confidence cues (for calibration). The kernels run
+        on torch's number of threads, and torch meanwhile on one (see :func:`_torch_threads`)."""
+        threads = torch.get_num_threads()
+        with torch.no_grad(), _torch_threads(1 if self.conf.backend == "kernels" else threads):
+            return self._estimate(ref, sources, depth_range, threads)
+
+    def _estimate(self, ref: ViewData, sources: Sequence[ViewData], depth_range: tuple[float, float],
+                  threads: int) -> tuple[DepthResult, torch.Tensor]:
         t0 = time.perf_counter()
         near, far = _check_range(depth_range, ref.name)
         K_ref, T_ref = _check_camera(ref, f"reference view {ref.name!r}")
@@ -386,15 +394,14 @@ class PlaneSweepEstimator:
                 + (f" ({why})" if why else ""),
                 fix="check the view selection: sources must overlap the reference, with a baseline")
 
-        with torch.no_grad():
-            stages: list[_Stage] = []
-            for scale in self.conf.scales(W, H):
-                ts = time.perf_counter()
-                stage = self._run_stage(scale, grey_ref, K_ref, sources, used, q_lo, q_hi,
-                                        stages[-1] if stages else None)
-                stage.info["time_s"] = round(time.perf_counter() - ts, 3)
-                stages.append(stage)
-            depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
+        stages: list[_Stage] = []
+        for scale in self.conf.scales(W, H):
+            ts = time.perf_counter()
+            stage = self._run_stage(scale, grey_ref, K_ref, sources, used, q_lo, q_hi,
+                                    stages[-1] if stages else None, threads)
+            stage.info["time_s"] = round(time.perf_counter() - ts, 3)
+            stages.append(stage)
+        depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
 
         info = {
             "estimator": self.name,
@@ -441,7 +448,8 @@ class PlaneSweepEstimator:
 
     def _run_stage(self, scale: int, grey_ref: torch.Tensor, K_ref: np.ndarray,
                    sources: Sequence[ViewData], used: list[_Source], q_lo: float, q_hi: float,
-                   prev: _Stage | None) -> _Stage:
+                   prev: _Stage | None, threads: int) -> _Stage:
+        """One stage at ``scale`` after ``prev`` (None: the first); the kernels run on ``threads``."""
         c = self.conf
         H0, W0 = grey_ref.shape
         W, H = _level_size(W0, H0, scale)
@@ -460,7 +468,6 @@ class PlaneSweepEstimator:
             hyp = self._band(prev, c.band, Df, (W, H), q_lo, q_hi)  # D,H,W
             k = min(c.top_k[1], len(used))
         D = hyp.shape[0]
-        sweep = _sweep_kernels if c.backend == "kernels" else _sweep_torch
         in_range = None  # finer stages stay inside the range by construction
         if prev is None:
             lo, hi = q_lo * (1 - 1e-4), q_hi * (1 + 1e-4)
@@ -474,11 +481,15 @@ class PlaneSweepEstimator:
             Ws, Hs = _level_size(Ws0, Hs0, scale)
             grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
-            sweep(grey_s, K_l, K_s, torch.from_numpy(s.T_rel), hyp, in_range, refw, c.min_std, chunk, best, seen)
+            T_rel = torch.from_numpy(s.T_rel)
+            if c.backend == "kernels":
+                _sweep_kernels(grey_s, K_l, K_s, T_rel, hyp, in_range, refw, c.min_std, threads, best, seen)
+            else:
+                _sweep_torch(grey_s, K_l, K_s, T_rel, hyp, in_range, refw, c.min_std, chunk, best, seen)
         radius = c.aggregate_radius if prev is None else c.shift_radius
         mode = 0 if radius == 0 else 1 if prev is None else 2
         if c.backend == "kernels":
-            stage = _winners_kernels(best, seen, hyp, D // Df, mode, radius, c.temperature)
+            stage = _winners_kernels(best, seen, hyp, D // Df, mode, radius, c.temperature, threads)
         else:
             score = best.mean(0)  # D,H,W
             del best
@@ -559,9 +570,9 @@ def _sweep_torch(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor,
 
 def _sweep_kernels(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
                    hyp: torch.Tensor, in_range: tuple[float, float] | None, refw: RefWindows, min_std: float,
-                   chunk: int, best: torch.Tensor, seen: torch.Tensor) -> None:
-    """:func:`_sweep_torch` by the compiled kernel, on torch's number of threads; ``in_range``
-    is (lo, hi) (hypotheses outside carry no evidence) or None; ``chunk`` is unused."""
+                   threads: int, best: torch.Tensor, seen: torch.Tensor) -> None:
+    """:func:`_sweep_torch` by the compiled kernel on ``threads`` threads; ``in_range`` is
+    (lo, hi) (hypotheses outside carry no evidence) or None."""
     from . import planesweep_kernels as kern
 
     M = (K_src @ T_rel[:3, :3] @ torch.linalg.inv(K_ref)).numpy()  # 3,3
@@ -571,7 +582,6 @@ def _sweep_kernels(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tenso
     args = (grey_s.contiguous().numpy(), M, bv, hyp.contiguous().numpy())
     tail = (refw.image.contiguous().numpy(), refw.mean.contiguous().numpy(), refw.inv_std.contiguous().numpy(),
             refw.radius, min_std, lo, hi, in_range is not None, NO_EVIDENCE, best.numpy(), seen.numpy())
-    threads = torch.get_num_threads()
     kern.run_tasks(kern.sweep_source, [args + blk + tail for blk in kern.split_work(D, H, threads, refw.radius)],
                    threads)
 
@@ -593,15 +603,14 @@ def _winners_torch(score: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, f
 
 
 def _winners_kernels(best: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, families: int, mode: int,
-                     radius: int, temperature: float) -> _Stage:
-    """:func:`_winners_torch` of ``best.mean(0)`` by the compiled kernels, from best (k,D,H,W)
-    itself (overwritten: the mean, then the filtered score, go into it)."""
+                     radius: int, temperature: float, threads: int) -> _Stage:
+    """:func:`_winners_torch` of ``best.mean(0)`` by the compiled kernels on ``threads`` threads,
+    from best (k,D,H,W) itself (overwritten: the mean, then the filtered score, go into it)."""
     from . import planesweep_kernels as kern
 
     k, D, H, W = best.shape
     b = best.numpy()
     score = b[1] if k > 1 else np.empty((D, H, W), np.float32)  # D,H,W
-    threads = torch.get_num_threads()
     per = max(1, D // (8 * threads))
     kern.run_tasks(kern.filter_scores, [(b, d, min(D, d + per), mode, radius, score) for d in range(0, D, per)],
                    threads)
@@ -634,6 +643,22 @@ def _winner(score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor, tempe
     mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
     nv = n_valid.gather(0, idx)[0].float()  # H,W
     return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Context: torch on ``n`` threads, restored on exit. The kernels run on threads of their
+    own; torch's few small operations between them run on one, so that its OpenMP workers are
+    not woken, and do not spin afterwards beside the kernels' threads (they do unless
+    ``OMP_WAIT_POLICY=PASSIVE``: on two cores a view took twice as long)."""
+    before = torch.get_num_threads()
+    if n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n != before:
+            torch.set_num_threads(before)
 
 
 def _pick_family(families: list[_Stage]) -> _Stage:
