@@ -373,6 +373,20 @@ def test_backends_agree_on_a_scene(planes):
     assert (np.abs(a.confidence - b.confidence) > 1e-3).mean() < 1e-3
 
 
+def test_the_estimate_leaves_torch_threads_as_it_found_them(planes):
+    views, depths = planes
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        PlaneSweepEstimator(**FAST).estimate(views[0], views[1:3], S.loose_range(depths[0]))
+        assert torch.get_num_threads() == 3
+        with pytest.raises(EstimationError):
+            PlaneSweepEstimator(**FAST).estimate(views[0], [], S.loose_range(depths[0]))
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_run_tasks_takes_every_task_once_and_raises():
     done = []
     run_tasks(lambda i: done.append(i), [(i,) for i in range(50)], threads=3)
