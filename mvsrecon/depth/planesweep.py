@@ -216,7 +216,10 @@ def _grey(image: np.ndarray, what: str) -> torch.Tensor:
     t = torch.from_numpy(np.array(a, dtype=np.float32))
     if t.dim() == 3:
         t = t @ torch.tensor([0.299, 0.587, 0.114])  # H,W
-    return torch.nan_to_num(t * scale, nan=0.0, posinf=1.0, neginf=0.0) - 0.5
+    t = t * scale
+    if a.dtype.kind == "f":  # integer images have no NaN or inf to clean
+        t = torch.nan_to_num(t, nan=0.0, posinf=1.0, neginf=0.0)
+    return t - 0.5
 
 
 def _resize(grey: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
