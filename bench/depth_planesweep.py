@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -197,10 +198,10 @@ def table(args) -> None:
     for r in sorted(rows, key=lambda r: (args.sizes.index(r["size"]), r["loaded"], args.backends.index(r["backend"]))):
         w, h = (int(x) for x in r["size"].split("x"))
         up = upsample_for((w, h), args.upsample)
-        vs_torch = median_s(r["size"], r["loaded"], "torch") / r["seconds"]
+        vs_torch = median_s(r["size"], r["loaded"], "torch") / r["seconds"]  # nan without a torch run
         vs_idle = r["seconds"] / median_s(r["size"], False, r["backend"])
         t.add_row(r["size"] + (f" (1/{up})" if up > 1 else ""), f"{w * h / 1e6:.2f}", r["backend"],
-                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}", f"{vs_torch:.2f}" if vs_torch == vs_torch else "",
+                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}", "" if math.isnan(vs_torch) else f"{vs_torch:.2f}",
                   f"{vs_idle:.2f}" if r["loaded"] else "", f"{r['cpu_seconds']:.2f}",
                   f"{r['startup_s']:.1f}", f"{r['peak_rss_mb']:.0f}", f"{r['load_at_start']:.1f}",
                   " / ".join(f"{s['scale']}x:{s['hypotheses']}" for s in r["stages"]),
