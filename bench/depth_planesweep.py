@@ -201,7 +201,8 @@ def table(args) -> None:
         vs_torch = median_s(r["size"], r["loaded"], "torch") / r["seconds"]  # nan without a torch run
         vs_idle = r["seconds"] / median_s(r["size"], False, r["backend"])
         t.add_row(r["size"] + (f" (1/{up})" if up > 1 else ""), f"{w * h / 1e6:.2f}", r["backend"],
-                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}", "" if math.isnan(vs_torch) else f"{vs_torch:.2f}",
+                  "yes" if r["loaded"] else "", f"{r['seconds']:.2f}",
+                  "" if math.isnan(vs_torch) else f"{vs_torch:.2f}",
                   f"{vs_idle:.2f}" if r["loaded"] else "", f"{r['cpu_seconds']:.2f}",
                   f"{r['startup_s']:.1f}", f"{r['peak_rss_mb']:.0f}", f"{r['load_at_start']:.1f}",
                   " / ".join(f"{s['scale']}x:{s['hypotheses']}" for s in r["stages"]),
