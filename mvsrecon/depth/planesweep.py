@@ -1,4 +1,4 @@
-"""A weights-free multi-view plane-sweep depth estimator (torch, CPU).
+"""A weights-free multi-view plane-sweep depth estimator (compiled CPU kernels, or torch).
 
 How it works, coarse to fine (scales 8x, 4x, 2x, 1x for a 1600 x 1200 view; the first stage is
 the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
@@ -13,9 +13,9 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    like the cascade of the MVSFormer network. Because every hypothesis of a band is the
    previous surface shifted in inverse depth, a window compares the reference with the source
    warped through that surface, so finer stages follow slanted surfaces too.
-2. **Photo-consistency.** For each source (accessed one at a time) and chunk of hypotheses the
-   source's grey image is warped into the reference with ``grid_sample``
-   (:mod:`mvsrecon.geometry.warp`) and compared with the reference by zero-mean NCC over a
+2. **Photo-consistency.** For each source (accessed one at a time) the source's grey image is
+   warped into the reference through every hypothesis (bilinear, ``grid_sample``'s sampling,
+   :mod:`mvsrecon.geometry.warp`) and compared with the reference by zero-mean NCC over a
    ``(2r+1)^2`` window, computed with box filters (:mod:`mvsrecon.depth.ncc`).
 3. **Occlusion-robust aggregation.** Per pixel and hypothesis a running best-``k`` of the
    sources' NCC is kept and averaged, so a source that is occluded or out of view there does not
@@ -30,11 +30,18 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    model of cues from the cost curves, fitted on rendered scenes with exact ground truth.
 6. **Normals** from the depth map (:func:`mvsrecon.geometry.normals.normals_from_depth`).
 
-Memory is bounded: a stage holds ``k`` x hypotheses x pixels float32 scores; temporaries are
-made per chunk of hypotheses (``chunk_pixels``), one source at a time.
+Two backends compute the same thing (``backend``, up to float round-off): ``"kernels"``, the CPU
+default, runs steps 2-4 as compiled kernels (:mod:`.planesweep_kernels`: one pass per source that
+warps, correlates and merges into the best-k, and one that filters and picks the winners);
+``"torch"`` runs them as tensor operations. The tests hold the two to each other.
+
+Memory is bounded: a stage holds ``k`` x hypotheses x pixels float32 scores; the torch backend
+makes its temporaries per chunk of hypotheses (``chunk_pixels``), the kernels a few rows per
+thread, one source at a time.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -50,7 +57,7 @@ from ..geometry.normals import normals_from_depth
 from ..geometry.warp import (grid_rays, inside_grid, inside_image, project_inverse_depths,
                              resize_intrinsics, sample_grid, source_rays)
 from .base import DepthResult, ViewData
-from .ncc import box_mean, insert_best_k, ncc, reference_windows
+from .ncc import RefWindows, box_mean, insert_best_k, ncc, reference_windows
 
 ALGORITHM_VERSION = 1
 """Bumped whenever a change alters the output for the same settings (part of settings())."""
@@ -97,7 +104,11 @@ class PlaneSweepConfig:
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
     chunk_pixels: int = 1 << 18
-    """Hypotheses x pixels per chunk of work (speed and memory only, not the output)."""
+    """Hypotheses x pixels per chunk of work of the torch backend (speed and memory only, not
+    the output)."""
+    backend: str = "kernels"
+    """How the sweep runs: "kernels" (compiled CPU kernels, :mod:`.planesweep_kernels`) or
+    "torch" (tensor operations); the same output up to float rounding."""
 
     def validate(self) -> None:
         if (self.coarsest_scale < 1 or len(self.coarse_hypotheses) != 2 or min(self.coarse_hypotheses) < 2
@@ -112,6 +123,8 @@ class PlaneSweepConfig:
         if any(not -89.0 <= t <= 89.0 for t in self.tilts_deg) or self.chunk_pixels < 1:
             raise InputError("plane-sweep settings out of range",
                              fix="tilts_deg within [-89, 89], chunk_pixels >= 1")
+        if self.backend not in ("kernels", "torch"):
+            raise InputError(f"unknown plane-sweep backend {self.backend!r}", fix="use kernels or torch")
 
     def scales(self, width: int, height: int) -> list[int]:
         """Downsampling factor of each stage for a (width, height) reference, coarsest first."""
@@ -203,7 +216,10 @@ def _grey(image: np.ndarray, what: str) -> torch.Tensor:
     t = torch.from_numpy(np.array(a, dtype=np.float32))
     if t.dim() == 3:
         t = t @ torch.tensor([0.299, 0.587, 0.114])  # H,W
-    return torch.nan_to_num(t * scale, nan=0.0, posinf=1.0, neginf=0.0) - 0.5
+    t = t * scale
+    if a.dtype.kind == "f":  # integer images have no NaN or inf to clean
+        t = torch.nan_to_num(t, nan=0.0, posinf=1.0, neginf=0.0)
+    return t - 0.5
 
 
 def _resize(grey: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -348,6 +364,7 @@ class PlaneSweepEstimator:
     def settings(self) -> dict[str, Any]:
         conf = to_dict(self.conf)
         conf.pop("chunk_pixels")  # speed and memory only
+        conf.pop("backend")
         return {"estimator": self.name, "version": ALGORITHM_VERSION, **conf,
                 "confidence_model": {k: v for k, v in CONFIDENCE_MODEL.items() if k != "fitted_on"}}
 
@@ -357,7 +374,14 @@ class PlaneSweepEstimator:
 
     def estimate_with_features(self, ref: ViewData, sources: Sequence[ViewData],
                                depth_range: tuple[float, float]) -> tuple[DepthResult, torch.Tensor]:
-        """:meth:`estimate`, plus the (F,H,W) confidence cues (for calibration)."""
+        """:meth:`estimate`, plus the (F,H,W) confidence cues (for calibration). The kernels run
+        on torch's number of threads, and torch meanwhile on one (see :func:`_torch_threads`)."""
+        threads = torch.get_num_threads()
+        with torch.no_grad(), _torch_threads(1 if self.conf.backend == "kernels" else threads):
+            return self._estimate(ref, sources, depth_range, threads)
+
+    def _estimate(self, ref: ViewData, sources: Sequence[ViewData], depth_range: tuple[float, float],
+                  threads: int) -> tuple[DepthResult, torch.Tensor]:
         t0 = time.perf_counter()
         near, far = _check_range(depth_range, ref.name)
         K_ref, T_ref = _check_camera(ref, f"reference view {ref.name!r}")
@@ -373,15 +397,14 @@ class PlaneSweepEstimator:
                 + (f" ({why})" if why else ""),
                 fix="check the view selection: sources must overlap the reference, with a baseline")
 
-        with torch.no_grad():
-            stages: list[_Stage] = []
-            for scale in self.conf.scales(W, H):
-                ts = time.perf_counter()
-                stage = self._run_stage(scale, grey_ref, K_ref, sources, used, q_lo, q_hi,
-                                        stages[-1] if stages else None)
-                stage.info["time_s"] = round(time.perf_counter() - ts, 3)
-                stages.append(stage)
-            depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
+        stages: list[_Stage] = []
+        for scale in self.conf.scales(W, H):
+            ts = time.perf_counter()
+            stage = self._run_stage(scale, grey_ref, K_ref, sources, used, q_lo, q_hi,
+                                    stages[-1] if stages else None, threads)
+            stage.info["time_s"] = round(time.perf_counter() - ts, 3)
+            stages.append(stage)
+        depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
 
         info = {
             "estimator": self.name,
@@ -428,7 +451,8 @@ class PlaneSweepEstimator:
 
     def _run_stage(self, scale: int, grey_ref: torch.Tensor, K_ref: np.ndarray,
                    sources: Sequence[ViewData], used: list[_Source], q_lo: float, q_hi: float,
-                   prev: _Stage | None) -> _Stage:
+                   prev: _Stage | None, threads: int) -> _Stage:
+        """One stage at ``scale`` after ``prev`` (None: the first); the kernels run on ``threads``."""
         c = self.conf
         H0, W0 = grey_ref.shape
         W, H = _level_size(W0, H0, scale)
@@ -449,7 +473,8 @@ class PlaneSweepEstimator:
         D = hyp.shape[0]
         in_range = None  # finer stages stay inside the range by construction
         if prev is None:
-            in_range = (hyp >= q_lo * (1 - 1e-4)) & (hyp <= q_hi * (1 + 1e-4))  # D,H,W
+            lo, hi = q_lo * (1 - 1e-4), q_hi * (1 + 1e-4)
+            in_range = (lo, hi) if c.backend == "kernels" else (hyp >= lo) & (hyp <= hi)  # D,H,W
 
         best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
         seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W sources that see each hypothesis
@@ -459,32 +484,20 @@ class PlaneSweepEstimator:
             Ws, Hs = _level_size(Ws0, Hs0, scale)
             grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
-            a, b = grid_rays(*source_rays(K_l, K_s, torch.from_numpy(s.T_rel), H, W), Ws, Hs)
-            a, b = a.float(), b.float()  # (3,H,W), (3,)
-            for j0 in range(0, D, chunk):
-                j1 = min(D, j0 + chunk)
-                grid, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
-                valid = in_front & inside_grid(grid)  # d,H,W
-                if in_range is not None:
-                    valid &= in_range[j0:j1]
-                warped = sample_grid(grey_s.unsqueeze(0), grid)[:, 0]  # d,H,W
-                del grid
-                sim = ncc(refw, warped, c.min_std).masked_fill_(~valid, NO_EVIDENCE)  # d,H,W
-                insert_best_k(best[:, j0:j1], sim)
-                seen[j0:j1] += valid
-
-        score = best.mean(0)  # D,H,W
-        del best
-        if prev is None and c.aggregate_radius > 0:
-            score = box_mean(score, c.aggregate_radius)  # D,H,W
-        if prev is not None and c.shift_radius > 0:
-            r = c.shift_radius
-            score = F.max_pool2d(score.unsqueeze(0), 2 * r + 1, stride=1, padding=r)[0]  # D,H,W
-
-        families = [self._winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df])
-                    for i in range(0, D, Df)]
-        stage = families[0] if len(families) == 1 else _pick_family(families)
-        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": len(families),
+            T_rel = torch.from_numpy(s.T_rel)
+            if c.backend == "kernels":
+                _sweep_kernels(grey_s, K_l, K_s, T_rel, hyp, in_range, refw, c.min_std, threads, best, seen)
+            else:
+                _sweep_torch(grey_s, K_l, K_s, T_rel, hyp, in_range, refw, c.min_std, chunk, best, seen)
+        radius = c.aggregate_radius if prev is None else c.shift_radius
+        mode = 0 if radius == 0 else 1 if prev is None else 2
+        if c.backend == "kernels":
+            stage = _winners_kernels(best, seen, hyp, D // Df, mode, radius, c.temperature, threads)
+        else:
+            score = best.mean(0)  # D,H,W
+            del best
+            stage = _winners_torch(score, seen, hyp, D // Df, mode, radius, c.temperature)
+        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": D // Df,
                       "sources": len(used), "top_k": k, "chunk": chunk}
         return stage
 
@@ -503,28 +516,6 @@ class PlaneSweepEstimator:
         centre = torch.maximum(torch.minimum(q, q_hi - half), q_lo + half)  # H,W
         t = torch.linspace(-1.0, 1.0, D).reshape(D, 1, 1)  # D,1,1
         return centre + t * half  # D,H,W
-
-    def _winner(self, score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor) -> _Stage:
-        """Winner-take-all with parabola refinement: score (D,H,W), n_valid (D,H,W), hyp (D,H,W)
-        inverse depths with a per-pixel uniform step -> a _Stage."""
-        D = score.shape[0]
-        idx = score.argmax(0, keepdim=True)  # 1,H,W
-        im, ip = (idx - 1).clamp(min=0), (idx + 1).clamp(max=D - 1)  # 1,H,W
-        s0, sm, sp = score.gather(0, idx)[0], score.gather(0, im)[0], score.gather(0, ip)[0]  # H,W
-        q0 = hyp.gather(0, idx)[0]  # H,W
-        step = (hyp[1] - hyp[0]).abs() if D > 1 else torch.zeros_like(q0)  # H,W
-        has_m, has_p = idx[0] > 0, idx[0] < D - 1  # H,W
-        curv = sm - 2.0 * s0 + sp  # H,W, < 0 at a strict maximum
-        inner = has_m & has_p & (curv < -1e-6)
-        offset = torch.where(inner, 0.5 * (sm - sp) / curv.clamp(max=-1e-6), torch.zeros_like(s0))
-        q = q0 + offset.clamp(-0.5, 0.5) * step  # H,W
-
-        prob = torch.softmax(score / self.conf.temperature, dim=0)  # D,H,W
-        mass = prob.gather(0, idx)[0]
-        mass = mass + torch.where(has_m, prob.gather(0, im)[0], torch.zeros_like(mass))
-        mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
-        nv = n_valid.gather(0, idx)[0].float()  # H,W
-        return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
 
     def _finish(self, stages: list[_Stage], grey_ref: torch.Tensor, K_ref: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, torch.Tensor]:
@@ -554,6 +545,123 @@ class PlaneSweepEstimator:
         normal = normals_from_depth(depth, torch.from_numpy(K_ref).float())
         return (depth.numpy().astype(np.float32), conf.numpy().astype(np.float32),
                 normal.numpy().astype(np.float32), features)
+
+
+def _sweep_torch(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
+                 hyp: torch.Tensor, in_range: torch.Tensor | None, refw: RefWindows, min_std: float,
+                 chunk: int, best: torch.Tensor, seen: torch.Tensor) -> None:
+    """One source's NCC merged into ``best`` (k,D,H,W) and ``seen`` (D,H,W) in place: grey_s
+    (Hs,Ws) the source at this stage's size, K_ref, K_src (3,3) float64 at those sizes, T_rel
+    (4,4), hyp (D,H,W) inverse depths (``chunk`` at a time); where ``in_range`` (D,H,W) bool is
+    given and false, no evidence."""
+    D, H, W = hyp.shape
+    Hs, Ws = grey_s.shape
+    a, b = grid_rays(*source_rays(K_ref, K_src, T_rel, H, W), Ws, Hs)
+    a, b = a.float(), b.float()  # (3,H,W), (3,)
+    for j0 in range(0, D, chunk):
+        j1 = min(D, j0 + chunk)
+        grid, in_front = project_inverse_depths(a, b, hyp[j0:j1])  # (d,H,W,2), (d,H,W)
+        valid = in_front & inside_grid(grid)  # d,H,W
+        if in_range is not None:
+            valid &= in_range[j0:j1]
+        warped = sample_grid(grey_s.unsqueeze(0), grid)[:, 0]  # d,H,W
+        del grid
+        sim = ncc(refw, warped, min_std).masked_fill_(~valid, NO_EVIDENCE)  # d,H,W
+        insert_best_k(best[:, j0:j1], sim)
+        seen[j0:j1] += valid
+
+
+def _sweep_kernels(grey_s: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, T_rel: torch.Tensor,
+                   hyp: torch.Tensor, in_range: tuple[float, float] | None, refw: RefWindows, min_std: float,
+                   threads: int, best: torch.Tensor, seen: torch.Tensor) -> None:
+    """:func:`_sweep_torch` by the compiled kernel on ``threads`` threads; ``in_range`` is
+    (lo, hi) (hypotheses outside carry no evidence) or None."""
+    from . import planesweep_kernels as kern
+
+    M = (K_src @ T_rel[:3, :3] @ torch.linalg.inv(K_ref)).numpy()  # 3,3
+    bv = (K_src @ T_rel[:3, 3]).numpy()  # 3
+    lo, hi = (np.float32(v) for v in (in_range or (0.0, 0.0)))  # compared in float32, as torch does
+    D, H, _ = hyp.shape
+    args = (grey_s.contiguous().numpy(), M, bv, hyp.contiguous().numpy())
+    tail = (refw.image.contiguous().numpy(), refw.mean.contiguous().numpy(), refw.inv_std.contiguous().numpy(),
+            refw.radius, min_std, lo, hi, in_range is not None, NO_EVIDENCE, best.numpy(), seen.numpy())
+    kern.run_tasks(kern.sweep_source, [args + blk + tail for blk in kern.split_work(D, H, threads, refw.radius)],
+                   threads)
+
+
+def _winners_torch(score: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, families: int, mode: int,
+                   radius: int, temperature: float) -> _Stage:
+    """A stage's result from its sweep: score (D,H,W) the mean of the best-k, seen (D,H,W),
+    hyp (D,H,W) of ``families`` plane families of D / families hypotheses each. With mode 1 the
+    score is box-filtered over windows of ``radius`` (the first stage), with mode 2 it is the
+    maximum there (shiftable windows, finer stages), with mode 0 taken as it is; then
+    :func:`_winner` per family, and per pixel the family that scores best."""
+    if mode == 1:
+        score = box_mean(score, radius)  # D,H,W
+    elif mode == 2:
+        score = F.max_pool2d(score.unsqueeze(0), 2 * radius + 1, stride=1, padding=radius)[0]  # D,H,W
+    Df = hyp.shape[0] // families
+    stages = [_winner(score[i:i + Df], seen[i:i + Df], hyp[i:i + Df], temperature) for i in range(0, hyp.shape[0], Df)]
+    return stages[0] if len(stages) == 1 else _pick_family(stages)
+
+
+def _winners_kernels(best: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, families: int, mode: int,
+                     radius: int, temperature: float, threads: int) -> _Stage:
+    """:func:`_winners_torch` of ``best.mean(0)`` by the compiled kernels on ``threads`` threads,
+    from best (k,D,H,W) itself (overwritten: the mean, then the filtered score, go into it)."""
+    from . import planesweep_kernels as kern
+
+    k, D, H, W = best.shape
+    b = best.numpy()
+    score = b[1] if k > 1 else np.empty((D, H, W), np.float32)  # D,H,W
+    per = max(1, D // (8 * threads))
+    kern.run_tasks(kern.filter_scores, [(b, d, min(D, d + per), mode, radius, score) for d in range(0, D, per)],
+                   threads)
+    out = [np.empty((H, W), np.float32) for _ in range(5)]  # q, score, mass, n_valid, step
+    edges = np.linspace(0, H, min(H, 8 * threads) + 1).round().astype(int)
+    kern.run_tasks(kern.pick_winners, [(score, seen.numpy(), hyp.numpy(), families, temperature, int(y0), int(y1),
+                                        *out) for y0, y1 in zip(edges[:-1], edges[1:]) if y1 > y0], threads)
+    q, s0, mass, nv, step = (torch.from_numpy(a) for a in out)
+    return _Stage(q=q, score=s0, mass=mass, n_valid=nv, step=step)
+
+
+def _winner(score: torch.Tensor, n_valid: torch.Tensor, hyp: torch.Tensor, temperature: float) -> _Stage:
+    """Winner-take-all with parabola refinement: score (D,H,W), n_valid (D,H,W), hyp (D,H,W)
+    inverse depths with a per-pixel uniform step -> a _Stage (soft-max mass at ``temperature``)."""
+    D = score.shape[0]
+    idx = score.argmax(0, keepdim=True)  # 1,H,W
+    im, ip = (idx - 1).clamp(min=0), (idx + 1).clamp(max=D - 1)  # 1,H,W
+    s0, sm, sp = score.gather(0, idx)[0], score.gather(0, im)[0], score.gather(0, ip)[0]  # H,W
+    q0 = hyp.gather(0, idx)[0]  # H,W
+    step = (hyp[1] - hyp[0]).abs() if D > 1 else torch.zeros_like(q0)  # H,W
+    has_m, has_p = idx[0] > 0, idx[0] < D - 1  # H,W
+    curv = sm - 2.0 * s0 + sp  # H,W, < 0 at a strict maximum
+    inner = has_m & has_p & (curv < -1e-6)
+    offset = torch.where(inner, 0.5 * (sm - sp) / curv.clamp(max=-1e-6), torch.zeros_like(s0))
+    q = q0 + offset.clamp(-0.5, 0.5) * step  # H,W
+
+    prob = torch.softmax(score / temperature, dim=0)  # D,H,W
+    mass = prob.gather(0, idx)[0]
+    mass = mass + torch.where(has_m, prob.gather(0, im)[0], torch.zeros_like(mass))
+    mass = mass + torch.where(has_p, prob.gather(0, ip)[0], torch.zeros_like(mass))
+    nv = n_valid.gather(0, idx)[0].float()  # H,W
+    return _Stage(q=q, score=s0, mass=mass.clamp(0, 1), n_valid=nv, step=step)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Context: torch on ``n`` threads, restored on exit. The kernels run on threads of their
+    own; torch's few small operations between them run on one, so that its OpenMP workers are
+    not woken, and do not spin afterwards beside the kernels' threads (they do unless
+    ``OMP_WAIT_POLICY=PASSIVE``: on two cores a view took twice as long)."""
+    before = torch.get_num_threads()
+    if n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n != before:
+            torch.set_num_threads(before)
 
 
 def _pick_family(families: list[_Stage]) -> _Stage:

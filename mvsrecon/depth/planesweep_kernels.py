@@ -1,0 +1,389 @@
+"""Compiled CPU kernels of the plane sweep (numba).
+
+:func:`sweep_source` does, for one source and a block of (hypothesis, row) work, what the torch
+path does per chunk of hypotheses with whole tensors (project, ``grid_sample``, box-filter NCC,
+mask, best-k): per hypothesis it walks down the rows, warps each row of the source once into a
+ring of the ``2r+1`` rows that the current windows span, keeps the windows' column sums of
+``s``, ``s^2`` and ``s * ref`` (float64, added as a row enters and subtracted as it leaves), and
+per output row takes the window sums from prefix sums of those along x; so every (pixel,
+hypothesis) costs one bilinear sample and a few adds, and nothing per hypothesis is as large as
+the image. :func:`filter_scores` and :func:`pick_winners` then do the torch path's mean of the
+best-k, box or max filter, winner-take-all and choice of plane family.
+
+The loops are written so that LLVM vectorises those without gathers: plain loop indices (an
+offset index gets numba's negative-index wraparound, a select per read) and
+``error_model="numpy"`` (Python's check for a division by zero is a branch per division).
+
+The kernels release the GIL (``nogil``) instead of using numba's parallel loops:
+:func:`run_tasks` hands blocks to a few Python threads that each take the next block when done.
+On a machine shared with other processes a thread that the system pauses then delays only its
+own blocks (OpenMP's static split would make every other thread wait for it at the end of each
+loop), and an idle thread sleeps in a lock instead of spinning; no process-wide threading state
+(numba's threading layer, OpenMP settings) is touched.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+
+import numpy as np
+from numba import njit
+
+# IEEE semantics but for the order of operations (as the fusion kernels; no 'nnan'/'ninf').
+_FAST = {"nsz", "arcp", "contract", "reassoc"}
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out, idx, fxs, fys):
+    """Reference row ``yy`` warped through its inverse depths ``hrow`` (W,) from the source
+    ``flat`` (Hs*Ws,): bilinear samples into ``s_out`` (border repeated, as ``grid_sample``
+    with ``padding_mode="border"``), the samples times the reference row ``rrow`` into
+    ``sr_out``, and into ``ok_out`` whether the sample is valid (in front of the source, inside
+    it, and with ``check_range`` its inverse depth inside ``[lo, hi]``). The projection runs in
+    float32, as the torch path's sampling grid does (8 lanes instead of 4). idx, fxs, fys (W,)
+    are scratch."""
+    f32 = np.float32
+    xmax, ymax = f32(Ws - 1.0), f32(Hs - 1.0)
+    c0 = f32(M[0, 1] * yy + M[0, 2])
+    c1 = f32(M[1, 1] * yy + M[1, 2])
+    c2 = f32(M[2, 1] * yy + M[2, 2])
+    m00, m10, m20 = f32(M[0, 0]), f32(M[1, 0]), f32(M[2, 0])
+    b0, b1, b2 = f32(bv[0]), f32(bv[1]), f32(bv[2])
+    eps, zero = f32(1e-6), f32(0.0)
+    W = hrow.shape[0]
+    xm, ym = np.int32(Ws - 2), np.int32(Hs - 2)
+    ws = np.uint64(Ws)
+    for x in range(W):  # projection, the sample's top-left corner and its weights (vectorises)
+        q = hrow[x]
+        xf = f32(x)
+        w = m20 * xf + c2 + b2 * q
+        iw = f32(1.0) / max(w, eps)
+        px = (m00 * xf + c0 + b0 * q) * iw
+        py = (m10 * xf + c1 + b1 * q) * iw
+        good = (w > eps) & (px >= zero) & (px <= xmax) & (py >= zero) & (py <= ymax)
+        if check_range:
+            good = good & (hrow[x] >= lo) & (hrow[x] <= hi)
+        ok_out[x] = good
+        px = min(max(px, zero), xmax)
+        py = min(max(py, zero), ymax)
+        x0 = min(np.int32(px), xm)
+        y0 = min(np.int32(py), ym)
+        fxs[x] = px - f32(x0)
+        fys[x] = py - f32(y0)
+        idx[x] = np.uint64(y0) * ws + np.uint64(x0)
+    one = np.uint64(1)
+    for x in range(W):  # the samples (gathers: scalar)
+        i = idx[x]
+        j = i + ws
+        fx, fy = fxs[x], fys[x]
+        top = flat[i] + fx * (flat[i + one] - flat[i])
+        bot = flat[j] + fx * (flat[j + one] - flat[j])
+        v = top + fy * (bot - top)
+        s_out[x] = v
+        sr_out[x] = v * rrow[x]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, radius, min_std, lo, hi,
+                 check_range, no_evidence, best, seen):
+    """Merge one source's windowed NCC into the running best-k, for hypotheses d0..d1-1 and
+    reference rows y0..y1-1.
+
+    src (Hs,Ws) float32 grey source; M (3,3), bv (3,) float64: the source pixel of reference
+    pixel u = (x, y, 1) at inverse depth q is ``(M u + q bv)`` dehomogenised (``K_s R K_r^-1``,
+    ``K_s t``); hyp (D,H,W) float32 inverse depths; ref, ref_mean, ref_inv_std (H,W) the
+    reference's centred grey image and window statistics (:func:`.ncc.reference_windows`).
+    NCC as :func:`.ncc.ncc` over ``(2 radius + 1)^2`` windows cut to the image, ``no_evidence``
+    where the sample is invalid (see :func:`_warp_row`; ``lo``, ``hi`` float32). best (k,D,H,W)
+    float32 sorted largest first, updated in place; seen (D,H,W) uint8 += valid.
+    """
+    H, W = ref.shape
+    Hs, Ws = src.shape
+    flat = src.ravel()
+    k = best.shape[0]
+    r = radius
+    R = 2 * r + 1
+    ring_s = np.empty((R, W), np.float32)  # the warped rows the windows span (row yy in slot yy % R)...
+    ring_sr = np.empty((R, W), np.float32)  # ... times the reference
+    ring_ok = np.empty((R, W), np.bool_)
+    c_s = np.empty(W)  # column sums over the window's rows of s, s^2, s * ref
+    c_ss = np.empty(W)
+    c_sr = np.empty(W)
+    p_s = np.empty(W + 1)  # their prefix sums along the row
+    p_ss = np.empty(W + 1)
+    p_sr = np.empty(W + 1)
+    b_s = np.empty(W)  # the window means of s, s^2, s * ref
+    b_ss = np.empty(W)
+    b_sr = np.empty(W)
+    sim = np.empty(W, np.float32)  # a row's NCC
+    idx = np.empty(W, np.uint64)
+    fxs = np.empty(W, np.float32)
+    fys = np.empty(W, np.float32)
+    inv_nx = np.empty(W)  # 1 / window width
+    for x in range(W):
+        inv_nx[x] = 1.0 / (min(x + r, W - 1) - max(x - r, 0) + 1)
+    var_min = min_std * min_std
+    for d in range(d0, d1):
+        c_s[:] = 0.0
+        c_ss[:] = 0.0
+        c_sr[:] = 0.0
+        for y in range(y0, y1):
+            first = y == y0
+            for yy in range(max(0, y - r) if first else y + r, min(H, y + r + 1)):  # rows entering
+                s = yy % R
+                if not first and yy - R >= 0:  # the row leaving the window has the same slot
+                    _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
+                _warp_row(flat, Hs, Ws, M, bv, hyp[d, yy], yy, lo, hi, check_range, ref[yy], ring_s[s],
+                          ring_sr[s], ring_ok[s], idx, fxs, fys)
+                for x in range(W):
+                    v = ring_s[s, x]
+                    c_s[x] += v
+                    c_ss[x] += v * v
+                    c_sr[x] += ring_sr[s, x]
+            if not first and y + r >= H and y - r - 1 >= 0:  # near the bottom the window only shrinks
+                s = (y - r - 1) % R
+                _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
+            inv_ny = 1.0 / (min(y + r, H - 1) - max(y - r, 0) + 1)
+            a, b, c = 0.0, 0.0, 0.0
+            p_s[0], p_ss[0], p_sr[0] = 0.0, 0.0, 0.0
+            for x in range(W):  # prefix sums along the row (serial)
+                a += c_s[x]
+                b += c_ss[x]
+                c += c_sr[x]
+                p_s[x + 1], p_ss[x + 1], p_sr[x + 1] = a, b, c
+            _window_means(p_s, b_s, r, inv_ny, inv_nx)
+            _window_means(p_ss, b_ss, r, inv_ny, inv_nx)
+            _window_means(p_sr, b_sr, r, inv_ny, inv_nx)
+            _ncc_row(b_s, b_ss, b_sr, ref_mean[y], ref_inv_std[y], ring_ok[y % R], var_min, no_evidence, sim)
+            okr = ring_ok[y % R]
+            srow = seen[d, y]
+            for x in range(W):
+                srow[x] += okr[x]
+            for i in range(k):  # insert into the sorted best-k: 2k-1 max/min per pixel, no branches
+                brow = best[i, d, y]
+                for x in range(W):
+                    bb = brow[x]
+                    v = sim[x]
+                    brow[x] = max(bb, v)
+                    sim[x] = min(bb, v)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _window_means(p, out, r, inv_ny, inv_nx):
+    """out (W,): the window means along a row from its prefix sums p (W+1,): windows
+    [x - r, x + r] cut to the row, times inv_ny * inv_nx[x]."""
+    W = out.shape[0]
+    n = W - 2 * r
+    if n > 0:  # interior: plain indices (vectorises)
+        hi, lo, o, f = p[2 * r + 1:], p[:n], out[r:], inv_nx[r:]
+        for x in range(n):
+            o[x] = (hi[x] - lo[x]) * (inv_ny * f[x])
+    for x in range(min(r, W)):
+        out[x] = (p[min(x + r, W - 1) + 1] - p[0]) * (inv_ny * inv_nx[x])
+    for x in range(max(W - r, r, 0), W):
+        out[x] = (p[W] - p[max(x - r, 0)]) * (inv_ny * inv_nx[x])
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _ncc_row(m_s, m_ss, m_sr, mrow, irow, okr, var_min, no_evidence, sim):
+    """sim (W,) float32: NCC of windows with means m_s, m_ss, m_sr (W,) of s, s^2, s * ref."""
+    for x in range(sim.shape[0]):
+        mean_s = m_s[x]
+        var_s = m_ss[x] - mean_s * mean_s
+        cov = m_sr[x] - mean_s * mrow[x]
+        v = min(max(cov / math.sqrt(max(var_s, var_min)) * irow[x], -1.0), 1.0)
+        v = v if var_s >= var_min else 0.0  # a flat warped window carries no evidence
+        sim[x] = np.float32(v) if okr[x] else np.float32(no_evidence)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always", fastmath=_FAST)
+def _sub_row(s_row, sr_row, c_s, c_ss, c_sr):
+    """Remove one warped row from the window's column sums."""
+    for x in range(s_row.shape[0]):
+        v = s_row[x]
+        c_s[x] -= v
+        c_ss[x] -= v * v
+        c_sr[x] -= sr_row[x]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def filter_scores(best, d0, d1, mode, radius, out):
+    """The aggregated score of hypotheses d0..d1-1: the mean of the best-k (written over
+    ``best[0]``), then with mode 1 its mean over each ``(2 radius + 1)^2`` window cut to the
+    image (``box_mean``), with mode 2 its maximum there (``max_pool2d`` with -inf padding), with
+    mode 0 unfiltered; into out (D,H,W) float32, which may be ``best[1]`` (read only through
+    ``best[0]`` once the mean is taken)."""
+    k, _, H, W = best.shape
+    r = radius if mode else 0
+    R = 2 * r + 1
+    ring = np.empty((R, W))  # the rows of the window, filtered along x
+    acc = np.empty(W)
+    inv_nx = np.empty(W)
+    for x in range(W):
+        inv_nx[x] = 1.0 / (min(x + r, W - 1) - max(x - r, 0) + 1)
+    inv_k = 1.0 / k
+    for d in range(d0, d1):
+        if k > 1:
+            for y in range(H):
+                for x in range(W):
+                    acc[x] = best[0, d, y, x]
+                for i in range(1, k):
+                    for x in range(W):
+                        acc[x] += best[i, d, y, x]
+                for x in range(W):
+                    best[0, d, y, x] = np.float32(acc[x] * inv_k)
+        for y in range(-r, H):
+            yy = y + r  # the row entering the window
+            if yy < H:
+                _filter_row(best[0, d, yy], ring[yy % R], r, mode, inv_nx)
+            if y < 0:
+                continue
+            lo_y, hi_y = max(y - r, 0), min(y + r, H - 1)
+            acc[:] = ring[lo_y % R]
+            for yy in range(lo_y + 1, hi_y + 1):
+                slot = ring[yy % R]
+                if mode == 2:
+                    for x in range(W):
+                        acc[x] = max(acc[x], slot[x])
+                else:
+                    for x in range(W):
+                        acc[x] += slot[x]
+            inv_n = 1.0 if mode == 2 else 1.0 / (hi_y - lo_y + 1)
+            for x in range(W):
+                out[d, y, x] = np.float32(acc[x] * inv_n)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _filter_row(row, slot, r, mode, inv_nx):
+    """slot (W,) float64: the row's maximum (mode 2) or mean (else) over [x - r, x + r] cut to
+    the row; a pass per offset, each over plain indices (so that it vectorises)."""
+    W = row.shape[0]
+    for x in range(W):
+        slot[x] = row[x]
+    for j in range(1, r + 1):
+        ahead, lo_part = row[j:], slot[:max(W - j, 0)]  # x takes x + j
+        behind, hi_part = row[:max(W - j, 0)], slot[j:]  # x takes x - j
+        if mode == 2:
+            for x in range(lo_part.shape[0]):
+                lo_part[x] = max(lo_part[x], ahead[x])
+            for x in range(hi_part.shape[0]):
+                hi_part[x] = max(hi_part[x], behind[x])
+        else:
+            for x in range(lo_part.shape[0]):
+                lo_part[x] += ahead[x]
+            for x in range(hi_part.shape[0]):
+                hi_part[x] += behind[x]
+    if mode != 2:
+        for x in range(W):
+            slot[x] *= inv_nx[x]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def pick_winners(score, seen, hyp, families, temperature, y0, y1, q_out, score_out, mass_out, nv_out, step_out):
+    """Winner-take-all of rows y0..y1-1, as ``PlaneSweepEstimator._winner`` and ``_pick_family``:
+    per family of ``D / families`` consecutive hypotheses of score (D,H,W) float32, the best
+    hypothesis (the first of equals), refined by a parabola through its neighbours, with the
+    soft-max mass (temperature) within one step of it and the sources that see it (seen
+    (D,H,W)); then per pixel the family whose winner scores best. hyp (D,H,W) float32 inverse
+    depths with a uniform step per pixel. Writes q_out, score_out, mass_out, nv_out, step_out (H,W)."""
+    D, H, W = score.shape
+    Df = D // families
+    top = np.empty(W)
+    arg = np.empty(W, np.int64)
+    den = np.empty(W)
+    inv_t = 1.0 / temperature
+    for y in range(y0, y1):
+        for f in range(families):
+            base = f * Df
+            top[:] = score[base, y]
+            arg[:] = 0
+            for j in range(1, Df):
+                row = score[base + j, y]
+                for x in range(W):
+                    if row[x] > top[x]:
+                        top[x] = row[x]
+                        arg[x] = j
+            den[:] = 0.0
+            for j in range(Df):
+                row = score[base + j, y]
+                for x in range(W):
+                    den[x] += math.exp((row[x] - top[x]) * inv_t)
+            for x in range(W):
+                i = arg[x]
+                im, ip = base + max(i - 1, 0), base + min(i + 1, Df - 1)
+                s0, sm, sp = top[x], np.float64(score[im, y, x]), np.float64(score[ip, y, x])
+                if f > 0 and not s0 > score_out[y, x]:
+                    continue
+                step = abs(np.float64(hyp[base + 1, y, x]) - hyp[base, y, x]) if Df > 1 else 0.0
+                curv = sm - 2.0 * s0 + sp  # < 0 at a strict maximum
+                offset = 0.0
+                if i > 0 and i < Df - 1 and curv < -1e-6:
+                    offset = min(max(0.5 * (sm - sp) / curv, -0.5), 0.5)
+                mass = 1.0
+                if i > 0:
+                    mass += math.exp((sm - s0) * inv_t)
+                if i < Df - 1:
+                    mass += math.exp((sp - s0) * inv_t)
+                q_out[y, x] = np.float32(hyp[base + i, y, x] + offset * step)
+                score_out[y, x] = np.float32(s0)
+                mass_out[y, x] = np.float32(min(max(mass / den[x], 0.0), 1.0))
+                nv_out[y, x] = seen[base + i, y, x]
+                step_out[y, x] = np.float32(step)
+
+
+def run_tasks(fn, tasks: list[tuple], threads: int) -> None:
+    """Call ``fn(*task)`` for every task on ``threads`` threads, each taking the next task when
+    it is done with one (``fn`` should release the GIL). Exceptions propagate."""
+    threads = max(1, min(int(threads), len(tasks)))
+    if threads == 1:
+        for t in tasks:
+            fn(*t)
+        return
+    counter = itertools.count()
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            i = next(counter)  # itertools.count hands each index to one thread
+            while i < len(tasks) and not errors:
+                fn(*tasks[i])
+                i = next(counter)
+        except BaseException as e:  # noqa: BLE001 (re-raised in the caller)
+            errors.append(e)
+
+    pool = [threading.Thread(target=work, daemon=True) for _ in range(threads - 1)]
+    for t in pool:
+        t.start()
+    work()
+    for t in pool:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
+def split_work(D: int, H: int, threads: int, radius: int) -> list[tuple[int, int, int, int]]:
+    """Blocks (d0, d1, y0, y1) covering D hypotheses x H rows: whole columns of hypotheses while
+    there are enough of them for every thread to take several blocks, else bands of rows (a band
+    warps the ``radius`` rows beyond each of its edges again, so bands stay tall)."""
+    want = 8 * max(1, threads)
+    if D >= want:
+        per = D // want
+        return [(d, min(D, d + per), 0, H) for d in range(0, D, per)]
+    bands = max(1, min(math.ceil(want / D), H // max(8 * radius, 32)))
+    edges = np.linspace(0, H, bands + 1).round().astype(int)
+    return [(d, d + 1, int(a), int(b)) for d in range(D) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def warm_up() -> None:
+    """Compile or load from numba's cache every kernel (the first call's start-up cost), with the
+    argument types the estimator passes."""
+    f32 = np.float32
+    src, ref = np.zeros((4, 4), f32), np.zeros((4, 4), f32)
+    hyp, seen = np.ones((2, 4, 4), f32), np.zeros((2, 4, 4), np.uint8)
+    best = np.zeros((2, 2, 4, 4), f32)
+    sweep_source(src, np.eye(3), np.ones(3), hyp, 0, 2, 0, 4, ref, ref, ref, 1, 0.01, f32(0), f32(1), True, 0.0,
+                 best, seen)
+    filter_scores(best, 0, 2, 1, 1, best[1])
+    out = [np.empty((4, 4), f32) for _ in range(5)]
+    pick_winners(best[1], seen, hyp, 1, 0.05, 0, 4, *out)
