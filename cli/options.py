@@ -87,11 +87,11 @@ def with_config_options(*configs: type, exclude: tuple[str, ...] = ()) -> Callab
     return decorate
 
 
-def build(cls: type, values: dict[str, Any], **fixed: Any) -> Any:
-    """An instance of config ``cls`` from a command's option ``values`` (its fields only) and ``fixed``."""
+def build(cls: type, values: dict[str, Any]) -> Any:
+    """An instance of config ``cls`` from a command's option ``values`` (its fields only)."""
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     kwargs = {k: v for k, v in values.items() if k in names}
     for k, v in kwargs.items():
         if isinstance(v, list):  # typer gives tuples of nargs options as lists in some versions
             kwargs[k] = tuple(v)
-    return cls(**{**kwargs, **fixed})
+    return cls(**kwargs)

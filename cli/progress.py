@@ -56,7 +56,7 @@ def _item_text(ev: Event, points: int) -> str:
 
 
 class ProgressView:
-    """A ``progress`` callback for any stage; ``summaries[stage]`` holds each stage's summary.
+    """A ``progress`` callback for any stage; ``skipped`` names the stages found already done.
 
     Use as a context manager (or call :meth:`close`) so bars stop and the heartbeat ends even when
     the stage fails half-way.
@@ -67,7 +67,6 @@ class ProgressView:
         self.console = console
         self.plain = (not console.is_terminal) if plain is None else plain
         self.min_interval, self.max_interval = min_interval, max_interval
-        self.summaries: dict[str, Any] = {}
         self.skipped: set[str] = set()
         self._bar: Progress | None = None
         self._loop: dict[str, Any] = {}
@@ -147,7 +146,6 @@ class ProgressView:
         self.console.print(f"[{style}]{label}[/]{ev.name}" if label else f"[{style}]{ev.name}[/]", highlight=False)
 
     def _on_end(self, ev: Event) -> None:
-        self.summaries[ev.stage] = ev.info.get("summary")
         if ev.status == "skipped":
             self.skipped.add(ev.stage)
         if self.plain and self._loop.get("stage") == ev.stage and 0 < self._loop["done"] != self._loop["total"]:

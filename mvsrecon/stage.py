@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -47,6 +47,12 @@ class StageState:
 
     done: bool
     previous: dict | None
+
+    def summary(self, cls: type) -> Any:
+        """The summary the marker holds, as the stage's summary dataclass ``cls`` (fields the
+        marker lacks keep their defaults): what a skipped stage returns."""
+        stored = (self.previous or {}).get("summary", {})
+        return cls(**{f.name: stored[f.name] for f in fields(cls) if f.name in stored})
 
 
 def read_marker(target: str | Path) -> dict | None:

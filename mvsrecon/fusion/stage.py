@@ -8,7 +8,6 @@ the same of both is skipped, a different one is refused unless ``overwrite``. Th
 """
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from ..config import changed_keys, to_dict
@@ -75,8 +74,7 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
     _refuse_changed_depth(out, sconf, overwrite)
     state = check_stage(out, STAGE, sconf, overwrite=overwrite)
     if state.done and out.is_file() and vis_path(out).is_file():
-        names = {f.name for f in dataclasses.fields(FusionSummary)}
-        summary = FusionSummary(**{k: v for k, v in state.previous.get("summary", {}).items() if k in names})
+        summary = state.summary(FusionSummary)
         summary.reused = True
         emit(progress, STAGE, "end", status="skipped", summary=summary)
         return summary

@@ -7,16 +7,15 @@ ranges, view selection) when the imported scene lacks them, builds the estimator
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from ..config import to_dict
 from ..depth.stage import DepthConfig, DepthSummary, run_depth
 from ..scene.model import Scene
 from ..scene.prepare import PrepareConfig
-from ..scene.stage import STAGE as PREPARE, PrepareSummary
+from ..scene.stage import STAGE as PREPARE, PrepareSummary, stage_config as prepare_stage_config
 from ..stage import Progress, Steps, check_stage, emit, write_marker
 from .options import InferOptions, parse_shard
 
@@ -38,7 +37,7 @@ def load_scene_for_depth(workspace: str | Path, conf: PrepareConfig, progress: P
     always the one read back from ``scene.json`` (an exact round trip), so a resumed run sees the
     same scene as an uninterrupted one.
     """
-    from ..scene.importer import find_workspace, import_workspace, workspace_fingerprint
+    from ..scene.importer import find_workspace, import_workspace
     from ..scene.io import load_scene_json, save_scene_json
     from ..scene.prepare import prepare_scene
 
@@ -47,11 +46,10 @@ def load_scene_for_depth(workspace: str | Path, conf: PrepareConfig, progress: P
         return scene, None
     if cache is not None:
         cache = Path(cache)
-        stage_conf = {**to_dict(conf), "input_workspace": workspace_fingerprint(find_workspace(workspace))}
+        stage_conf = prepare_stage_config(conf, find_workspace(workspace))
         state = check_stage(cache, PREPARE, stage_conf, overwrite=overwrite)
         if state.done and (cache / "scene.json").is_file():
-            stored = state.previous.get("summary", {})
-            summary = PrepareSummary(**{f.name: stored[f.name] for f in fields(PrepareSummary) if f.name in stored})
+            summary = state.summary(PrepareSummary)
             emit(progress, PREPARE, "end", status="skipped", summary=summary)
             return load_scene_json(cache / "scene.json"), summary
     with Steps(progress, PREPARE) as steps:

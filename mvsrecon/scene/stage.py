@@ -8,16 +8,15 @@ the workspace's model files, so a redone reconstruction is prepared again.
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ..config import to_dict
 from ..errors import InputError
-from .mvsnet import save_mvsnet_scene
-from ..stage import Progress, check_stage, emit, write_marker
-from ..stage import Steps
+from ..stage import Progress, Steps, check_stage, emit, write_marker
 from .importer import find_workspace, import_workspace, workspace_fingerprint
+from .mvsnet import save_mvsnet_scene
 from .prepare import PrepareConfig, prepare_scene
 
 STAGE = "prepare"
@@ -34,6 +33,11 @@ class PrepareSummary:
     times: list[tuple[str, float]] = field(default_factory=list)
 
 
+def stage_config(conf: PrepareConfig, ws) -> dict[str, Any]:
+    """What the prepare stage hashes: its options and the fingerprint of the workspace's model files."""
+    return {**to_dict(conf), "input_workspace": workspace_fingerprint(ws)}
+
+
 def run_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path, *, overwrite: bool = False,
                 progress: Progress | None = None) -> PrepareSummary:
     """Depth ranges and source views of ``workspace``'s views, written in MVSNet format to ``out``.
@@ -48,11 +52,10 @@ def run_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path, *, 
     if out.resolve() == ws.root.resolve():
         raise InputError("the prepared scene cannot be written into the workspace it is read from", out,
                          "choose another output folder")
-    stage_conf = {**to_dict(conf), "input_workspace": workspace_fingerprint(ws)}
+    stage_conf = stage_config(conf, ws)
     state = check_stage(out, STAGE, stage_conf, overwrite=overwrite)
     if state.done and (out / "pair.txt").is_file():
-        stored = state.previous.get("summary", {})
-        summary = PrepareSummary(**{f.name: stored[f.name] for f in fields(PrepareSummary) if f.name in stored})
+        summary = state.summary(PrepareSummary)
         emit(progress, STAGE, "end", status="skipped", summary=summary)
         return summary
     for name in ("cams", "images"):

@@ -15,7 +15,7 @@ renaming finished temporary folders, and a rerun of an unfinished stage deletes 
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import SfMError, StageConfigError
@@ -87,8 +87,7 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
     stage_conf = {**hashed_config(conf), "input_images": images_fingerprint(images)}  # InputError: no photos
     state = check_stage(out, STAGE, stage_conf, overwrite=overwrite)
     if state.done and (out / "dense" / "sparse").is_dir() and (out / "sparse").is_dir():
-        stored = state.previous.get("summary", {})
-        summary = SfMSummary(**{f.name: stored[f.name] for f in fields(SfMSummary) if f.name in stored})
+        summary = state.summary(SfMSummary)
         emit(progress, STAGE, "end", status="skipped", summary=summary)
         return summary
     if state.previous is None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import re
 import shutil
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -140,8 +140,7 @@ def run_synthetic(conf: SyntheticConfig, out: str | Path, *, overwrite: bool = F
         raise InputError(f"unknown synthetic scene kind '{conf.kind}'", fix=f"use one of: {', '.join(KINDS)}")
     state = check_stage(out, STAGE, conf, overwrite=overwrite)
     if state.done:
-        stored = state.previous.get("summary", {})
-        summary = SyntheticSummary(**{f.name: stored[f.name] for f in fields(SyntheticSummary) if f.name in stored})
+        summary = state.summary(SyntheticSummary)
         emit(progress, STAGE, "end", status="skipped", summary=summary)
         return summary
     _check_folder(out)
