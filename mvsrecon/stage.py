@@ -43,10 +43,13 @@ def marker_path(target: str | Path) -> Path:
 
 @dataclass
 class StageState:
-    """What :func:`check_stage` found: ``done`` (skip) or not, and the marker it read."""
+    """What :func:`check_stage` found: ``done`` (skip) or not, and the marker it read.
+    ``restarted``: the folder held this stage unfinished with another config, so whatever it left
+    is not to be resumed (the marker is gone; the stage discards its partial outputs)."""
 
     done: bool
     previous: dict | None
+    restarted: bool = False
 
     def summary(self, cls: type) -> Any:
         """The summary the marker holds, as the stage's summary dataclass ``cls`` (fields the
@@ -63,12 +66,16 @@ def read_marker(target: str | Path) -> dict | None:
         return None
 
 
-def check_stage(target: str | Path, name: str, conf: Any, *, overwrite: bool = False) -> StageState:
+def check_stage(target: str | Path, name: str, conf: Any, *, overwrite: bool = False,
+                restart: bool = True) -> StageState:
     """Decide whether stage ``name`` writing ``target`` must run for ``conf``.
 
-    Raises :class:`StageConfigError` when ``target`` holds the same stage made with a
-    different config and ``overwrite`` is false. With ``overwrite`` the old marker is
-    removed, so a kill during the rerun cannot leave a marker that vouches for mixed outputs.
+    Raises :class:`StageConfigError` when ``target`` holds the same stage finished with a
+    different config and ``overwrite`` is false. A stage that never finished is started again
+    with the new config (nothing finished is lost; a failed run, such as SfM on too few photos,
+    is retried with the inputs the user fixed), unless ``restart`` is false (a long run that
+    resumes from checkpoints refuses a changed config instead). With ``overwrite`` or on such a restart the old
+    marker is removed, so a kill during the rerun cannot leave a marker that vouches for mixed outputs.
     """
     path = marker_path(target)
     marker = read_marker(path)
@@ -79,6 +86,9 @@ def check_stage(target: str | Path, name: str, conf: Any, *, overwrite: bool = F
     if overwrite:
         path.unlink(missing_ok=True)
         return StageState(False, None)
+    if restart and marker.get("stage") == name and not marker.get("complete"):
+        path.unlink(missing_ok=True)
+        return StageState(False, None, restarted=True)
     if marker.get("stage") != name:
         raise StageConfigError(
             f"this folder holds the '{marker.get('stage')}' stage, not '{name}'",

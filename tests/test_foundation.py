@@ -40,6 +40,15 @@ def test_stage_marker_skip_resume_and_config_change(tmp_path):
     assert read_marker(tmp_path) is None  # overwrite drops the stale marker first
 
 
+def test_a_stage_that_never_finished_restarts_with_a_new_config(tmp_path):
+    write_marker(tmp_path, "s", Conf(), complete=False)  # e.g. SfM that failed on one photo
+    state = check_stage(tmp_path, "s", Conf(a=5))  # the user fixed the input: no --overwrite needed
+    assert not state.done and state.restarted and read_marker(tmp_path) is None
+    write_marker(tmp_path, "s", Conf(), complete=False)
+    with pytest.raises(StageConfigError, match=r"changed: --a"):  # a resumable run that refuses it
+        check_stage(tmp_path, "s", Conf(a=5), restart=False)
+
+
 def test_atomic_write_leaves_no_partial_file(tmp_path):
     target = tmp_path / "sub" / "f.json"
     write_json_atomic(target, {"k": 1})

@@ -138,6 +138,36 @@ def test_corrupt_file_from_a_crash_is_detected_and_redone(depth_run, tmp_path):
     assert read_marker(work)["complete"]
 
 
+def test_rerun_of_a_finished_stage_repairs_a_truncated_view(depth_run, tmp_path):
+    scene, out, _ = depth_run
+    work = tmp_path / "finished"
+    shutil.copytree(out, work, copy_function=shutil.copy2)  # times kept: the stat fast path is what is tested
+    name = scene.views[3].name
+    target = view_paths(work, name)["depth"]
+    target.write_bytes(target.read_bytes()[:-64])  # truncated after the marker said complete
+    events = []
+    summary = run_depth(DepthConfig(num_src=4), scene, work, estimator=fast_estimator(), progress=events.append)
+    assert list(summary.computed) == [name] and len(summary.reused) == len(scene.views) - 1 and summary.complete
+    assert any(e.kind == "message" and name in e.name for e in events)
+    assert target.read_bytes() == view_paths(out, name)["depth"].read_bytes()
+    assert read_marker(work)["complete"]
+
+
+def test_fuse_names_a_damaged_view_and_the_command_that_repairs_it(depth_run, tmp_path):
+    from mvsrecon.errors import FormatError
+    from mvsrecon.fusion import FusionConfig, run_fusion
+
+    scene, out, _ = depth_run
+    work = tmp_path / "damaged"
+    shutil.copytree(out, work)
+    name = scene.views[2].name
+    target = view_paths(work, name)["confidence"]
+    target.write_bytes(target.read_bytes()[:-64])
+    with pytest.raises(FormatError, match=f"confidence map of view {name} is damaged") as e:
+        run_fusion(FusionConfig(), work, work / "fused.ply")
+    assert "mvsrecon infer" in e.value.fix
+
+
 def test_shards_merge_without_an_extra_step(depth_run, tmp_path):
     scene, out, _ = depth_run
     work = tmp_path / "sharded"
@@ -238,3 +268,16 @@ def test_preparation_is_a_cached_stage_of_infer(scene_dir, tmp_path):
     assert any(e.stage == "prepare" and e.kind == "end" and e.status == "skipped" for e in events)
     with pytest.raises(StageConfigError, match="changed: --depth-margin"):
         infer_workspace(conf, scene_dir, out, prepare=PrepareConfig(num_src=2, depth_margin=0.5), options=opts)
+
+
+def test_infer_command_rerun_repairs_a_truncated_depth_file(scene_dir, tmp_path):
+    out = tmp_path / "ws"
+    first = subprocess.run(_infer_cmd(scene_dir, out), capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    name = sorted(p.name for p in (out / "depth").iterdir())[0][:-len(".pfm")]
+    target = view_paths(out, name)["depth"]
+    good = target.read_bytes()
+    target.write_bytes(good[:len(good) // 2])
+    again = subprocess.run(_infer_cmd(scene_dir, out), capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert name in again.stdout + again.stderr and target.read_bytes() == good

@@ -456,3 +456,16 @@ def test_cli_ctrl_c_exits_130_with_a_resume_note(synthetic, tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted (rerun the same command to resume)" in err and "Traceback" not in err
     assert read_marker(out)["complete"] is False
+
+
+def test_a_run_that_failed_on_too_few_photos_reruns_once_photos_are_added(synthetic, tmp_path):
+    folder, out = tmp_path / "photos", tmp_path / "out"
+    folder.mkdir()
+    names = sorted(p.name for p in (synthetic / "images").iterdir())
+    shutil.copy(synthetic / "images" / names[0], folder)
+    with pytest.raises((InputError, SfMError)):
+        run_sfm(SfMConfig(threads=THREADS), folder, out)
+    for n in names[1:]:  # the user adds photos as the error told them
+        shutil.copy(synthetic / "images" / n, folder)
+    summary = run_sfm(SfMConfig(threads=THREADS), folder, out)  # no --overwrite needed
+    assert summary.registered == len(names) and read_marker(out)["complete"]

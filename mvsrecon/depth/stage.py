@@ -14,7 +14,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -23,7 +23,7 @@ from ..config import config_hash, to_dict
 from ..errors import EstimationError, InputError
 from ..geometry.warp import resize_intrinsics
 from ..scene.model import Scene, View
-from ..stage import Progress, check_stage, emit, write_marker
+from ..stage import Progress, check_stage, emit, marker_path, write_marker
 from . import workspace
 from .config import DepthConfig
 from .base import DepthEstimator, DepthResult, ViewData
@@ -172,6 +172,56 @@ def _jsonable_info(info: dict) -> dict:
                 for k, v in info.items()}
 
 
+# ----------------------------------------------------------------------------- executors
+
+
+@dataclass(frozen=True)
+class ViewTask:
+    """One view to estimate: its index in the (scaled) scene, its name, the indices of the sources
+    it uses (best first) and its depth range."""
+
+    index: int
+    name: str
+    sources: list[int]
+    depth_range: tuple[float, float]
+
+
+@dataclass
+class ViewOutcome:
+    """What became of a :class:`ViewTask`: the estimator's ``result``, or the ``error`` message of an
+    :class:`~mvsrecon.errors.EstimationError`; ``seconds`` of estimation; ``extra`` facts for the
+    progress line (e.g. which worker ran it)."""
+
+    task: ViewTask
+    result: DepthResult | None = None
+    error: str | None = None
+    seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class ViewExecutor(Protocol):
+    """Runs the depth stage's view tasks somewhere and yields their outcomes as they finish (in
+    any order). The stage writes every outcome itself, so an executor never touches the workspace."""
+
+    def run(self, estimator: DepthEstimator, tasks: Sequence[ViewTask], images: ImageCache) -> Iterator[ViewOutcome]:
+        ...
+
+
+class LocalExecutor:
+    """The views one after the other in this process, with ``estimator``."""
+
+    def run(self, estimator: DepthEstimator, tasks: Sequence[ViewTask], images: ImageCache) -> Iterator[ViewOutcome]:
+        for task in tasks:
+            t0 = time.perf_counter()
+            try:
+                result = estimator.estimate(images.view_data(task.index), LazySources(images, task.sources),
+                                            task.depth_range)
+            except EstimationError as e:
+                yield ViewOutcome(task, error=e.message, seconds=time.perf_counter() - t0)
+                continue
+            yield ViewOutcome(task, result, seconds=time.perf_counter() - t0)
+
+
 # ----------------------------------------------------------------------------- the stage
 
 
@@ -192,12 +242,15 @@ def stage_config(conf: DepthConfig, estimator: DepthEstimator) -> dict[str, Any]
 
 def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: DepthEstimator,
               overwrite: bool = False, shard: tuple[int, int] | None = None, cache_size: int = 24,
-              progress: Progress | None = None) -> DepthSummary:
+              executor: ViewExecutor | None = None, progress: Progress | None = None) -> DepthSummary:
     """Estimate depth for every view of ``scene`` with its first ``num_src`` sources into ``out``.
 
     ``estimator`` is already built (see :func:`mvsrecon.depth.factory.make_estimator`); its name
     and settings are hashed with ``conf``, so a rerun with another estimator or other settings is
-    refused unless ``overwrite``. ``progress`` gets stage "depth" events: start, an item per view
+    refused unless ``overwrite``. ``executor`` runs the views (default :class:`LocalExecutor`: in
+    this process, one after the other); this function alone writes the workspace. A rerun of a
+    finished stage checks every view's files against its record and redoes those that changed.
+    ``progress`` gets stage "depth" events: start, an item per view
     of this shard (done with ``seconds``, reused, skipped or failed with ``reason``), end.
     """
     out = Path(out)
@@ -207,19 +260,26 @@ def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: De
     sconf = stage_config(conf, estimator)
     state = check_stage(out, STAGE, sconf, overwrite=overwrite)
     summary = DepthSummary(out=out, estimator=estimator.name, settings=sconf["settings"], views=len(scene.views))
-    if state.done:
-        summary.skipped = {v.name: unusable(v) for v in scene.views if unusable(v)}
-        summary.reused = [v.name for v in scene.views if v.name not in summary.skipped]
-        summary.depth_maps, summary.complete = len(summary.reused), True
-        emit(progress, STAGE, "end", status="skipped", summary=summary)
-        return summary
     stage_hash = config_hash(sconf)
+    if state.done:
+        usable = [v.name for v in scene.views if not unusable(v)]
+        broken = [name for name in usable if not workspace.view_is_done(out, name, stage_hash)]
+        if not broken:
+            summary.skipped = {v.name: unusable(v) for v in scene.views if unusable(v)}
+            summary.reused, summary.depth_maps, summary.complete = usable, len(usable), True
+            emit(progress, STAGE, "end", status="skipped", summary=summary)
+            return summary
+        # the marker vouches for files that changed since: withdraw it, redo those views
+        emit(progress, STAGE, "message", f"{len(broken)} finished view(s) no longer match their checksums "
+             f"and are redone: {', '.join(broken[:5])}{' …' if len(broken) > 5 else ''}", "warning")
+        marker_path(out).unlink(missing_ok=True)
     scaled = scale_scene(scene, conf.max_size)
     workspace.write_scene(out, scaled)
     cache = ImageCache(scaled, capacity=cache_size)
     mine = [k for k in range(len(scaled.views)) if k % n_shard == i_shard]
     t_start = time.perf_counter()
     emit(progress, STAGE, "start", "views", total=len(mine), estimator=estimator.name)
+    tasks: list[ViewTask] = []
     for k in mine:
         view = scaled.views[k]
         if not overwrite and workspace.view_is_done(out, view.name, stage_hash):
@@ -231,24 +291,22 @@ def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: De
             summary.skipped[view.name] = reason
             emit(progress, STAGE, "item", view.name, "skipped", reason=reason)
             continue
-        t0 = time.perf_counter()
-        src_idx = [s for s, _ in view.sources[:conf.num_src]]
-        try:
-            result = estimator.estimate(cache.view_data(k), LazySources(cache, src_idx), view.depth_range)
-        except EstimationError as e:
-            summary.failed[view.name] = e.message
-            emit(progress, STAGE, "item", view.name, "failed", reason=e.message)
+        tasks.append(ViewTask(k, view.name, [s for s, _ in view.sources[:conf.num_src]], tuple(view.depth_range)))
+    for outcome in (executor or LocalExecutor()).run(estimator, tasks, cache):
+        task, view = outcome.task, scaled.views[outcome.task.index]
+        if outcome.error is not None:
+            summary.failed[view.name] = outcome.error
+            emit(progress, STAGE, "item", view.name, "failed", reason=outcome.error)
             continue
-        seconds = time.perf_counter() - t0
         record = {
             "view": view.name, "config_hash": stage_hash, "estimator": estimator.name,
             "settings": summary.settings, "depth_range": list(view.depth_range),
-            "sources": [scaled.views[s].name for s in src_idx], "seconds": round(seconds, 3),
-            "size": [view.width, view.height], "info": _jsonable_info(result.info),
+            "sources": [scaled.views[s].name for s in task.sources], "seconds": round(outcome.seconds, 3),
+            "size": [view.width, view.height], "info": _jsonable_info(outcome.result.info),
         }
-        workspace.write_view(out, view, *sanitize(result, view.K), record)
-        summary.computed[view.name] = seconds
-        emit(progress, STAGE, "item", view.name, "done", seconds=seconds)
+        workspace.write_view(out, view, *sanitize(outcome.result, view.K), record)
+        summary.computed[view.name] = outcome.seconds
+        emit(progress, STAGE, "item", view.name, "done", seconds=outcome.seconds, **outcome.extra)
     summary.seconds = time.perf_counter() - t_start
     # the marker vouches for the whole stage, so it is written only when every view is settled
     usable = [v.name for v in scaled.views if not unusable(v)]

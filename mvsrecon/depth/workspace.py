@@ -108,17 +108,30 @@ def depth_stage_hash(root: str | Path) -> str | None:
     return (read_marker(root) or {}).get("config_hash")
 
 
+def _stat(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
 def view_is_done(root: str | Path, name: str, stage_hash: str) -> bool:
-    """True when ``views/NAME.json`` matches ``stage_hash`` and every file it lists is intact."""
+    """True when ``views/NAME.json`` matches ``stage_hash`` and every file it lists is intact.
+
+    A file whose size and modification time are the ones recorded is trusted (reading every map
+    again on each resume would cost as much as a fusion); any other file is hashed, so a file
+    truncated, rewritten or copied without its times is checked against its recorded sha256.
+    """
     try:
         rec = json.loads(record_path(root, name).read_text())
     except (OSError, ValueError):
         return False
     if rec.get("config_hash") != stage_hash:
         return False
+    stats = rec.get("stat", {})
     for rel, digest in rec.get("files", {}).items():
         path = Path(root) / rel
-        if not path.is_file() or sha256_file(path) != digest:
+        if not path.is_file():
+            return False
+        if stats.get(rel) != _stat(path) and sha256_file(path) != digest:
             return False
     return bool(rec.get("files"))
 
@@ -173,6 +186,7 @@ def write_view(root: str | Path, view: View, depth: np.ndarray, confidence: np.n
     write_image(paths["preview_depth"], colorize(depth, lo, hi, valid))
     write_image(paths["preview_confidence"], colorize(confidence, 0.0, 1.0))
     record = {**record, "files": {str(p.relative_to(root)): sha256_file(p) for p in paths.values()},
+              "stat": {str(p.relative_to(root)): _stat(p) for p in paths.values()},
               "valid_fraction": float(valid.mean())}
     write_json_atomic(record_path(root, view.name), record)
 

@@ -73,22 +73,31 @@ def read_view_arrays(view: View, root: Path, *, want_normals: bool,
     fix = ("rerun `mvsrecon infer WORKSPACE --overwrite` so that the maps match scene.json "
            "(every map must have the size of its view)")
     native = lambda a: a if a.dtype.isnative else a.astype(np.float32)  # noqa: E731   big-endian PFMs
+
+    def read_map(path: Path, what: str) -> np.ndarray:
+        try:
+            return read_pfm(path, copy=False)
+        except FormatError as e:
+            raise FormatError(f"the {what} map of view {view.name} is damaged ({e.message})", path,
+                              "rerun the `mvsrecon infer` (or `run`) command that made this workspace: "
+                              "it checks every view's files and redoes the damaged ones") from e
+
     path = depth_path(root, view.name)
-    d_raw = read_pfm(path, copy=False)
+    d_raw = read_map(path, "depth")
     if d_raw.ndim != 2 or d_raw.shape != shape:
         raise FormatError(f"depth map is {d_raw.shape[1] if d_raw.ndim > 1 else '?'}x{d_raw.shape[0]} "
                           f"but scene.json says {view.width}x{view.height} for view {view.name}", path, fix)
     c_raw = np.zeros((0, 0), np.float32)
     cpath = confidence_path(root, view.name)
     if cpath.is_file():
-        c_raw = read_pfm(cpath, copy=False)
+        c_raw = read_map(cpath, "confidence")
         if c_raw.shape != shape:
             raise FormatError(f"confidence map is {c_raw.shape[1] if c_raw.ndim > 1 else '?'}x{c_raw.shape[0]} "
                               f"but scene.json says {view.width}x{view.height} for view {view.name}", cpath, fix)
     n_raw = np.zeros((0, 0, 3), np.float32)
     if want_normals:
         npath = normal_path(root, view.name)
-        n_raw = read_pfm(npath, copy=False)
+        n_raw = read_map(npath, "normal")
         if n_raw.shape != (*shape, 3):
             raise FormatError(f"normal map has shape {n_raw.shape}, expected ({view.height}, {view.width}, 3) "
                               f"for view {view.name}", npath, fix)

@@ -92,7 +92,7 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
         return summary
     if state.previous is None:
         leftovers = [n for n in _OUTPUTS if (out / n).exists()]
-        if leftovers and not overwrite:
+        if leftovers and not (overwrite or state.restarted):
             raise StageConfigError(f"the folder holds SfM outputs ({', '.join(leftovers)}) without a "
                                    "stage marker, so their config is unknown", out,
                                    "pass --overwrite to replace them, or choose another output folder")

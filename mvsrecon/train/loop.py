@@ -97,7 +97,7 @@ def _check_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> Path | N
         raise InputError("nothing to resume: the run folder has no checkpoints/last.pt", run_dir,
                          "start a new run without --resume, or point --out at an existing run")
     try:
-        state = check_stage(run_dir, STAGE, config)
+        state = check_stage(run_dir, STAGE, config, restart=False)
     except StageConfigError as e:
         raise StageConfigError(e.message, e.path, "resume with the run's own config (`mvsrecon train --out RUN "
                                                   "--resume`, no CONFIG), or start a new run; to continue under "
