@@ -46,14 +46,19 @@ def fuse_cmd(
     **values,
 ) -> None:
     """Check every depth map against its source views and fuse the consistent pixels into a PLY."""
+    from mvsrecon.pipeline.checks import check_fuse
+    from mvsrecon.utils.lock import folder_lock
+
+    conf, options = build(FusionConfig, values), build(InferOptions, values)
+    check_fuse(conf, workspace, out, options)  # before the stage (and torch) loads: fails at once
+
     from mvsrecon.fusion import default_output, run_fusion
 
     from .progress import ProgressView
 
-    options = build(InferOptions, values)
     out = out if out is not None else default_output(workspace)
-    with ProgressView(console) as view:
-        summary = run_fusion(build(FusionConfig, values), workspace, out, overwrite=overwrite, device=options.device,
+    with folder_lock(out.parent), ProgressView(console) as view:
+        summary = run_fusion(conf, workspace, out, overwrite=overwrite, device=options.device,
                              progress=view, threads=options.threads)
     if summary.reused:
         console.print(f"[yellow]already fused with these options[/] → {out} (pass --overwrite to redo)")

@@ -27,13 +27,18 @@ def infer(
     **values,
 ) -> None:
     """Estimate a depth map (and confidence, normals) for every view of WORKSPACE."""
+    from mvsrecon.pipeline.checks import check_infer
+
+    conf, prepare, options = build(DepthConfig, values), build(PrepareConfig, values), build(InferOptions, values)
+    check_infer(conf, workspace, out, prepare, options)  # before the stage (and torch) loads: fails at once
+
     from mvsrecon.pipeline.infer import infer_workspace
 
     from .progress import ProgressView
 
     with ProgressView(console) as view:
-        summary = infer_workspace(build(DepthConfig, values), workspace, out, prepare=build(PrepareConfig, values),
-                                  options=build(InferOptions, values), overwrite=overwrite, progress=view).depth
+        summary = infer_workspace(conf, workspace, out, prepare=prepare, options=options, overwrite=overwrite,
+                                  progress=view).depth
     console.print(depth_table(summary))
     if summary.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)

@@ -8,7 +8,7 @@ from rich.table import Table
 
 from mvsrecon.depth.config import DepthConfig
 from mvsrecon.fusion.config import FusionConfig
-from mvsrecon.pipeline.options import InferOptions
+from mvsrecon.pipeline.options import InferOptions, RunConfig
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
 
@@ -27,15 +27,26 @@ def run_cmd(
     **values,
 ) -> None:
     """Structure from motion, depth maps and fusion: IMAGES → OUT/fused.ply."""
-    from mvsrecon.pipeline.run import RunConfig, run_pipeline
-
-    from .progress import ProgressView
+    from mvsrecon.pipeline.checks import check_run
 
     conf = RunConfig(sfm=build(SfMConfig, values), prepare=build(PrepareConfig, values),
                      depth=build(DepthConfig, values), fusion=build(FusionConfig, values))
+    options = build(InferOptions, values)
+    check_run(conf, images, out, until, options)  # before the stages (and torch) load: fails at once
+
+    from mvsrecon.pipeline.run import run_pipeline
+
+    from .progress import ProgressView
+
+    said: list[str] = []
+
+    def progress(ev) -> None:  # noqa: ANN001
+        if ev.kind == "message":
+            said.append(ev.name)
+        view(ev)
+
     with ProgressView(err_console) as view:
-        result = run_pipeline(conf, images, out, until=until, overwrite=overwrite,
-                              options=build(InferOptions, values), progress=view)
+        result = run_pipeline(conf, images, out, until=until, overwrite=overwrite, options=options, progress=progress)
     table = Table(title="mvsrecon run", show_header=False)
     table.add_column("", style="bold")
     table.add_column("")
@@ -52,7 +63,10 @@ def run_cmd(
     if result.cloud is not None:
         table.add_row("point cloud", str(result.cloud))
     console.print(table)
+    # a cap the depth stage already warned about ("--num-src 30: ...") is not said again
+    flags_said = {text.split(":")[0] for text in said if text.startswith("--")}
     for warning in result.fusion.warnings if result.fusion else []:
-        err_console.print(f"[yellow]warning:[/] {warning}", highlight=False)
+        if warning.split(":")[0] not in flags_said:
+            err_console.print(f"[yellow]warning:[/] {warning}", highlight=False)
     if result.depth is not None and result.depth.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)

@@ -46,10 +46,11 @@ def prepare_summary_table(s) -> Table:
 
 def _prepare(workspace: Path, out: Path, conf, overwrite: bool) -> None:
     from mvsrecon.scene.stage import run_prepare
+    from mvsrecon.utils.lock import folder_lock
 
     from .progress import ProgressView
 
-    with ProgressView(err_console) as view:
+    with folder_lock(out), ProgressView(err_console) as view:
         summary = run_prepare(conf, workspace, out, overwrite=overwrite, progress=view)
     console.print(prepare_summary_table(summary))
     console.print(f"MVSNet scene: {out}")
@@ -67,17 +68,22 @@ def sfm_command(
 ) -> None:
     """Camera poses and sparse points from photos (pycolmap SfM), undistorted into a COLMAP dense
     workspace, then depth ranges and source views in MVSNet format."""
+    from mvsrecon.pipeline.checks import check_sfm
     from mvsrecon.sfm import run_sfm
+    from mvsrecon.utils.lock import folder_lock
 
     from .progress import ProgressView
 
-    with ProgressView(err_console) as view:
-        summary = run_sfm(build(SfMConfig, values), images, out, overwrite=overwrite, progress=view)
-    for hint in summary.hints:
-        err_console.print(f"[cyan]hint:[/] {hint}", highlight=False)
-    console.print(sfm_summary_table(summary))
-    if prepare:
-        _prepare(out, out / "mvsnet", build(PrepareConfig, values), overwrite)
+    conf, prepare_conf = build(SfMConfig, values), build(PrepareConfig, values)
+    check_sfm(conf, images, out, prepare_conf if prepare else None)
+    with folder_lock(out):
+        with ProgressView(err_console) as view:
+            summary = run_sfm(conf, images, out, overwrite=overwrite, progress=view)
+        for hint in summary.hints:
+            err_console.print(f"[cyan]hint:[/] {hint}", highlight=False)
+        console.print(sfm_summary_table(summary))
+        if prepare:
+            _prepare(out, out / "mvsnet", prepare_conf, overwrite)
 
 
 @app.command("prepare")
@@ -92,4 +98,8 @@ def prepare_command(
 ) -> None:
     """Depth ranges and source views (MVSNet view selection) of a reconstruction, written in MVSNet
     format (cams/, pair.txt, images/)."""
-    _prepare(workspace, out if out is not None else workspace / "mvsnet", build(PrepareConfig, values), overwrite)
+    from mvsrecon.pipeline.checks import check_prepare
+
+    conf, out = build(PrepareConfig, values), out if out is not None else workspace / "mvsnet"
+    check_prepare(conf, workspace, out)
+    _prepare(workspace, out, conf, overwrite)

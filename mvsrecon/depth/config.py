@@ -1,7 +1,15 @@
-"""The depth stage's options (torch-free, so the command line can build its options from them)."""
+"""The depth stage's options (torch-free, so the command line can build and check its options)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from ..errors import InputError
+
+ESTIMATORS = ("auto", "mvsformer", "mvsformer-p", "planesweep")
+"""The names ``--estimator`` takes: auto, the MVSFormer variants (``model.variants.VARIANTS``,
+which imports torch) and the weights-free plane sweep."""
+MIN_SIZE = 64
+"""Smallest ``--max-size``, the same floor as SfM's image sizes."""
 
 
 @dataclass
@@ -12,6 +20,18 @@ class DepthConfig:
     """Depth estimator: auto (MVSFormer when weights are installed, else planesweep),
     mvsformer, mvsformer-p or planesweep."""
     num_src: int = 10
-    """Number of ranked source views per reference view."""
+    """Number of ranked source views per reference view (at least 1)."""
     max_size: int | None = None
-    """Cap on the longer image side (K scaled with it); None = native resolution."""
+    """Cap on the longer image side in pixels (at least 64; K scaled with it); leave it out for
+    native resolution."""
+
+    def validate(self) -> None:
+        """Raise InputError, naming the flag, for values no run can use."""
+        if self.estimator.lower() not in ESTIMATORS:
+            raise InputError(f"unknown --estimator {self.estimator!r}", fix=f"use one of: {', '.join(ESTIMATORS)}")
+        if self.num_src < 1:
+            raise InputError(f"--num-src must be at least 1, got {self.num_src}",
+                             fix="each view needs source views to compare with; the default is 10")
+        if self.max_size is not None and self.max_size < MIN_SIZE:
+            raise InputError(f"--max-size must be at least {MIN_SIZE} pixels, got {self.max_size}",
+                             fix="it caps the longer image side; leave --max-size out for native resolution")

@@ -6,8 +6,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..model.variants import VARIANTS
 from .base import DepthEstimator
-
-ESTIMATORS = ("auto", *VARIANTS, "planesweep")
+from .config import ESTIMATORS
 
 
 def resolve_estimator(name: str = "auto", *, home: str | Path | None = None) -> str:
@@ -17,7 +16,7 @@ def resolve_estimator(name: str = "auto", *, home: str | Path | None = None) -> 
 
     name = name.lower()
     if name not in ESTIMATORS:
-        raise InputError(f"unknown estimator {name!r}", fix=f"use one of: {', '.join(ESTIMATORS)}")
+        raise InputError(f"unknown --estimator {name!r}", fix=f"use one of: {', '.join(ESTIMATORS)}")
     if name != "auto":
         return name
     for variant in VARIANTS:

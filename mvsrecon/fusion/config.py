@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..errors import InputError
+from ..stage import option_name
 
 METHODS = ("dynamic", "static")
 
@@ -47,15 +48,17 @@ class FusionConfig:
     at the reference pixel's own point; colour, normal and confidence are averaged either way)."""
 
     def validate(self) -> None:
-        """Raise InputError for values no run can use."""
+        """Raise InputError, naming the flag, for values no run can use."""
         if self.method not in METHODS:
-            raise InputError(f"unknown fusion method '{self.method}'", fix=f"use one of: {', '.join(METHODS)}")
+            raise InputError(f"unknown --method '{self.method}'", fix=f"use one of: {', '.join(METHODS)}")
         if not 0.0 <= self.conf <= 1.0:
-            raise InputError(f"--conf must be in [0, 1], got {self.conf}", fix="confidences are in [0, 1]; try 0.5")
+            raise InputError(f"--conf must be in [0, 1], got {self.conf:g}", fix="confidences are in [0, 1]; try 0.5")
         if self.num_src < 1:
             raise InputError(f"--num-src must be at least 1, got {self.num_src}")
-        if self.pix_base <= 0 or self.depth_base <= 0 or self.max_reproj <= 0 or self.max_depth_diff <= 0:
-            raise InputError("consistency thresholds must be positive")
+        for name in ("pix_base", "depth_base", "max_reproj", "max_depth_diff"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"{option_name(name)} must be positive, got {getattr(self, name)}",
+                                 fix="it is a consistency threshold; see --help for the default")
         if self.min_views < 1:
             raise InputError(f"--min-views must be at least 1, got {self.min_views}")
         if not self.max_spread >= 0:

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import torch
 
-from ..depth.stage import DepthConfig, DepthSummary, run_depth
+from ..depth.stage import STAGE as DEPTH, DepthConfig, DepthSummary, run_depth
 from ..scene.model import Scene
 from ..scene.prepare import PrepareConfig
 from ..scene.stage import STAGE as PREPARE, PrepareSummary, stage_config as prepare_stage_config
 from ..stage import Progress, Steps, check_stage, emit, write_marker
+from ..utils.lock import folder_lock
+from .checks import check_infer
 from .options import InferOptions, parse_shard
 
 
@@ -67,6 +69,15 @@ def load_scene_for_depth(workspace: str | Path, conf: PrepareConfig, progress: P
     return scene, summary
 
 
+def num_src_cap(num_src: int, scene: Scene) -> str | None:
+    """The warning when ``--num-src`` asks for more sources than any view of ``scene`` ranks."""
+    most = max((len(v.sources) for v in scene.views), default=0)
+    if num_src <= most:
+        return None
+    return (f"--num-src {num_src}: no view ranks more than {most} source views (the scene has "
+            f"{len(scene.views)} views), so each view uses at most {most}")
+
+
 @dataclass
 class InferSummary:
     """What ``infer`` did: scene preparation (None when the workspace had ranges and sources) and
@@ -81,24 +92,34 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
                     overwrite: bool = False, progress: Progress | None = None) -> InferSummary:
     """Depth maps for every view of ``workspace`` into ``out`` (default: the workspace itself).
 
+    Every option is checked before any work (:func:`~mvsrecon.pipeline.checks.check_infer`), then
+    ``out`` is held for this process while it works (another mvsrecon process on it is refused).
     A workspace without depth ranges or source views is prepared first with ``prepare`` (default:
-    its defaults with ``conf.num_src``), as the cached stage ``OUT/prepare``. ``options.threads``
-    sets torch's thread count for the call only.
+    its defaults with ``conf.num_src``), as the cached stage ``OUT/prepare``. A ``conf.num_src``
+    above what the views rank is said once, as a warning message. ``options.threads`` sets
+    torch's thread count for the call only.
     """
     from ..depth.factory import make_estimator
 
     options = options or InferOptions()
+    prepare = prepare or PrepareConfig(num_src=conf.num_src)
+    check_infer(conf, workspace, out, prepare, options)
+    shard = parse_shard(options.shard)
+    out = Path(out) if out is not None else Path(workspace)
     threads = torch.get_num_threads()
     if options.threads:
         torch.set_num_threads(options.threads)
     try:
-        shard = parse_shard(options.shard)
-        out = Path(out) if out is not None else Path(workspace)
-        scene, prepared = load_scene_for_depth(workspace, prepare or PrepareConfig(num_src=conf.num_src), progress,
-                                               cache=out / "prepare", overwrite=overwrite)
-        estimator = make_estimator(conf.estimator, device=options.device, weights=options.weights,
-                                   autocast=options.autocast)
-        depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard, progress=progress)
+        with folder_lock(out, shard):
+            scene, prepared = load_scene_for_depth(workspace, prepare, progress, cache=out / "prepare",
+                                                   overwrite=overwrite)
+            cap = num_src_cap(conf.num_src, scene)
+            if cap:
+                emit(progress, DEPTH, "message", cap, "warning")
+            estimator = make_estimator(conf.estimator, device=options.device, weights=options.weights,
+                                       autocast=options.autocast)
+            depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard,
+                              progress=progress)
         return InferSummary(prepared, depth)
     finally:
         torch.set_num_threads(threads)

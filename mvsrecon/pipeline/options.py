@@ -1,10 +1,30 @@
-"""How the depth and fusion stages run (device, threads, sharding): options that do not change
-their outputs, so they are not hashed. Torch-free, so the command line can build its options from them."""
+"""The options of the pipeline commands: :class:`RunConfig` (every stage's config) and
+:class:`InferOptions`, how the depth and fusion stages run (device, threads, sharding), which
+does not change their outputs and so is not hashed. Torch-free, so the command line can build
+and check its options without loading torch."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
+from ..depth.config import DepthConfig
 from ..errors import InputError
+from ..fusion.config import FusionConfig
+from ..scene.prepare import PrepareConfig
+from ..sfm.config import SfMConfig
+
+AUTOCAST = ("bf16", "fp16", "bfloat16", "float16")
+DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
+
+
+@dataclass
+class RunConfig:
+    """The options of every stage of a run."""
+
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+    prepare: PrepareConfig = field(default_factory=PrepareConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
 
 
 @dataclass
@@ -14,21 +34,54 @@ class InferOptions:
     device: str = "auto"
     """auto (cuda when there is one, else cpu), cpu, cuda or cuda:N."""
     threads: int | None = None
-    """CPU threads (default: all cores)."""
+    """CPU threads (at least 1; default: all cores)."""
     shard: str | None = None
-    """i/n: process every n-th view starting at i (n jobs sharing one output folder)."""
+    """i/n: process every n-th view starting at i, 0 <= i < n (n jobs sharing one output folder)."""
     weights: str | None = None
     """An MVSFormer checkpoint to use instead of the installed weights."""
     autocast: str | None = None
     """bf16 or fp16 autocast for MVSFormer on CUDA (default: float32)."""
 
+    def validate(self) -> None:
+        """Raise InputError, naming the flag, for values no run can use; ``--device`` is checked
+        against the GPUs torch sees (torch is loaded only for a device other than auto or cpu)."""
+        check_device(self.device)
+        check_threads(self.threads)
+        parse_shard(self.shard)
+        if self.weights is not None:
+            path = Path(self.weights)
+            if not path.is_file():
+                raise InputError(f"--weights: {'a folder, not a file' if path.is_dir() else 'file not found'}",
+                                 path, "pass an MVSFormer checkpoint (best.pth or its release .zip)")
+        if self.autocast is not None and self.autocast.lower() not in AUTOCAST:
+            raise InputError(f"unknown --autocast {self.autocast!r}", fix="use bf16 or fp16, or leave it out for float32")
+
+
+def check_device(name: str | None) -> None:
+    """InputError naming --device when torch cannot run on ``name`` (auto and cpu always can)."""
+    if name is None or str(name).lower() in ("auto", "cpu"):
+        return
+    from ..utils.device import resolve_device
+
+    if resolve_device(name).type not in ("cpu", "cuda"):
+        raise InputError(f"--device {name} is not supported", fix=DEVICE_FIX)
+
+
+def check_threads(threads: int | None) -> None:
+    """InputError naming --threads for a count below 1 (None: all cores)."""
+    if threads is not None and threads < 1:
+        raise InputError(f"--threads must be at least 1, got {threads}", fix="leave --threads out to use all cores")
+
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
-    """``"i/n"`` -> (i, n), or an InputError naming --shard."""
+    """``"i/n"`` -> (i, n) with 0 <= i < n, or an InputError naming --shard."""
     if not text:
         return None
+    fix = "use --shard i/n with 0 <= i < n, e.g. --shard 0/4 ... --shard 3/4 for four jobs"
     try:
         i, n = (int(t) for t in text.split("/"))
     except ValueError:
-        raise InputError(f"--shard must look like i/n (e.g. 0/4), got '{text}'") from None
+        raise InputError(f"--shard must look like i/n (e.g. 0/4), got '{text}'", fix=fix) from None
+    if n < 1 or not 0 <= i < n:
+        raise InputError(f"--shard {text}: the job index i must be in 0 .. n-1", fix=fix)
     return i, n

@@ -21,28 +21,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..depth.stage import DepthConfig, DepthSummary
-from ..errors import InputError
-from ..fusion import FusionConfig, FusionSummary, run_fusion
+from ..depth.stage import DepthSummary
+from ..fusion import FusionSummary, run_fusion
 from ..io.atomic import atomic_path
 from ..io.vis import vis_path
-from ..scene.prepare import PrepareConfig
 from ..scene.stage import PrepareSummary
-from ..sfm import SfMConfig, SfMSummary, run_sfm
+from ..sfm import SfMSummary, run_sfm
 from ..stage import Progress
-from .infer import InferOptions, infer_workspace
-
-UNTIL = ("sfm", "infer", "fuse")
-
-
-@dataclass
-class RunConfig:
-    """The options of every stage of a run."""
-
-    sfm: SfMConfig = field(default_factory=SfMConfig)
-    prepare: PrepareConfig = field(default_factory=PrepareConfig)
-    depth: DepthConfig = field(default_factory=DepthConfig)
-    fusion: FusionConfig = field(default_factory=FusionConfig)
+from ..utils.lock import folder_lock
+from .checks import check_run
+from .infer import infer_workspace
+from .options import InferOptions, RunConfig
 
 
 @dataclass
@@ -74,14 +63,21 @@ def publish_copy(src: Path, dst: Path) -> bool:
 def run_pipeline(conf: RunConfig, images: str | Path, out: str | Path, *, until: str = "fuse",
                  overwrite: bool = False, options: InferOptions | None = None,
                  progress: Progress | None = None) -> RunSummary:
-    """Run the stages up to ``until`` (sfm, infer or fuse) on the photos in ``images``."""
-    if until not in UNTIL:
-        raise InputError(f"unknown --until '{until}'", fix=f"use one of: {', '.join(UNTIL)}")
-    images, out = Path(images), Path(out)
-    if out.resolve() == images.resolve() or images.resolve() in out.resolve().parents:
-        raise InputError("the output folder must not be the photo folder or inside it", out,
-                         "choose an output folder outside the photos")
+    """Run the stages up to ``until`` (sfm, infer or fuse) on the photos in ``images``.
+
+    Every option is checked first (:func:`~mvsrecon.pipeline.checks.check_run`), so a bad one
+    fails before anything is written; then ``out`` is held for this process (another mvsrecon
+    process on it is refused) until the run ends.
+    """
     options = options or InferOptions()
+    check_run(conf, images, out, until, options)
+    images, out = Path(images), Path(out)
+    with folder_lock(out):
+        return _run(conf, images, out, until, overwrite, options, progress)
+
+
+def _run(conf: RunConfig, images: Path, out: Path, until: str, overwrite: bool, options: InferOptions,
+         progress: Progress | None) -> RunSummary:
     dense = out / "dense"
     result = RunSummary(out=out, workspace=dense)
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, WorkspaceError
+from ..stage import option_name
 from .model import Scene
 
 MIN_SPAN_FRACTION = 0.1
@@ -60,16 +61,25 @@ class PrepareConfig:
     """Depth planes written into the MVSNet cam files (DEPTH_NUM; sets DEPTH_INTERVAL)."""
 
     def validate(self) -> None:
-        """Raise InputError for option values that cannot work."""
+        """Raise InputError, naming the flag, for option values that cannot work."""
         if self.num_src < 1:
-            raise InputError(f"num_src must be at least 1, got {self.num_src}")
+            raise InputError(f"--num-src must be at least 1, got {self.num_src}",
+                             fix="each view needs source views to compare with; the default is 10")
         lo, hi = self.depth_percentiles
         if not 0 <= lo < hi <= 100:
-            raise InputError(f"depth_percentiles must satisfy 0 <= low < high <= 100, got {lo}, {hi}")
-        if self.depth_margin < 0 or self.sigma1 <= 0 or self.sigma2 <= 0:
-            raise InputError("depth_margin must be >= 0 and sigma1, sigma2 > 0")
-        if self.min_points < 1 or self.depth_num < 2:
-            raise InputError("min_points must be >= 1 and depth_num >= 2")
+            raise InputError(f"--depth-percentiles must satisfy 0 <= low < high <= 100, got {lo:g} {hi:g}",
+                             fix="the default is 1 99")
+        if self.depth_margin < 0:
+            raise InputError(f"--depth-margin must be at least 0, got {self.depth_margin}")
+        if not 0 <= self.theta0 < 180:
+            raise InputError(f"--theta0 must be an angle in [0, 180) degrees, got {self.theta0}", fix="MVSNet uses 5")
+        for name in ("sigma1", "sigma2"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"{option_name(name)} must be positive (degrees), got {getattr(self, name)}")
+        if self.min_points < 1:
+            raise InputError(f"--min-points must be at least 1, got {self.min_points}")
+        if self.depth_num < 2:
+            raise InputError(f"--depth-num must be at least 2, got {self.depth_num}")
 
 
 # ----------------------------------------------------------------------------- geometry

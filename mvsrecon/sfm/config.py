@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 from ..config import to_dict
 from ..errors import InputError
+from ..stage import option_name
 from ..utils.lazy import import_pycolmap
 
 MATCHERS = ("exhaustive", "sequential")
@@ -40,20 +41,20 @@ class SfMConfig:
     seed: int = 0
     """Random seed of RANSAC and mapping, for repeatable models."""
     threads: int | None = None
-    """CPU threads (default: all cores). Not part of the config hash."""
+    """CPU threads (at least 1; default: all cores). Not part of the config hash."""
 
     def validate(self) -> None:
-        """Raise InputError for option values that cannot work."""
+        """Raise InputError, naming the flag, for option values that cannot work."""
         models = [n for n in import_pycolmap().CameraModelId.__members__ if n != "INVALID"]
         if self.camera_model not in models:
-            raise InputError(f"unknown camera model {self.camera_model!r}",
+            raise InputError(f"unknown --camera-model {self.camera_model!r}",
                              fix=f"choose one of: {', '.join(models)}")
         if self.matcher not in MATCHERS:
-            raise InputError(f"unknown matcher {self.matcher!r}", fix=f"choose one of: {', '.join(MATCHERS)}")
+            raise InputError(f"unknown --matcher {self.matcher!r}", fix=f"choose one of: {', '.join(MATCHERS)}")
         if self.mapper not in MAPPERS:
-            raise InputError(f"unknown mapper {self.mapper!r}", fix=f"choose one of: {', '.join(MAPPERS)}")
+            raise InputError(f"unknown --mapper {self.mapper!r}", fix=f"choose one of: {', '.join(MAPPERS)}")
         if self.mapper == "global" and not hasattr(import_pycolmap(), "global_mapping"):
-            raise InputError("the installed pycolmap has no global mapper",
+            raise InputError("--mapper global: the installed pycolmap has no global mapper",
                              fix="use --mapper incremental, or install pycolmap >= 3.12")
         if self.camera_params:
             camera = import_pycolmap().Camera.create_from_model_name(0, self.camera_model, 1.0, 100, 100)
@@ -66,11 +67,14 @@ class SfMConfig:
                                  f"{self.camera_model} ({camera.params_info}), got {self.camera_params!r}")
         for name in ("max_num_features", "sequential_overlap"):
             if getattr(self, name) < 1:
-                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise InputError(f"{option_name(name)} must be at least 1, got {getattr(self, name)}")
         for name in ("max_image_size", "undistort_max_image_size"):
             value = getattr(self, name)
             if value != -1 and value < 64:
-                raise InputError(f"{name} must be -1 (full size) or at least 64, got {value}")
+                raise InputError(f"{option_name(name)} must be -1 (full size) or at least 64, got {value}")
+        if self.threads is not None and self.threads < 1:
+            raise InputError(f"--threads must be at least 1, got {self.threads}",
+                             fix="leave --threads out to use all cores")
 
     @property
     def pycolmap_threads(self) -> int:
