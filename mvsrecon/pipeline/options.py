@@ -4,6 +4,7 @@ does not change their outputs and so is not hashed. Torch-free, so the command l
 and check its options without loading torch."""
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +45,7 @@ class InferOptions:
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for values no run can use; ``--device`` is checked
-        against the GPUs torch sees (torch is loaded only for a device other than auto or cpu)."""
+        against the GPUs torch sees."""
         check_device(self.device)
         check_threads(self.threads)
         parse_shard(self.shard)
@@ -58,13 +59,15 @@ class InferOptions:
 
 
 def check_device(name: str | None) -> None:
-    """InputError naming --device when torch cannot run on ``name`` (auto and cpu always can)."""
-    if name is None or str(name).lower() in ("auto", "cpu"):
+    """InputError naming --device for a name other than auto, cpu, cuda, cuda:N, or a GPU torch
+    does not see (torch is loaded for a cuda name only)."""
+    if name is None or str(name) in ("auto", "cpu"):
         return
+    if not re.fullmatch(r"cuda(:\d+)?", str(name)):
+        raise InputError(f"unknown --device {name!r}", fix=DEVICE_FIX)
     from ..utils.device import resolve_device
 
-    if resolve_device(name).type not in ("cpu", "cuda"):
-        raise InputError(f"--device {name} is not supported", fix=DEVICE_FIX)
+    resolve_device(name)
 
 
 def check_threads(threads: int | None) -> None:

@@ -8,7 +8,8 @@ decides: a live process on this host holds the folder, a dead one's file is take
 
 A folder inside a locked folder counts as in use (``fuse OUT/dense`` while ``run OUT`` works),
 except to the process that holds it. Shards of one depth stage (``infer --shard i/n``) share
-their folder: each holds the folder's lock shared and its own shard's lock file exclusively.
+their folder: each holds the folder's lock shared and its own shard's lock file exclusively
+(the one that names it).
 """
 from __future__ import annotations
 
@@ -26,6 +27,8 @@ from typing import Iterator
 from ..errors import InputError
 
 LOCK_NAME = ".mvsrecon.lock"
+SHARD_LOCK = ".mvsrecon.shard-{i}-of-{n}.lock"
+SHARD_GLOB = ".mvsrecon.shard-*.lock"
 
 _held: set[Path] = set()
 """The folders (resolved) this process holds."""
@@ -87,6 +90,22 @@ def _try_flock(fd: int, flags: int) -> bool | None:
         raise
 
 
+def _holder(folder: Path, fd: int) -> dict:
+    """Who holds ``folder``: the text of its lock file (``fd``), or, when shards share it (they
+    leave that text empty), of a shard's lock file that is held."""
+    for shard in sorted(folder.glob(SHARD_GLOB)):
+        try:
+            shard_fd = os.open(shard, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            if _try_flock(shard_fd, fcntl.LOCK_SH) is False:
+                return _read_holder(shard_fd)
+        finally:
+            os.close(shard_fd)
+    return _read_holder(fd)
+
+
 def _refuse_if_locked(folder: Path) -> None:
     """InputError when another process holds ``folder``'s lock (a folder above the one wanted)."""
     lock = folder / LOCK_NAME
@@ -96,16 +115,15 @@ def _refuse_if_locked(folder: Path) -> None:
         return
     try:
         got = _try_flock(fd, fcntl.LOCK_SH)
-        holder = _read_holder(fd)
-        if got is False or (got is None and _alive_here(holder)):
-            raise _in_use(folder, lock, holder)
+        if got is False or (got is None and _alive_here(_read_holder(fd))):
+            raise _in_use(folder, lock, _holder(folder, fd))
     finally:
         os.close(fd)  # also releases the shared lock
 
 
 def _acquire(folder: Path, name: str, flags: int, what: str = "") -> int:
-    """The descriptor of ``folder/name`` flocked with ``flags`` (LOCK_EX or LOCK_SH), its text
-    naming this process; InputError when another process holds it."""
+    """The descriptor of ``folder/name`` flocked with ``flags`` (LOCK_EX or LOCK_SH; an exclusive
+    holder writes its name into the file); InputError when another process holds it."""
     lock = folder / name
     while True:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
@@ -113,14 +131,15 @@ def _acquire(folder: Path, name: str, flags: int, what: str = "") -> int:
             got = _try_flock(fd, flags)
             # without flock the recorded pid decides; shared holders cannot be told apart by it
             if got is False or (got is None and flags == fcntl.LOCK_EX and _alive_here(_read_holder(fd))):
-                raise _in_use(folder, lock, _read_holder(fd), what)
+                raise _in_use(folder, lock, _holder(folder, fd) if name == LOCK_NAME else _read_holder(fd), what)
             try:  # its last holder may have deleted the file between our open and our flock
                 current = os.path.samestat(os.fstat(fd), os.stat(lock))
             except FileNotFoundError:
                 current = False
             if current:
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, _holder_text().encode(), 0)
+                if flags == fcntl.LOCK_EX:
+                    os.ftruncate(fd, 0)
+                    os.pwrite(fd, _holder_text().encode(), 0)
                 return fd
         except BaseException:
             os.close(fd)
@@ -160,7 +179,7 @@ def folder_lock(folder: str | Path, shard: tuple[int, int] | None = None) -> Ite
     if shard is None:
         fds = [(LOCK_NAME, _acquire(key, LOCK_NAME, fcntl.LOCK_EX), False)]
     else:
-        name = f".mvsrecon.shard-{shard[0]}-of-{shard[1]}.lock"
+        name = SHARD_LOCK.format(i=shard[0], n=shard[1])
         fds = [(LOCK_NAME, _acquire(key, LOCK_NAME, fcntl.LOCK_SH), True)]
         try:
             fds.append((name, _acquire(key, name, fcntl.LOCK_EX, f" for shard {shard[0]}/{shard[1]}"), False))
