@@ -24,6 +24,21 @@ def _floats(text: Optional[str], option: str) -> list[float]:
         raise InputError(f"{option} takes comma-separated numbers, got {text!r}", fix=f"e.g. {option} 0.01,0.05") from e
 
 
+def _check(json_out: Optional[Path], **positive: Optional[float]) -> None:
+    """Before any work: ``--json`` can be written, and each named value (flag ``--name``) is
+    positive where given."""
+    from mvsrecon.errors import InputError
+    from mvsrecon.pipeline.checks import check_output_folder
+
+    for name, value in positive.items():
+        if value is not None and not value > 0:
+            raise InputError(f"--{name.replace('_', '-')} must be positive, got {value:g}")
+    if json_out is not None:
+        if json_out.is_dir():
+            raise InputError("--json is a folder", json_out, "pass a file path such as metrics.json")
+        check_output_folder(json_out.parent, "the folder of --json")
+
+
 def _fmt(v, pct: bool = False) -> str:
     if v is None:
         return "–"
@@ -58,9 +73,12 @@ def depth_cmd(
     per_image: bool = typer.Option(False, "--per-image", help="Print one row per image."),
 ) -> None:
     """abs-rel, RMSE, % within relative / absolute thresholds and completeness over pixels valid in both."""
+    rel_thresholds, abs_thresholds = _floats(rel, "--rel"), _floats(abs_, "--abs")
+    _check(json_out, rel=min(rel_thresholds, default=None), abs=min(abs_thresholds, default=None))
+
     from mvsrecon.eval import evaluate_depth
 
-    r = evaluate_depth(pred, gt, rel_thresholds=_floats(rel, "--rel"), abs_thresholds=_floats(abs_, "--abs"))
+    r = evaluate_depth(pred, gt, rel_thresholds=rel_thresholds, abs_thresholds=abs_thresholds)
     keys = (["abs_rel", "rmse", "mae"] + [f"within_rel_{t:g}" for t in r["rel_thresholds"]]
             + [f"within_abs_{t:g}" for t in r["abs_thresholds"]] + ["completeness", "pixels"])
 
@@ -106,6 +124,8 @@ def points_cmd(
                                                          "many GT cameras (synthetic GT; MVS needs 2 or more)."),
 ) -> None:
     """Accuracy and completeness (mean, median; DTU) and precision / recall / F-score at tau (Tanks and Temples)."""
+    _check(json_out, tau=tau, max_dist=max_dist, min_views=min_views)
+
     from mvsrecon.eval import evaluate_points
 
     box = _floats(bbox, "--bbox") or None
