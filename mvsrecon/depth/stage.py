@@ -254,8 +254,7 @@ def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: De
     of this shard (done with ``seconds``, reused, skipped or failed with ``reason``), end.
     """
     out = Path(out)
-    if conf.num_src < 1:
-        raise InputError(f"--num-src must be at least 1 (got {conf.num_src})")
+    conf.validate()
     i_shard, n_shard = _resolve_shard(shard)
     sconf = stage_config(conf, estimator)
     state = check_stage(out, STAGE, sconf, overwrite=overwrite)
