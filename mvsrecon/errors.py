@@ -1,11 +1,16 @@
-"""One error family for everything a user can cause.
+"""One error family for everything a user can cause, and the exception a stopping signal raises.
 
 Each error says what went wrong, on which path, and how to fix it. The CLI prints
 ``str(err)`` in red and exits with status 2.
 """
 from __future__ import annotations
 
+import errno
+import signal
 from pathlib import Path
+
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+"""``OSError.errno`` values that mean the disk (or the user's quota) is full."""
 
 
 class MvsreconError(Exception):
@@ -60,3 +65,26 @@ class DependencyError(MvsreconError):
 
 class EstimationError(MvsreconError):
     """Depth estimation cannot run on the given views (bad range, no overlap, size mismatch)."""
+
+
+class DiskFullError(MvsreconError):
+    """The disk (or the user's quota) that holds an output folder is full."""
+
+    @classmethod
+    def at(cls, folder: str | Path, detail: str = "no space left on the device") -> "DiskFullError":
+        """The error for a full disk under ``folder``; ``detail`` says what stopped (strerror, a log)."""
+        return cls(f"the disk is full: {detail}", folder,
+                   "free space on that disk (or choose an output folder on another disk), "
+                   "then rerun the same command to resume")
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stopping signal (SIGINT, SIGTERM, SIGHUP) arrived; ``signum`` says which.
+
+    A KeyboardInterrupt, so that everything that cleans up after Ctrl-C (temp files, child
+    processes) cleans up after ``kill`` and a closed terminal too; the CLI exits ``128 + signum``.
+    """
+
+    def __init__(self, signum: int):
+        self.signum = int(signum)
+        super().__init__(signal.Signals(self.signum).name)

@@ -90,8 +90,17 @@ def test_untrusted_pickle_and_garbage_are_refused(tmp_path):
         read_checkpoint(tmp_path / "junk.pth")
 
     torch.save({"state_dict": Evil()}, tmp_path / "evil.pth")
-    with pytest.raises(WeightsError, match="weights_only"):
+    with pytest.raises(WeightsError, match=r"holds Python objects \(.*Evil\).*refused") as e:
         read_checkpoint(tmp_path / "evil.pth")
+    assert "weights_only" not in str(e.value) and e.value.path == tmp_path / "evil.pth"
+
+    import zipfile  # inside a release zip: the error names the zip, not the file extracted from it
+
+    with zipfile.ZipFile(tmp_path / "evil.zip", "w") as zf:
+        zf.write(tmp_path / "evil.pth", "MVSFormer/best.pth")
+    with pytest.raises(WeightsError, match="refused") as e:
+        read_checkpoint(tmp_path / "evil.zip")
+    assert "weights_only" not in str(e.value) and e.value.path == tmp_path / "evil.zip"
 
 
 def test_release_zip_and_file_url_download(tmp_path, official_ckpt):

@@ -1,7 +1,8 @@
 """Atomic file writes: write ``name.tmp-<pid>``, fsync, rename over the target.
 
 A kill at any moment leaves either the old file, the new file, or a stray temp file
-that no reader trusts, never a half-written target.
+that no reader trusts, never a half-written target. A full disk removes the temp file and
+raises :class:`DiskFullError` naming the folder; an exception or a signal removes it too.
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterator
 
-from ..errors import InputError
+from ..errors import DISK_FULL_ERRNOS, DiskFullError, InputError
 
 
 @contextlib.contextmanager
@@ -25,6 +26,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
+        if e.errno in DISK_FULL_ERRNOS:
+            raise DiskFullError.at(path.parent, f"cannot create the folder ({e.strerror})") from e
         raise InputError(f"cannot create output folder: {e.strerror}", path.parent,
                          "choose a writable output folder") from e
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
@@ -36,6 +39,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except OSError as e:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if e.errno in DISK_FULL_ERRNOS:
+            raise DiskFullError.at(path.parent, f"cannot write {path.name} ({e.strerror})") from e
         raise InputError(f"cannot write file: {e.strerror or e}", path,
                          "check free disk space and write permission of the output folder") from e
     except BaseException:

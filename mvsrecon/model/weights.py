@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import re
 import tempfile
 import time
 import urllib.error
@@ -46,15 +48,36 @@ def weights_dir(home: str | Path | None = None) -> Path:
 # ----------------------------------------------------------------------------- reading
 
 
-def _torch_load(path: Path) -> Any:
+_UNSAFE_GLOBAL = re.compile(r"Unsupported global: GLOBAL ([\w.]+)")
+_READ_FIX = "pass an official MVSFormer best.pth (or its release .zip), or a model.pth from `mvsrecon train`"
+
+
+def describe_load_error(e: Exception) -> str:
+    """Why ``torch.load(..., weights_only=True)`` failed, in words for the user.
+
+    torch's own message advises loading the file with ``weights_only=False``, which runs any code
+    the file holds; checkpoints are untrusted input, so that text is never passed on.
+    """
+    text = str(e)
+    found = _UNSAFE_GLOBAL.search(text)
+    if found:
+        return (f"the checkpoint holds Python objects ({found.group(1)}), not only tensors and plain "
+                "containers; loading such a file can run code from it, so it is refused")
+    if isinstance(e, pickle.UnpicklingError) or "weights_only" in text:
+        return "the file is not a PyTorch checkpoint, or it is damaged"
+    first = text.strip().splitlines()[0][:200] if text.strip() else ""
+    return f"the file is not a PyTorch checkpoint, or it is damaged ({type(e).__name__}: {first})"
+
+
+def _torch_load(path: Path, shown: Path) -> Any:
+    """``torch.load`` of ``path`` (tensors and plain containers only); errors name ``shown``, the
+    file the user gave (``path`` may be a temporary file extracted from it)."""
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError as e:
-        raise WeightsError("checkpoint file not found", path, "check the path") from e
+        raise WeightsError("checkpoint file not found", shown, "check the path") from e
     except Exception as e:  # noqa: BLE001 - pickle/zip errors of every kind mean "not a checkpoint"
-        raise WeightsError(f"cannot read checkpoint ({type(e).__name__}: {str(e)[:200]})", path,
-                           "pass an official MVSFormer best.pth (or its release .zip); files that need "
-                           "arbitrary pickled objects are refused for safety (weights_only=True)") from e
+        raise WeightsError(f"cannot read checkpoint: {describe_load_error(e)}", shown, _READ_FIX) from e
 
 
 def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
@@ -73,8 +96,8 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
                                        "pass the official release zip or the best.pth inside it")
                 with tempfile.TemporaryDirectory() as tmp:
                     target = Path(zf.extract(members[0], tmp))
-                    return extract_state_dict(_torch_load(target), path)
-    return extract_state_dict(_torch_load(path), path)
+                    return extract_state_dict(_torch_load(target, path), path)
+    return extract_state_dict(_torch_load(path, path), path)
 
 
 def extract_state_dict(obj: Any, path: str | Path | None = None) -> dict[str, torch.Tensor]:

@@ -24,6 +24,7 @@ import torch
 from ..errors import WeightsError
 from ..io.atomic import atomic_path
 from ..model.keymap import ours_to_official
+from ..model.weights import describe_load_error
 
 FORMAT = "mvsrecon-train/1"
 
@@ -67,7 +68,7 @@ def load_training_state(path: str | Path) -> dict[str, Any]:
     except FileNotFoundError as e:
         raise WeightsError("training checkpoint not found", path) from e
     except Exception as e:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise WeightsError(f"cannot read the training checkpoint ({type(e).__name__}: {str(e)[:200]})", path,
+        raise WeightsError(f"cannot read the training checkpoint: {describe_load_error(e)}", path,
                            "the file is corrupt; resume from an older checkpoints/step_*.pt") from e
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise WeightsError("not an mvsrecon training checkpoint", path,

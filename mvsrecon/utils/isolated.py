@@ -1,10 +1,10 @@
-"""Run a function in a fresh Python process that Ctrl-C kills outright.
+"""Run a function in a fresh Python process that a stopping signal kills outright.
 
 Native libraries (pycolmap) run threads that neither Python signals nor their own cancellation
 tokens stop: a cancelled call returns while its threads go on writing, and a second call on the
-same files then aborts the process. In a child process, Ctrl-C ends them all at once (what they
-wrote is left as a kill leaves it), and a native crash becomes an error instead of taking the
-caller down.
+same files then aborts the process. In a child process, Ctrl-C, SIGTERM or SIGHUP ends them all
+at once (what they wrote is left as a kill leaves it), and a native crash becomes an error
+instead of taking the caller down.
 """
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import json
 import os
 import pickle
 import select
+import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -21,6 +23,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .. import errors
+from .lazy import STOP_SIGNALS
+
+LOW_DISK_BYTES = 64 << 20
+"""A child that dies while the disk of its log holds less than this free is reported as a full disk."""
+_DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded", "database or disk is full")
 
 
 def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[..., None] | None = None,
@@ -31,9 +38,12 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
     ``target`` is a module-level function taking ``emit``; each ``emit(*event)`` in the child
     calls ``on_event(*event)`` here. Arguments are pickled; events and the result must be JSON
     values. MvsreconErrors raised in the child are re-raised here with their message, path and
-    fix. The child's stdout and stderr (native logs, crash dumps) go to ``stderr_file``; a child
-    that dies without a result raises ``error`` naming ``label``. On Ctrl-C the child is killed.
-    It is started with ``python -m``, so scripts need no ``__main__`` guard.
+    fix. The child's stdout and stderr (native logs, crash dumps) go to ``stderr_file``, kept in
+    the folder the child writes to; a child that dies without a result raises ``error`` naming
+    ``label``, or :class:`~mvsrecon.errors.DiskFullError` when that folder's disk is (nearly)
+    full, or :class:`~mvsrecon.errors.Interrupted` when a stopping signal killed it. On any
+    exception here (a signal's included) the child is killed and reaped. It is started with
+    ``python -m``, so scripts need no ``__main__`` guard.
     """
     log = subprocess.DEVNULL
     if stderr_file is not None:
@@ -58,9 +68,12 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
             chunk = os.read(read_fd, 1 << 16)
             if not chunk:  # the child closed its end without a result: it died
                 child.wait()
-                raise error(f"{label} stopped unexpectedly (exit code {child.returncode})", stderr_file,
-                            "rerun the same command to resume; if it fails again, this file and the "
-                            "log beside it say where it stopped")
+                if -child.returncode in STOP_SIGNALS:  # killed by a signal meant for the run
+                    raise errors.Interrupted(-child.returncode)
+                raise _disk_full(stderr_file, f"{label} stopped (exit code {child.returncode})") or error(
+                    f"{label} stopped unexpectedly (exit code {child.returncode})", stderr_file,
+                    "rerun the same command to resume; if it fails again, this file and the "
+                    "log beside it say where it stopped")
             buffer += chunk
             while b"\n" in buffer:
                 line, buffer = buffer.split(b"\n", 1)
@@ -74,7 +87,9 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
                     name, message, path, fix = payload
                     raise getattr(errors, name, error)(message, path, fix)
                 else:  # "crash": an unexpected Python exception in the child
-                    raise RuntimeError(f"in {label}: {payload[0]}")
+                    said = any(text in payload[0] for text in _DISK_FULL_TEXTS)
+                    raise _disk_full(stderr_file, f"{label}: {payload[0].splitlines()[0]}", said) or RuntimeError(
+                        f"in {label}: {payload[0]}")
     finally:
         os.close(read_fd)
         if child.poll() is None:
@@ -82,12 +97,30 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
         child.wait()
 
 
+def _disk_full(stderr_file: str | Path | None, detail: str, said: bool = False) -> errors.DiskFullError | None:
+    """The error for a child that stopped while the disk of ``stderr_file`` is (nearly) full, or
+    ``said`` so; None when the disk has room (and nothing said otherwise) or there is no log."""
+    if stderr_file is None:
+        return None
+    folder = Path(stderr_file).parent
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return None
+    if not said and free >= LOW_DISK_BYTES:
+        return None
+    return errors.DiskFullError.at(folder, f"{detail} with {free / 2**20:.1f} MB left on the disk")
+
+
 def _child_main(fd: int) -> None:
     """Body of a :func:`run_isolated` child: read the job from stdin, report on pipe ``fd``."""
     import importlib  # noqa: PLC0415
-    import signal  # noqa: PLC0415
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches us too: the parent decides
+    # a terminal's Ctrl-C and hang-up reach the whole process group: the parent decides; SIGTERM
+    # (sent to this process alone) ends it quietly: import_pycolmap keeps glog from taking it over
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     parent = os.getppid()
 
     def watch_parent() -> None:  # never outlive a parent that was killed (-9) or crashed

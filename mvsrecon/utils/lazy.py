@@ -1,7 +1,13 @@
 """Lazy imports of heavy or system-dependent packages, with errors that say how to fix them."""
 from __future__ import annotations
 
+import signal
+import threading
+
 from ..errors import DependencyError
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""The signals that stop a run cleanly: Ctrl-C, ``kill`` / a scheduler / a container stop, a closed terminal."""
 
 
 def import_open3d():
@@ -21,7 +27,20 @@ def import_open3d():
 
 
 def import_pycolmap():
-    """The pycolmap module, imported on first use (keeps `import mvsrecon` and `mvsrecon --help` fast)."""
+    """The pycolmap module, imported on first use (keeps `import mvsrecon` and `mvsrecon --help` fast).
+
+    Importing pycolmap installs glog's failure signal handler, which also takes SIGTERM: a
+    ``kill`` then prints a native stack dump and bypasses Python's handler. pycolmap has no
+    setting against it, so the Python-level handlers of :data:`STOP_SIGNALS` (what
+    ``signal.getsignal`` reports, which glog's native handler does not change) are installed
+    again after the import. Signal handlers can only be set in the main thread: an import from
+    another thread leaves them as glog set them.
+    """
     import pycolmap  # noqa: PLC0415
 
+    if threading.current_thread() is threading.main_thread():
+        for signum in STOP_SIGNALS:
+            handler = signal.getsignal(signum)
+            if handler is not None:  # None: set by native code before Python knew it; leave it
+                signal.signal(signum, handler)
     return pycolmap
