@@ -182,6 +182,7 @@ def _user_error(e: BaseException) -> MvsreconError | None:
 
 
 def _print(console: Console, text: str) -> None:
-    """Print, even when the terminal is gone (after SIGHUP a write to it fails)."""
+    """Print one message line unwrapped (paths stay whole for copying; the terminal wraps), and
+    nothing when the terminal is gone (after SIGHUP a write to it fails)."""
     with contextlib.suppress(OSError):
-        console.print(text, highlight=False)
+        console.print(text, highlight=False, soft_wrap=True)

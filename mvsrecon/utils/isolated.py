@@ -88,8 +88,8 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
                     raise getattr(errors, name, error)(message, path, fix)
                 else:  # "crash": an unexpected Python exception in the child
                     said = any(text in payload[0] for text in _DISK_FULL_TEXTS)
-                    raise _disk_full(stderr_file, f"{label}: {payload[0].splitlines()[0]}", said) or RuntimeError(
-                        f"in {label}: {payload[0]}")
+                    full = _disk_full(stderr_file, f"{label} stopped ({payload[0].splitlines()[0]})", said)
+                    raise full or RuntimeError(f"in {label}: {payload[0]}")
     finally:
         os.close(read_fd)
         if child.poll() is None:
@@ -109,7 +109,7 @@ def _disk_full(stderr_file: str | Path | None, detail: str, said: bool = False) 
         return None
     if not said and free >= LOW_DISK_BYTES:
         return None
-    return errors.DiskFullError.at(folder, f"{detail} with {free / 2**20:.1f} MB left on the disk")
+    return errors.DiskFullError.at(folder, f"{detail}; {free / 2**20:.1f} MB left on the disk")
 
 
 def _child_main(fd: int) -> None:
