@@ -158,3 +158,15 @@ def test_sfm_on_a_full_disk_names_the_folder_and_leaves_an_unfinished_marker(tmp
     assert r.returncode == 2, r.stderr
     assert "the disk is full" in r.stderr and f"{disk}/out" in r.stderr and "unexpected" not in r.stderr
     assert '"complete": false' in r.stdout  # a rerun resumes; nothing is taken as finished
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["sfm", "photos", "out", "--max-num-features", "0"], "--max-num-features"),
+    (["prepare", str(ROOT / "sample_scenes" / "objects"), "OUT", "--num-src", "0"], "--num-src"),
+])
+def test_a_bad_option_value_names_the_flag_not_the_field(args, flag, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert exit_code(args) == 2
+    err = capsys.readouterr().err
+    assert f"{flag} must be at least 1, got 0" in err and flag[2:].replace("-", "_") not in err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "OUT").exists()

@@ -62,14 +62,14 @@ class PrepareConfig:
     def validate(self) -> None:
         """Raise InputError for option values that cannot work."""
         if self.num_src < 1:
-            raise InputError(f"num_src must be at least 1, got {self.num_src}")
+            raise InputError(f"--num-src must be at least 1, got {self.num_src}")
         lo, hi = self.depth_percentiles
         if not 0 <= lo < hi <= 100:
-            raise InputError(f"depth_percentiles must satisfy 0 <= low < high <= 100, got {lo}, {hi}")
+            raise InputError(f"--depth-percentiles must satisfy 0 <= low < high <= 100, got {lo} {hi}")
         if self.depth_margin < 0 or self.sigma1 <= 0 or self.sigma2 <= 0:
-            raise InputError("depth_margin must be >= 0 and sigma1, sigma2 > 0")
+            raise InputError("--depth-margin must be >= 0 and --sigma1, --sigma2 > 0")
         if self.min_points < 1 or self.depth_num < 2:
-            raise InputError("min_points must be >= 1 and depth_num >= 2")
+            raise InputError("--min-points must be >= 1 and --depth-num >= 2")
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -66,11 +66,11 @@ class SfMConfig:
                                  f"{self.camera_model} ({camera.params_info}), got {self.camera_params!r}")
         for name in ("max_num_features", "sequential_overlap"):
             if getattr(self, name) < 1:
-                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         for name in ("max_image_size", "undistort_max_image_size"):
             value = getattr(self, name)
             if value != -1 and value < 64:
-                raise InputError(f"{name} must be -1 (full size) or at least 64, got {value}")
+                raise InputError(f"--{name.replace('_', '-')} must be -1 (full size) or at least 64, got {value}")
 
     @property
     def pycolmap_threads(self) -> int:
