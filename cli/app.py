@@ -21,8 +21,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from mvsrecon import __version__
-from mvsrecon.errors import DISK_FULL_ERRNOS, DiskFullError, InputError, Interrupted, MvsreconError
-from mvsrecon.utils.lazy import STOP_SIGNALS
+from mvsrecon.errors import DISK_FULL_ERRNOS, STOP_SIGNALS, DiskFullError, InputError, Interrupted, MvsreconError
 
 COMMAND_ORDER = ("run", "sfm", "prepare", "infer", "fuse", "mesh", "eval", "preview", "weights", "train", "synthetic")
 
@@ -54,6 +53,8 @@ PLANESWEEP_NOTE = ("[dim]depth maps came from the weights-free plane-sweep estim
 _CLICK_ERRORS = typer.BadParameter.__mro__[2]
 _UNWRITABLE = {errno.EROFS, errno.EACCES, errno.EPERM}
 _INTERRUPTED = {128 + signum for signum in STOP_SIGNALS}
+_RESUME = {"train": "continue with `mvsrecon train --out RUN --resume`"}
+"""How to resume an interrupted command, where it is not "rerun the same command"."""
 
 
 def _version(value: bool) -> None:
@@ -98,7 +99,8 @@ def main(argv: list[str] | None = None) -> None:
     if stop.signum:  # a signal ends the command however it surfaced
         code = 128 + stop.signum
     if code in _INTERRUPTED:
-        _print(err_console, "[red]interrupted[/] (rerun the same command to resume)")
+        name = next((a for a in args if not a.startswith("-")), "")  # global options take no values
+        _print(err_console, f"[red]interrupted[/] ({_RESUME.get(name, 'rerun the same command to resume')})")
     if code:
         sys.exit(code)
 

@@ -11,6 +11,9 @@ from pathlib import Path
 
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 """``OSError.errno`` values that mean the disk (or the user's quota) is full."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""The signals that stop a run cleanly (:class:`Interrupted`): Ctrl-C; ``kill``, a batch scheduler's
+time limit or a container stop; a closed terminal."""
 
 
 class MvsreconError(Exception):

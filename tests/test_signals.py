@@ -146,6 +146,28 @@ def test_a_signal_to_the_process_group_mid_sfm(photos, tmp_path, signum, code):
     assert read_marker(out)["complete"] is False
 
 
+# ----------------------------------------------------------------------------- train (DataLoader workers)
+
+
+def test_sigterm_to_the_process_group_mid_training_with_workers(tmp_path):
+    """Workers ignore the signal and are ended by the trainer: none is killed first, which would
+    make torch's SIGCHLD handler raise in the clean-up ("DataLoader worker ... is killed")."""
+    scene, run = tmp_path / "scene", tmp_path / "run"
+    run_synthetic(SyntheticConfig(seed=1, views=4, width=128, height=96), scene)
+    proc = start(["train", "synthetic", "max_steps=500", "checkpoint_every=1", "scales.batch_size=1",
+                  'scales.sub_batch={"64": 1}', "--data", str(scene), "--out", str(run), "--device", "cpu",
+                  "--threads", "1", "--workers", "2", "--no-progress"], tmp_path / "stderr.txt")
+    wait_for(proc, lambda: (run / "checkpoints" / "last.pt").exists() and len(children(proc.pid)) >= 2,
+             "first checkpoint")
+    workers = children(proc.pid)
+    os.killpg(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=60) == 143
+    text = (tmp_path / "stderr.txt").read_text()
+    assert "interrupted (continue with `mvsrecon train --out RUN --resume`)" in text, text
+    assert "Traceback" not in text and "Exception ignored" not in text and "killed by signal" not in text, text
+    assert not any(alive(pid) for pid in workers)
+
+
 # ----------------------------------------------------------------------------- the parts
 
 

@@ -42,6 +42,7 @@ from .checkpoint import (export_model, initial_state_dict, load_training_state, 
                          set_rng_state)
 from ..stage import Progress, check_stage, emit, marker_path, write_marker
 from ..utils.device import resolve_device
+from ..utils.isolated import ignore_stop_signals
 from .config import AMP_MODES, TrainConfig, TrainOptions
 from .datasets import TrainingSet, open_training_set
 from .loss import cascade_loss
@@ -164,6 +165,7 @@ def _batches(source: BatchSource, start: int, end: int, workers: int) -> Iterato
         return
     loader = torch.utils.data.DataLoader(source, batch_size=None, sampler=range(start, end), num_workers=workers,
                                          persistent_workers=False, prefetch_factor=2,
+                                         worker_init_fn=ignore_stop_signals,  # this process stops them
                                          generator=torch.Generator().manual_seed(0))  # own RNG: keeps the global one
     yield from loader
 

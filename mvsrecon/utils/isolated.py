@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .. import errors
-from .lazy import STOP_SIGNALS
+from ..errors import STOP_SIGNALS
 
 LOW_DISK_BYTES = 64 << 20
 """A child that dies while the disk of its log holds less than this free is reported as a full disk."""
@@ -110,6 +110,15 @@ def _disk_full(stderr_file: str | Path | None, detail: str, said: bool = False) 
     if not said and free >= LOW_DISK_BYTES:
         return None
     return errors.DiskFullError.at(folder, f"{detail}; {free / 2**20:.1f} MB left on the disk")
+
+
+def ignore_stop_signals(*_: Any) -> None:
+    """Make this process (a worker whose parent stops it, such as a DataLoader worker: usable as
+    ``worker_init_fn``) ignore :data:`~mvsrecon.errors.STOP_SIGNALS`. A signal sent to the whole
+    process group then stops the parent alone, which ends its workers in order; a worker killed
+    first would make torch's SIGCHLD handler raise in the parent's clean-up."""
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
 
 
 def _child_main(fd: int) -> None:

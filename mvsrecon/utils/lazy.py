@@ -4,10 +4,7 @@ from __future__ import annotations
 import signal
 import threading
 
-from ..errors import DependencyError
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-"""The signals that stop a run cleanly: Ctrl-C, ``kill`` / a scheduler / a container stop, a closed terminal."""
+from ..errors import STOP_SIGNALS, DependencyError
 
 
 def import_open3d():
