@@ -12,7 +12,6 @@ import sys
 import threading
 import traceback
 from pathlib import Path
-from typing import Iterator
 
 import typer
 import typer.core
@@ -93,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
         code = 0
     except BaseException as e:  # noqa: BLE001 - every end of a command becomes an exit code here
         stop.disarm()
-        code = 128 + stop.signum if stop.signum else _report(e)
+        code = 0 if stop.signum else _report(e)  # what a signal caused is not reported
     finally:
         stop.restore()
     if stop.signum:  # a signal ends the command however it surfaced

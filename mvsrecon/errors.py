@@ -74,7 +74,7 @@ class DiskFullError(MvsreconError):
     """The disk (or the user's quota) that holds an output folder is full."""
 
     @classmethod
-    def at(cls, folder: str | Path, detail: str = "no space left on the device") -> "DiskFullError":
+    def at(cls, folder: str | Path | None, detail: str = "no space left on the device") -> "DiskFullError":
         """The error for a full disk under ``folder``; ``detail`` says what stopped (strerror, a log)."""
         return cls(f"the disk is full: {detail}", folder,
                    "free space on that disk (or choose an output folder on another disk), "

@@ -126,7 +126,7 @@ def _child_main(fd: int) -> None:
     import importlib  # noqa: PLC0415
 
     # a terminal's Ctrl-C and hang-up reach the whole process group: the parent decides; SIGTERM
-    # (sent to this process alone) ends it quietly: import_pycolmap keeps glog from taking it over
+    # ends the child quietly (import_pycolmap keeps glog's handler off it) and the parent reports it
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
