@@ -161,7 +161,8 @@ def test_sfm_on_a_full_disk_names_the_folder_and_leaves_an_unfinished_marker(tmp
 
 
 @pytest.mark.parametrize("args, flag", [
-    (["sfm", "photos", "out", "--max-num-features", "0"], "--max-num-features"),
+    (["sfm", str(ROOT / "sample_scenes" / "objects" / "images"), "out", "--max-num-features", "0"],
+     "--max-num-features"),
     (["prepare", str(ROOT / "sample_scenes" / "objects"), "OUT", "--num-src", "0"], "--num-src"),
 ])
 def test_a_bad_option_value_names_the_flag_not_the_field(args, flag, capsys, tmp_path, monkeypatch):
