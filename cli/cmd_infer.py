@@ -55,6 +55,9 @@ def depth_table(s) -> Table:
     table.add_row("views failed", views(s.failed))
     if s.computed:
         table.add_row("time", f"{s.seconds:.1f} s total, {mean(s.computed.values()):.2f} s per view")
+    if s.workers:
+        table.add_row("workers", f"{len(s.workers)}: " + ", ".join(
+            f"{w} ({r['views']} views, {r['seconds']:.1f} s)" for w, r in s.workers.items()))
     table.add_row("outputs", f"{s.out}/depth, confidence, normal, stereo/, preview/")
     table.add_row("stage complete", "yes" if s.complete else "no (other shards or failed views pending)")
     return table

@@ -52,6 +52,8 @@ def _item_text(ev: Event, points: int) -> str:
         parts.append(f"{i['seconds']:.1f} s")
     if "points" in i:
         parts.append(f"{points:,} points")
+    if "worker" in i:
+        parts.append(f"on {i['worker']}" + (f" (retry {i['retries']})" if i.get("retries") else ""))
     return "  ".join(parts)
 
 

@@ -52,6 +52,8 @@ class DepthSummary:
     """Views that cannot get a depth map, with the reason."""
     failed: dict[str, str] = field(default_factory=dict)
     """Views whose estimation failed, with the error."""
+    workers: dict[str, dict[str, float]] = field(default_factory=dict)
+    """Per worker that computed views (the Ray executor's node ip:pid; none locally): views and seconds."""
     seconds: float = 0.0
     complete: bool = False
     """Every usable view has its depth map (the marker is written)."""
@@ -306,6 +308,9 @@ def run_depth(conf: DepthConfig, scene: Scene, out: str | Path, *, estimator: De
         }
         workspace.write_view(out, view, *sanitize(outcome.result, view.K), record)
         summary.computed[view.name] = outcome.seconds
+        if "worker" in outcome.extra:
+            ran = summary.workers.setdefault(outcome.extra["worker"], {"views": 0, "seconds": 0.0})
+            ran["views"], ran["seconds"] = ran["views"] + 1, round(ran["seconds"] + outcome.seconds, 3)
         emit(progress, STAGE, "item", view.name, "done", seconds=outcome.seconds, **outcome.extra)
     summary.seconds = time.perf_counter() - t_start
     # the marker vouches for the whole stage, so it is written only when every view is settled

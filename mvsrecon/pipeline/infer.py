@@ -12,7 +12,8 @@ from pathlib import Path
 
 import torch
 
-from ..depth.stage import DepthConfig, DepthSummary, run_depth
+from ..depth.stage import DepthConfig, DepthSummary, ViewExecutor, run_depth
+from ..errors import InputError
 from ..scene.model import Scene
 from ..scene.prepare import PrepareConfig
 from ..scene.stage import STAGE as PREPARE, PrepareSummary, stage_config as prepare_stage_config
@@ -67,6 +68,22 @@ def load_scene_for_depth(workspace: str | Path, conf: PrepareConfig, progress: P
     return scene, summary
 
 
+def make_executor(options: InferOptions, estimator: str) -> ViewExecutor | None:
+    """The executor ``options.executor`` names for the concrete ``estimator`` (None: the depth
+    stage's local default)."""
+    if options.executor == "local":
+        if options.ray_address:
+            raise InputError("--ray-address is for --executor ray", fix="add --executor ray, or drop --ray-address")
+        return None
+    if options.executor == "ray":
+        from ..depth.ray_executor import EstimatorSpec, RayExecutor
+
+        spec = EstimatorSpec(estimator, device=options.device, threads=options.threads or 1,
+                             weights=options.weights, autocast=options.autocast)
+        return RayExecutor(spec, address=options.ray_address)
+    raise InputError(f"unknown executor {options.executor!r}", fix="use --executor local or --executor ray")
+
+
 @dataclass
 class InferSummary:
     """What ``infer`` did: scene preparation (None when the workspace had ranges and sources) and
@@ -85,7 +102,7 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
     its defaults with ``conf.num_src``), as the cached stage ``OUT/prepare``. ``options.threads``
     sets torch's thread count for the call only.
     """
-    from ..depth.factory import make_estimator
+    from ..depth.factory import make_estimator, resolve_estimator
 
     options = options or InferOptions()
     threads = torch.get_num_threads()
@@ -96,9 +113,14 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
         out = Path(out) if out is not None else Path(workspace)
         scene, prepared = load_scene_for_depth(workspace, prepare or PrepareConfig(num_src=conf.num_src), progress,
                                                cache=out / "prepare", overwrite=overwrite)
-        estimator = make_estimator(conf.estimator, device=options.device, weights=options.weights,
-                                   autocast=options.autocast)
-        depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard, progress=progress)
+        executor = make_executor(options, resolve_estimator(conf.estimator))
+        # with Ray this estimator only gives the name and settings that the stage hashes (the workers
+        # build their own): built on the CPU, as this machine may have no GPU, it costs one read of
+        # the weights per stage, and keeps settings() the one definition of what is hashed
+        estimator = make_estimator(conf.estimator, device=options.device if executor is None else "cpu",
+                                   weights=options.weights, autocast=options.autocast)
+        depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard,
+                          executor=executor, progress=progress)
         return InferSummary(prepared, depth)
     finally:
         torch.set_num_threads(threads)

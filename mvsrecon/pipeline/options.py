@@ -21,6 +21,12 @@ class InferOptions:
     """An MVSFormer checkpoint to use instead of the installed weights."""
     autocast: str | None = None
     """bf16 or fp16 autocast for MVSFormer on CUDA (default: float32)."""
+    executor: str = "local"
+    """local or ray: where the depth stage's views run (ray: on the workers of a Ray cluster, each on
+    --threads CPUs (default 1) or one GPU with --device cuda)."""
+    ray_address: str | None = None
+    """HEAD:PORT of the Ray cluster for --executor ray (default: join the local one or start one, as
+    ray.init() does)."""
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
