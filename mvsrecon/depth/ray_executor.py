@@ -53,6 +53,12 @@ class EstimatorSpec:
     """A checkpoint path that exists on every node (default: each node's installed weights)."""
     autocast: str | None = None
 
+    def build(self) -> DepthEstimator:
+        """The estimator, built on the worker."""
+        from .factory import make_estimator
+
+        return make_estimator(self.name, device=self.device, weights=self.weights, autocast=self.autocast)
+
 
 class Worker:
     """One actor's state: the estimator built from ``spec`` on :meth:`load`, then views on :meth:`estimate`."""
@@ -69,12 +75,9 @@ class Worker:
         """(worker id, the estimator's settings, None), or (worker id, None, why it cannot be built)."""
         import torch
 
-        from .factory import make_estimator
-
         torch.set_num_threads(self.spec.threads)
         try:
-            self.estimator = make_estimator(self.spec.name, device=self.spec.device, weights=self.spec.weights,
-                                            autocast=self.spec.autocast)
+            self.estimator = self.spec.build()
         except MvsreconError as e:
             return self.id, None, str(e)
         return self.id, dict(self.estimator.settings()), None
