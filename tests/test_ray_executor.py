@@ -63,8 +63,9 @@ def scene_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """The address of a Ray cluster (head + one worker node, 1 CPU each) and the environment that
-    reaches it (its auth token); the token is also set in this process for in-process drivers."""
+    """The address of a Ray cluster (head + one worker node, 1 CPU each), the environment that
+    reaches it (its auth token; also set in this process for in-process drivers) and the process
+    group of each node."""
     import ray
 
     with socket.socket() as s:
@@ -100,7 +101,7 @@ def cluster():
                     time.sleep(0.5)
             finally:
                 ray.shutdown()
-            yield address, env
+            yield address, env, [p.pid for p in nodes]
         finally:
             for proc in reversed(nodes):  # the worker node first, then the head
                 try:
@@ -120,7 +121,7 @@ def local_run(scene_dir, tmp_path_factory):
 
 @needs_ray
 def test_ray_cluster_run_equals_a_local_run(scene_dir, local_run, cluster, tmp_path):
-    address, env = cluster
+    address, env, _ = cluster
     out = tmp_path / "elsewhere" / "ws"  # a folder no node is told about: only the driver writes it
     r = mvsrecon(*infer_args(scene_dir, out), "--executor", "ray", "--ray-address", address, env=env)
     assert_same_maps(local_run, out)
@@ -133,7 +134,7 @@ def test_ray_cluster_run_equals_a_local_run(scene_dir, local_run, cluster, tmp_p
 
 @needs_ray
 def test_a_worker_killed_mid_view_costs_nothing(scene_dir, local_run, cluster, tmp_path):
-    address, _ = cluster
+    address, _, _ = cluster
     killed, events = [], []
 
     def progress(ev):
@@ -155,6 +156,45 @@ def test_a_worker_killed_mid_view_costs_nothing(scene_dir, local_run, cluster, t
     assert 1 <= len(retried) <= 2 and all(ev.info["worker"] != killed[0] for ev in events
                                            if ev.kind == "item" and ev.name in retried)
     assert summary.workers[killed[0]]["views"] == 1 and len(summary.workers) >= 2
+    assert_same_maps(local_run, out)
+
+
+def depth_workers(groups: list[int]) -> list[int]:
+    """PIDs of the depth-worker actors (processes titled ``ray::Worker``) of the nodes whose ``ray
+    start`` leads the process ``groups``: children of those nodes' raylets."""
+    procs = {}
+    for d in Path("/proc").iterdir():
+        try:
+            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            procs[int(d.name)] = (int(stat[1]), int(stat[2]), (d / "cmdline").read_bytes())
+        except (ValueError, OSError):
+            continue
+    node_procs = {pid for pid, (_, pgid, _) in procs.items() if pgid in groups}
+    return [pid for pid, (ppid, _, cmd) in procs.items() if ppid in node_procs and cmd.startswith(b"ray::Worker")]
+
+
+@needs_ray
+def test_ctrl_c_stops_the_workers_and_a_rerun_resumes(scene_dir, local_run, cluster, tmp_path):
+    address, env, groups = cluster
+    out = tmp_path / "ws"
+    cmd = [sys.executable, "-m", "cli.main", *map(str, infer_args(scene_dir, out)), "--executor", "ray",
+           "--ray-address", address]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / "views").glob("*.json")) and proc.poll() is None:
+        time.sleep(0.05)
+    assert depth_workers(groups)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) != 0, proc.stderr.read()[-3000:]
+    done = len(list((out / "views").glob("*.json")))
+    assert read_marker(out) is None and 1 <= done < 6  # stopped mid-stage
+    deadline = time.time() + 30
+    while depth_workers(groups):
+        assert time.time() < deadline, "the workers outlived the driver's Ctrl-C"
+        time.sleep(0.2)
+    mvsrecon(*infer_args(scene_dir, out), "--executor", "ray", "--ray-address", address, env=env)
+    summary = read_marker(out)["summary"]
+    assert len(summary["reused"]) >= done and len(summary["computed"]) == 6 - len(summary["reused"])
     assert_same_maps(local_run, out)
 
 

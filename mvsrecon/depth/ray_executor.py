@@ -120,12 +120,20 @@ class RayExecutor:
         ray = import_ray()
         connected = not ray.is_initialized()
         if connected:
-            ray.init(address=self.address, logging_level=logging.WARNING, log_to_driver=False)
-        run = _Run(ray, self, estimator.settings(), tasks, images)
+            try:
+                ray.init(address=self.address, logging_level=logging.WARNING, log_to_driver=False)
+            except ConnectionError as e:  # also a missing or wrong auth token
+                raise InputError(f"cannot reach the Ray cluster at {self.address or 'this machine'}: {e}",
+                                 fix="start it (`ray start --head` on the head), check --ray-address HEAD:PORT and, "
+                                     "where the cluster uses token authentication, that ~/.ray/auth_token "
+                                     "here holds its token") from e
+        run = None
         try:
+            run = _Run(ray, self, estimator.settings(), tasks, images)
             yield from run.outcomes()
         finally:
-            run.stop()
+            if run is not None:
+                run.stop()
             if connected:
                 ray.shutdown()
 
@@ -142,6 +150,7 @@ class _Run:
         self.busy: dict[Any, int] = collections.Counter()  # actor -> views in flight
         self.pending: dict[Any, tuple[Any, ViewTask | None, int]] = {}  # ref -> (actor, task or None: load, tries)
         self.actors: list[Any] = []
+        self.death = ""  # why the last worker died
         self.actor_class = ray.remote(Worker)
         self.workers = self._start_workers(len(tasks))
         self.replacements = self.workers * executor.retries
@@ -176,8 +185,9 @@ class _Run:
         self.actors.append(actor)
         self.pending[actor.load.remote()] = (actor, None, 0)
 
-    def _lose(self, actor: Any) -> None:
+    def _lose(self, actor: Any, error: Exception) -> None:
         """Forget a dead worker (its views are requeued by the caller) and start another if allowed."""
+        self.death = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         if actor not in self.actors:
             return
         self.actors.remove(actor)
@@ -222,8 +232,10 @@ class _Run:
                                  fix="check the cluster's free resources with `ray status`")
             if not self.pending:
                 raise EstimationError(f"every Ray worker died and the {self.workers * self.ex.retries} "
-                                      f"replacements are used up; {len(self.queue)} view(s) not done",
-                                      fix="check the workers' logs (`ray logs`); rerun the same command to resume")
+                                      f"replacements are used up; {len(self.queue)} view(s) not done; the last "
+                                      f"death: {self.death}",
+                                      fix="every node needs the same mvsrecon version installed; the workers' logs "
+                                          "(`ray logs`) say more; rerun the same command to resume")
             done, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=1.0)
             for ref in done:
                 actor, task, tries = self.pending.pop(ref)
@@ -236,7 +248,7 @@ class _Run:
                     result, error, seconds = self.ray.get(ref)
                 except (self.ray.exceptions.RayActorError, self.ray.exceptions.ObjectLostError) as e:
                     # the worker's process or node is gone (a result lost with its node too)
-                    self._lose(actor)
+                    self._lose(actor, e)
                     if tries < self.ex.retries:
                         self.queue.appendleft((task, tries + 1))
                         continue
@@ -254,8 +266,8 @@ class _Run:
     def _loaded(self, actor: Any, ref: Any) -> None:
         try:
             worker, settings, error = self.ray.get(ref)
-        except self.ray.exceptions.RayActorError:
-            self._lose(actor)
+        except self.ray.exceptions.RayActorError as e:  # e.g. a node that cannot import mvsrecon
+            self._lose(actor, e)
             return
         if error is not None:
             raise InputError(f"Ray worker {worker} cannot build the {self.spec.name} estimator: {error}",
