@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import logging
 import os
+import socket
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Iterator, Sequence
@@ -28,6 +29,8 @@ from .base import DepthEstimator, DepthResult, ViewData
 from .stage import ImageCache, ViewOutcome, ViewTask
 
 INSTALL = "pip install 'mvsrecon[ray]'"
+UNREACHABLE = ("start the cluster (`ray start --head` on the head), check --ray-address HEAD:PORT and, where the "
+               "cluster uses token authentication, that ~/.ray/auth_token here holds its token")
 
 
 def import_ray() -> Any:
@@ -95,6 +98,17 @@ class Worker:
         return result, None, time.perf_counter() - t0
 
 
+def _check_reachable(address: str | None) -> None:
+    """An InputError when nothing listens at a HOST:PORT ``address`` (``ray.init`` would retry for minutes)."""
+    host, _, port = (address or "").rpartition(":")
+    if "://" in (address or "") or not host or not port.isdigit():
+        return  # ray.init's own forms (none, auto, ray://...) are its to check
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except OSError as e:
+        raise InputError(f"nothing answers at the Ray address {address} ({e})", fix=UNREACHABLE) from None
+
+
 def _writable(result: DepthResult) -> DepthResult:
     """``result`` with its arrays copied out of the object store (Ray hands them back read-only)."""
     return replace(result, depth=np.array(result.depth), confidence=np.array(result.confidence),
@@ -111,6 +125,7 @@ class RayExecutor:
         import_ray()  # the missing dependency is reported before any work
         if spec.threads < 1:
             raise InputError(f"--threads must be at least 1 (got {spec.threads})")
+        _check_reachable(address)
         self.spec, self.address = spec, address
         self.retries, self.in_flight, self.start_timeout = retries, max(1, in_flight), start_timeout
 
@@ -124,9 +139,7 @@ class RayExecutor:
                 ray.init(address=self.address, logging_level=logging.WARNING, log_to_driver=False)
             except ConnectionError as e:  # also a missing or wrong auth token
                 raise InputError(f"cannot reach the Ray cluster at {self.address or 'this machine'}: {e}",
-                                 fix="start it (`ray start --head` on the head), check --ray-address HEAD:PORT and, "
-                                     "where the cluster uses token authentication, that ~/.ray/auth_token "
-                                     "here holds its token") from e
+                                 fix=UNREACHABLE) from e
         run = None
         try:
             run = _Run(ray, self, estimator.settings(), tasks, images)

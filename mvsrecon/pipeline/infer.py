@@ -110,10 +110,10 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
         torch.set_num_threads(options.threads)
     try:
         shard = parse_shard(options.shard)
+        executor = make_executor(options, resolve_estimator(conf.estimator))
         out = Path(out) if out is not None else Path(workspace)
         scene, prepared = load_scene_for_depth(workspace, prepare or PrepareConfig(num_src=conf.num_src), progress,
                                                cache=out / "prepare", overwrite=overwrite)
-        executor = make_executor(options, resolve_estimator(conf.estimator))
         # with Ray this estimator only gives the name and settings that the stage hashes (the workers
         # build their own): built on the CPU, as this machine may have no GPU, it costs one read of
         # the weights per stage, and keeps settings() the one definition of what is hashed
