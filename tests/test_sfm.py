@@ -15,8 +15,8 @@ from mvsrecon.geometry.align import umeyama
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.scene.stage import run_prepare
 from mvsrecon.sfm import SfMConfig, run_sfm
-from mvsrecon.sfm.colmap import (build_model, extract_features, match_features, read_database_report,
-                                 repair_database, undistort, write_model)
+from mvsrecon.sfm.colmap import (build_model, extract_features, match_features, read_database_report, undistort,
+                                 write_model)
 from mvsrecon.sfm.intake import ImageSet, collect_images
 from mvsrecon.stage import read_marker
 
@@ -118,16 +118,17 @@ def test_same_config_skips_changed_config_is_refused(synthetic, sfm_out):
 
 
 def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
+    import sqlite3
+
     import pycolmap
     from PIL import Image
 
     images = tmp_path / "images"
     shutil.copytree(synthetic / "images", images)
     full = collect_images(images, tmp_path)
-    part = ImageSet(source=images, folder=images, names=full.names[:3], sizes=full.sizes)
     db = tmp_path / "database.db"
     conf = SfMConfig(threads=THREADS)
-    extract_features(db, part, conf)
+    extract_features(db, full, conf)
 
     def keypoints(name):
         d = pycolmap.Database.open(str(db))
@@ -136,13 +137,25 @@ def test_extraction_resumes_without_recomputing(synthetic, tmp_path):
         finally:
             d.close()
 
-    before = keypoints(full.names[0])
+    def ids():
+        d = pycolmap.Database.open(str(db))
+        try:
+            return {im.name: im.image_id for im in d.read_all_images()}
+        finally:
+            d.close()
+
+    before, ids_before = keypoints(full.names[0]), ids()
+    con = sqlite3.connect(db)
+    with con:  # as a killed extraction leaves it: every photo imported, the last three without features
+        for table in ("keypoints", "descriptors"):
+            con.execute(f"DELETE FROM {table} WHERE image_id > 7")
+    con.close()
     # change the first photo on disk: were it re-extracted, its keypoints would change
     Image.open(images / full.names[0]).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(images / full.names[0])
     extract_features(db, full, conf)
     assert np.array_equal(keypoints(full.names[0]), before)
     assert len(keypoints(full.names[-1])) > 100
-    assert set(read_database_report(db).num_features) == set(full.names)
+    assert ids() == ids_before and set(read_database_report(db).num_features) == set(full.names)
 
 
 def _ctrl_c_when(step: str, after: float, events: list):
@@ -400,41 +413,6 @@ def test_sequential_matcher_matches_only_nearby_frames(sfm_out, tmp_path):
     order = {f"{i:04d}.png": i for i in range(10)}
     gaps = {abs(order[a] - order[b]) for a, b, _ in pairs}
     assert gaps == {1, 2}, gaps  # overlap 2 (quadratic overlap adds i + 2^k, k < 2: the same)
-
-
-def test_repair_database_drops_half_written_photos(synthetic, sfm_out, tmp_path):
-    import sqlite3
-
-    db = tmp_path / "database.db"
-    shutil.copy(sfm_out / "database.db", db)
-    con = sqlite3.connect(db)
-    with con:  # as a kill between the photo's row and its features would leave it
-        con.execute("DELETE FROM keypoints WHERE image_id = (SELECT image_id FROM images WHERE name = '0004.png')")
-        con.execute("INSERT INTO cameras (model, width, height, params, prior_focal_length) "
-                    "SELECT model, width, height, params, prior_focal_length FROM cameras LIMIT 1")
-    con.close()
-
-    def counts():
-        c = sqlite3.connect(db)
-        try:
-            return [c.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("images", "cameras", "frames")]
-        finally:
-            c.close()
-
-    def geometries():
-        c = sqlite3.connect(db)
-        try:
-            return c.execute("SELECT COUNT(*) FROM two_view_geometries").fetchone()[0]
-        finally:
-            c.close()
-
-    with_0004 = sum("0004.png" in p[:2] for p in read_database_report(db).verified_pairs)
-    before = geometries()
-    assert counts() == [10, 11, 10] and with_0004 > 0
-    assert repair_database(db) == ["0004.png"]
-    assert counts() == [9, 9, 9] and geometries() <= before - with_0004  # its matches went too
-    extract_features(db, collect_images(synthetic / "images", tmp_path), SfMConfig(threads=THREADS))
-    assert counts() == [10, 10, 10] and min(read_database_report(db).num_features.values()) > 100
 
 
 def test_cli_ctrl_c_exits_130_with_a_resume_note(synthetic, tmp_path):

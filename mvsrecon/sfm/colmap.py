@@ -2,9 +2,10 @@
 
 The steps, in the order :func:`colmap_steps` runs them:
 
-1. :func:`extract_features` - SIFT into the COLMAP database. COLMAP skips images whose
-   keypoints and descriptors are already in the database, so an interrupted extraction resumes
-   where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
+1. :func:`extract_features` - the photos imported in name order (:func:`import_images`: image
+   ids do not depend on thread timing), then SIFT into the COLMAP database. COLMAP skips images
+   whose keypoints and descriptors are already in the database, so an interrupted extraction
+   resumes where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
    whose EXIF names the same camera, focal length and size share one camera, others get one
    camera each (COLMAP's AUTO mode) unless ``single_camera``.
 2. :func:`match_features` - exhaustive or sequential matching plus geometric verification
@@ -62,64 +63,56 @@ def colmap_log(log_dir: str | Path) -> Iterator[Path]:
 # ----------------------------------------------------------------------------- features
 
 
-def repair_database(database: str | Path) -> list[str]:
-    """Remove what a killed extraction leaves half-written in a COLMAP database.
-
-    COLMAP's image reader runs ahead of the feature writer and writes each photo's camera and
-    rig first, so a kill leaves cameras and rigs of photos the database does not have (a resumed
-    extraction makes new ones, and the model would carry the orphans), and possibly a photo
-    without features. This deletes photos without keypoints or descriptors, then the frames,
-    cameras and rigs no photo uses. Returns the names of the photos removed.
-    """
-    import sqlite3  # noqa: PLC0415
-
-    database = Path(database)
-    if not database.is_file():
-        return []
-    con = sqlite3.connect(database)
-    try:
-        with con:
-            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-            if not {"images", "cameras", "keypoints", "descriptors"} <= tables:
-                return []
-            rows = con.execute("SELECT image_id, name FROM images WHERE image_id NOT IN "
-                               "(SELECT image_id FROM keypoints) OR image_id NOT IN "
-                               "(SELECT image_id FROM descriptors)").fetchall()
-            for table in ("keypoints", "descriptors", "images"):
-                con.executemany(f"DELETE FROM {table} WHERE image_id = ?", [(i,) for i, _ in rows])
-            for table in {"matches", "two_view_geometries"} & tables:  # pair_id = id1 * 2^31-1 + id2
-                con.executemany(f"DELETE FROM {table} WHERE pair_id / 2147483647 = ? OR pair_id % 2147483647 = ?",
-                                [(i, i) for i, _ in rows])
-            if {"frames", "frame_data"} <= tables:
-                con.execute("DELETE FROM frame_data WHERE sensor_type = 0 AND data_id NOT IN "
-                            "(SELECT image_id FROM images)")  # sensor type 0: camera
-                con.execute("DELETE FROM frames WHERE frame_id NOT IN (SELECT frame_id FROM frame_data)")
-            con.execute("DELETE FROM cameras WHERE camera_id NOT IN (SELECT camera_id FROM images)")
-            if {"rigs", "rig_sensors", "frames"} <= tables:
-                con.execute("DELETE FROM rig_sensors WHERE rig_id NOT IN (SELECT rig_id FROM frames)")
-                con.execute("DELETE FROM rigs WHERE rig_id NOT IN (SELECT rig_id FROM frames)")
-    finally:
-        con.close()
-    return [name for _, name in rows]
+IMPORT_TMP = ".database.import.db"
+"""Where :func:`import_images` builds a new database before renaming it to ``database.db``."""
 
 
-def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) -> None:
-    """SIFT features of every image of ``images`` into ``database``.
-
-    Resumes a partial database: images whose features are there are skipped (COLMAP's own
-    check), after :func:`repair_database` removed what an interruption left half-written.
-    """
+def _reader_options(conf: SfMConfig) -> Any:
     pycolmap = import_pycolmap()
-    repair_database(database)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = conf.camera_model
     if conf.camera_params:
         reader.camera_params = conf.camera_params
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = conf.pycolmap_threads
-    extraction.max_image_size = conf.max_image_size
-    extraction.sift.max_num_features = conf.max_num_features
-    mode = pycolmap.CameraMode.SINGLE if conf.single_camera else pycolmap.CameraMode.AUTO
+    return reader
+
+
+def _camera_mode(conf: SfMConfig) -> Any:
+    pycolmap = import_pycolmap()
+    return pycolmap.CameraMode.SINGLE if conf.single_camera else pycolmap.CameraMode.AUTO
+
+
+def imported_names(database: str | Path) -> list[str]:
+    """The image names of a COLMAP database in image-id order, or [] when it has no images
+    table or its ids are not 1, 2, ... (not a database :func:`import_images` made)."""
+    import sqlite3  # noqa: PLC0415
+
+    if not Path(database).is_file():
+        return []
+    con = sqlite3.connect(database)
+    try:
+        rows = con.execute("SELECT image_id, name FROM images ORDER BY image_id").fetchall()
+    except sqlite3.Error:
+        return []
+    finally:
+        con.close()
+    return [name for _, name in rows] if [i for i, _ in rows] == list(range(1, len(rows) + 1)) else []
+
+
+def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> None:
+    """Write every photo of ``images`` (camera, rig, frame, image rows) into ``database``, in
+    name order, before any feature is extracted.
+
+    COLMAP's extractor gives a new photo the next image id when its thread finishes, so ids
+    (and the model built on them) would depend on thread timing; imported first, photo ``k``
+    of the sorted names is image ``k`` on every run, and the extractor only adds features.
+    The database is built as ``IMPORT_TMP`` and renamed, so a kill leaves either all photos
+    or no database; one whose photos are not exactly ``images.names`` in that order (other
+    photos, or made otherwise) is rebuilt.
+    """
+    pycolmap = import_pycolmap()
+    database = Path(database)
+    if imported_names(database) == list(images.names):
+        return
     if conf.single_camera and len(set(images.sizes.values())) > 1:
         by_size: dict[tuple[int, int], list[str]] = {}
         for name, size in images.sizes.items():
@@ -127,9 +120,34 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
         listing = "; ".join(f"{w}x{h}: {len(n)} (e.g. {n[0]})" for (w, h), n in by_size.items())
         raise InputError(f"--single-camera needs photos of one size, found {listing}", images.source,
                          "drop --single-camera, or remove the photos of the other sizes")
+    tmp = database.with_name(IMPORT_TMP)
+    for path in (tmp, tmp.with_name(tmp.name + "-journal"), database, database.with_name(database.name + "-journal")):
+        path.unlink(missing_ok=True)
+    pycolmap.Database.open(str(tmp)).close()
+    pycolmap.import_images(tmp, images.folder, camera_mode=_camera_mode(conf), image_names=list(images.names),
+                           options=_reader_options(conf))
+    missing = sorted(set(images.names) - set(imported_names(tmp)))
+    if missing:
+        raise SfMError(f"COLMAP could not read {len(missing)} photo(s): {name_list(missing)}",
+                       database.parent / "logs", "the COLMAP log in this folder says why; remove those photos")
+    tmp.rename(database)
+
+
+def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) -> None:
+    """SIFT features of every image of ``images`` into ``database`` (:func:`import_images` first).
+
+    Resumes a partial database: images whose features are there are skipped (COLMAP's own
+    check; it writes each image's keypoints and descriptors in one transaction).
+    """
+    pycolmap = import_pycolmap()
+    import_images(database, images, conf)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = conf.pycolmap_threads
+    extraction.max_image_size = conf.max_image_size
+    extraction.sift.max_num_features = conf.max_num_features
     pycolmap.extract_features(Path(database), images.folder, image_names=list(images.names),
-                              camera_mode=mode, reader_options=reader, extraction_options=extraction,
-                              device=pycolmap.Device.cpu)
+                              camera_mode=_camera_mode(conf), reader_options=_reader_options(conf),
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
 
 
 def match_features(database: str | Path, conf: SfMConfig) -> None:
@@ -224,7 +242,7 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
 
     def options(kind: Any) -> Any:
         opts = kind()
-        opts.num_threads, opts.random_seed, opts.min_model_size = conf.pycolmap_threads, conf.seed, 2
+        opts.num_threads, opts.random_seed, opts.min_model_size = conf.mapping_threads, conf.seed, 2
         return opts
 
     def run(mapping: Callable, opts: Any, folder: str, label: str) -> None:

@@ -13,7 +13,8 @@ MAPPERS = ("incremental", "global")
 
 @dataclass
 class SfMConfig:
-    """Options of the SfM stage. All but ``threads`` are hashed into ``stage.json``."""
+    """Options of the SfM stage. All but ``threads`` and ``deterministic`` (how it runs, not
+    what it makes) are hashed into ``stage.json``."""
 
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model fitted to each camera (SIMPLE_RADIAL, RADIAL, OPENCV, PINHOLE, ...)."""
@@ -41,6 +42,11 @@ class SfMConfig:
     """Random seed of RANSAC and mapping, for repeatable models."""
     threads: int | None = None
     """CPU threads (default: all cores). Not part of the config hash."""
+    deterministic: bool = True
+    """Map on one thread, so the same photos and options give the same model, byte for byte, run
+    after run (feature extraction, matching and undistortion use every thread either way); off:
+    mapping uses every thread, faster on large scenes, but the model and cloud change slightly
+    from run to run."""
 
     def validate(self) -> None:
         """Raise InputError for option values that cannot work."""
@@ -77,7 +83,13 @@ class SfMConfig:
         """``threads`` as pycolmap takes it (-1 = all cores)."""
         return self.threads if self.threads and self.threads > 0 else -1
 
+    @property
+    def mapping_threads(self) -> int:
+        """Threads of the mapper: 1 when ``deterministic``, since its parallel search for the
+        initial pair and its multi-threaded bundle adjustment depend on thread timing."""
+        return 1 if self.deterministic else self.pycolmap_threads
+
 
 def hashed_config(conf: SfMConfig) -> dict:
-    """The part of ``conf`` that identifies the stage's outputs: all but ``threads``."""
-    return {k: v for k, v in to_dict(conf).items() if k != "threads"}
+    """The part of ``conf`` that identifies the stage's outputs: all but ``threads`` and ``deterministic``."""
+    return {k: v for k, v in to_dict(conf).items() if k not in ("threads", "deterministic")}

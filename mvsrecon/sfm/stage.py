@@ -23,14 +23,15 @@ from ..io.images import is_image_file
 from ..stage import Progress, check_stage, emit, write_marker
 from ..utils.isolated import run_isolated
 from ..stage import Steps
-from .colmap import colmap_steps
+from .colmap import IMPORT_TMP, colmap_steps
 from .config import SfMConfig, hashed_config
 from .intake import ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
 
 STAGE = "sfm"
 EXHAUSTIVE_WARN_IMAGES = 300
 """Above this many images exhaustive matching gets slow (n²/2 pairs): the stage warns."""
-_OUTPUTS = ("database.db", "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp", ".dense.tmp")
+_OUTPUTS = ("database.db", IMPORT_TMP, "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp",
+            ".dense.tmp")
 
 
 @dataclass
