@@ -1,24 +1,33 @@
-"""SfM on the real photo sets in ../shared/data: registration, time per step, pose agreement.
+"""SfM on the sample and the real photo sets in ../shared/data: registration, time per step,
+pose agreement, and what the deterministic mapping costs.
 
-    python bench/sfm.py                          # all three scenes, defaults
+    python bench/sfm.py                          # the sample and the three photo sets, defaults
     python bench/sfm.py --scenes temple_sparse_ring --threads 2
     python bench/sfm.py --axe-max-image-size 1600 --out /tmp/bench_sfm
+    python bench/sfm.py --scenes sample,temple_sparse_ring --modes deterministic,fast --repeat 3
 
-For each scene it prints registered / total images, points, mean reprojection error, the
-seconds of every step, and the agreement of the camera poses with the scene's own calibration
+For each run it prints registered / total images, points, mean reprojection error, the
+seconds of every step, the load average before and after, a hash of the kept model
+(``sparse/``), and the agreement of the camera poses with the scene's own calibration
 after a similarity alignment (Umeyama on camera centres): rotation error in degrees and
 centre error as a percentage of the calibration's camera spread (the largest distance of a
-camera centre from their centroid). Only temple_sparse_ring has independent ground truth; fox
-(COLMAP) and socketed_axe (PhotoScan) are another program's solution.
+camera centre from their centroid). The sample (rendered) and temple_sparse_ring have
+independent ground truth; fox (COLMAP) and socketed_axe (PhotoScan) are another program's
+solution. ``--modes`` runs each scene with ``deterministic`` (the default: one mapping thread)
+and/or ``fast`` (``--no-deterministic``), taking turns within each of ``--repeat`` rounds; the
+last table gives the median times per mode and how many different models each mode made.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
+import os
 import platform
 import re
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -27,8 +36,9 @@ import numpy as np
 from mvsrecon.geometry.align import umeyama  # noqa: E402
 from mvsrecon.sfm import SfMConfig, run_sfm
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SCENES = ("temple_sparse_ring", "fox", "socketed_axe")
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+SCENES = ("sample", "temple_sparse_ring", "fox", "socketed_axe")
 
 
 # ----------------------------------------------------------------------------- reference poses
@@ -68,7 +78,17 @@ def axe_poses(folder: Path) -> dict[str, np.ndarray]:
     return poses
 
 
-REFERENCE = {"temple_sparse_ring": temple_poses, "fox": fox_poses, "socketed_axe": axe_poses}
+def sample_poses(folder: Path) -> dict[str, np.ndarray]:
+    """The sample's true cameras (``sparse/``, a COLMAP model)."""
+    return model_poses(folder / "sparse")
+
+
+REFERENCE = {"sample": sample_poses, "temple_sparse_ring": temple_poses, "fox": fox_poses, "socketed_axe": axe_poses}
+
+
+def scene_folder(name: str) -> Path:
+    """``sample`` is the bundled sample scene; the others are photo sets under ../shared/data."""
+    return ROOT / "sample_scenes" / "objects" if name == "sample" else SHARED / name
 
 
 def _center(T: np.ndarray) -> np.ndarray:
@@ -111,13 +131,24 @@ def model_poses(sparse: Path) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------- the bench
 
 
+def model_hash(sparse: Path) -> str:
+    """sha256 (first 12 hex digits) of a model folder's files: equal hashes, byte-identical models."""
+    h = hashlib.sha256()
+    for f in sorted(sparse.iterdir()):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def run_scene(name: str, out: Path, conf) -> dict:
     shutil.rmtree(out, ignore_errors=True)  # time a full run, not a cache hit
+    load = os.getloadavg()[0]
     start = time.perf_counter()
-    summary = run_sfm(conf, SHARED / name / "images", out)
+    summary = run_sfm(conf, scene_folder(name) / "images", out)
     total = time.perf_counter() - start
-    agreement = pose_agreement(model_poses(out / "sparse"), REFERENCE[name](SHARED / name))
-    return {"scene": name, "total_s": total, **dataclasses.asdict(summary), "agreement": agreement}
+    agreement = pose_agreement(model_poses(out / "sparse"), REFERENCE[name](scene_folder(name)))
+    return {"scene": name, "mode": "deterministic" if conf.deterministic else "fast", "total_s": total,
+            **dataclasses.asdict(summary), "agreement": agreement, "model": model_hash(out / "sparse"),
+            "load": (load, os.getloadavg()[0])}
 
 
 def main() -> None:
@@ -127,42 +158,61 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")
     parser.add_argument("--threads", type=int, default=-1)
-    parser.add_argument("--max-image-size", type=int, default=3200, help="SIFT image size (fox, temple)")
+    parser.add_argument("--max-image-size", type=int, default=3200, help="SIFT image size (sample, fox, temple)")
     parser.add_argument("--axe-max-image-size", type=int, default=1600,
                         help="SIFT image size for socketed_axe (5184 x 3456 photos)")
     parser.add_argument("--mapper", default="incremental")
     parser.add_argument("--single-camera", action="store_true", help="one shared camera per scene")
+    parser.add_argument("--modes", default="deterministic",
+                        help="comma-separated: deterministic (one mapping thread, the default) and/or fast")
+    parser.add_argument("--repeat", type=int, default=1, help="rounds; the modes take turns within each")
     parser.add_argument("--out", type=Path, default=None, help="keep the outputs here (default: a temp folder)")
     args = parser.parse_args()
 
-    console = Console(width=200)
+    console = Console(width=220)
     root = args.out or Path(tempfile.mkdtemp(prefix="bench_sfm_"))
+    modes = args.modes.split(",")
     rows = []
     for name in args.scenes.split(","):
-        if not (SHARED / name / "images").is_dir():
-            console.print(f"[yellow]skipping {name}: {SHARED / name} not found[/]")
+        if not (scene_folder(name) / "images").is_dir():
+            console.print(f"[yellow]skipping {name}: {scene_folder(name)} not found[/]")
             continue
         size = args.axe_max_image_size if name == "socketed_axe" else args.max_image_size
-        conf = SfMConfig(max_image_size=size, mapper=args.mapper, single_camera=args.single_camera,
-                         threads=args.threads)
-        console.print(f"[bold]{name}[/] (max_image_size {size}, mapper {args.mapper})")
-        rows.append(run_scene(name, root / name, conf))
+        for r in range(args.repeat):
+            for mode in modes:
+                conf = SfMConfig(max_image_size=size, mapper=args.mapper, single_camera=args.single_camera,
+                                 threads=args.threads, deterministic=mode == "deterministic")
+                console.print(f"[bold]{name}[/] round {r + 1} {mode} (max_image_size {size}, mapper {args.mapper})")
+                rows.append(run_scene(name, root / name / f"{mode}{r}", conf))
 
-    table = Table(title=f"SfM bench: pycolmap on {platform.node()} ({platform.processor() or platform.machine()}), "
-                        f"threads {args.threads}")
+    table = Table(title=f"SfM bench: pycolmap on {platform.node()} ({platform.processor() or platform.machine()}, "
+                        f"{os.cpu_count()} cores), threads {args.threads}")
     steps = ["checking images", "extracting features", "matching", f"mapping ({args.mapper})", "undistorting"]
-    for col in ["scene", "registered", "points", "reproj px", *[s.split(" (")[0] + " s" for s in steps],
-                "total s", "rot med/max °", "centre med/max %"]:
+    for col in ["scene", "mode", "registered", "points", "reproj px", *[s.split(" (")[0] + " s" for s in steps],
+                "total s", "load", "model", "rot med/max °", "centre med/max %"]:
         table.add_column(col, justify="right")
     for r in rows:
         times = dict(r["times"])
         a = r["agreement"]
-        table.add_row(r["scene"], f"{r['registered']}/{r['images']}", str(r["points"]),
+        table.add_row(r["scene"], r["mode"], f"{r['registered']}/{r['images']}", str(r["points"]),
                       f"{r['mean_reprojection_error']:.2f}", *[f"{times.get(s, 0):.1f}" for s in steps],
-                      f"{r['total_s']:.1f}",
+                      f"{r['total_s']:.1f}", f"{r['load'][0]:.1f}-{r['load'][1]:.1f}", r["model"],
                       f"{a['rot_median_deg']:.2f}/{a['rot_max_deg']:.2f}" if a else "-",
                       f"{a['centre_median_pct']:.2f}/{a['centre_max_pct']:.2f}" if a else "-")
     console.print(table)
+
+    summary = Table(title="per scene and mode: medians over the rounds")
+    for col in ["scene", "mode", "runs", "mapping s", "total s", "different models"]:
+        summary.add_column(col, justify="right")
+    for name in dict.fromkeys(r["scene"] for r in rows):
+        for mode in modes:
+            mine = [r for r in rows if r["scene"] == name and r["mode"] == mode]
+            if mine:
+                mapping = [dict(r["times"])[steps[3]] for r in mine]
+                summary.add_row(name, mode, str(len(mine)), f"{statistics.median(mapping):.2f}",
+                                f"{statistics.median(r['total_s'] for r in mine):.2f}",
+                                str(len({r["model"] for r in mine})))
+    console.print(summary)
     for r in rows:
         if r["unregistered_names"]:
             console.print(f"{r['scene']}: not registered: {', '.join(r['unregistered_names'])}")
