@@ -82,6 +82,15 @@ class Run:
         return self.proc.returncode
 
 
+def on_disk(out: Path) -> str:
+    """What a kill left in ``out``: the SfM stage's files in progress, depth views and cloud done."""
+    names = [n for n in ("database.db", ".database.import.db", ".mapping", ".sparse.tmp", ".dense.tmp", "sparse", "dense")
+             if (out / n).exists()]
+    views = len(list((out / "dense" / "views").glob("*.json")))
+    return ", ".join(names + [f"{views} depth view records"] * bool(views) + ["fusion/fused.ply"] *
+                     (out / "fusion" / "fused.ply").exists()) or "nothing"
+
+
 def descendants(pid: int) -> list[int]:
     """Every process below ``pid`` (from /proc)."""
     children: dict[int, list[int]] = {}
@@ -124,13 +133,16 @@ def test_kill_9_at_eight_moments_across_the_stages_then_resume_gives_the_same_cl
         time.sleep(max(0.0, begin_at + fraction * (b - a) - (time.monotonic() - run.start)))
         assert run.proc.poll() is None, f"the run ended before the kill in {segment}"
         when = run.kill()
-        fell_in = [line for t, line in run.lines if t <= when and re.search(r"(sfm|prepare|depth|fusion): ", line)]
+        fell_in = [re.sub(r"^\[[\d:]+\] ", "", line) for t, line in run.lines
+                   if t <= when and re.search(r"(sfm|prepare|depth|fusion): ", line)]
+        left = on_disk(out)
         rerun = Run(images, out)
         assert rerun.finish() == 0, "\n".join(l for _, l in rerun.lines)[-3000:]
         got = data_digests(out)
         report.append((k + 1, f"{when:.2f}", segment, fraction, fell_in[-1] if fell_in else "(before any stage)",
-                       got["fused.ply"] == expected["fused.ply"]))
-        print("kill %d at %s s (aimed: %s at %.2f of it), last line before it: %s; cloud identical: %s" % report[-1])
+                       left, got["fused.ply"] == expected["fused.ply"]))
+        print("kill %d at %s s (aimed: %s at %.2f of it), last line before it: %s; left on disk: %s; "
+              "resumed cloud identical: %s" % report[-1])
         assert got == expected, sorted(set(got) ^ set(expected) | {k for k in expected if got.get(k) != expected[k]})
         assert database_rows(out / "database.db") == database_rows(tmp_path / "ref" / "database.db")
     assert len(report) == 8

@@ -81,6 +81,16 @@ def test_photos_are_imported_in_name_order_and_a_database_of_other_photos_is_reb
     assert not (tmp_path / ".database.import.db").exists()
 
 
+def test_a_photo_colmap_cannot_read_is_named(photos, tmp_path):
+    from mvsrecon.errors import SfMError
+
+    images = collect_images(photos, tmp_path)
+    images.names.insert(1, "0000b.png")  # in the list, not on disk: COLMAP's reader fails on it
+    with pytest.raises(SfMError, match=r"could not read 1 photo\(s\): 0000b.png"):
+        extract_features(tmp_path / "database.db", images, SfMConfig(threads=2))
+    assert not (tmp_path / "database.db").exists()
+
+
 def test_sfm_twice_gives_the_same_model(photos, tmp_path):
     runs = [tmp_path / "a", tmp_path / "b"]
     for out in runs:  # two threads: extraction, matching and undistortion run in parallel

@@ -129,7 +129,7 @@ def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> No
     missing = sorted(set(images.names) - set(imported_names(tmp)))
     if missing:
         raise SfMError(f"COLMAP could not read {len(missing)} photo(s): {name_list(missing)}",
-                       database.parent / "logs", "the COLMAP log in this folder says why; remove those photos")
+                       database.parent / "logs", "the COLMAP log in this folder says why; remove those photos or convert them to JPEG or PNG")
     tmp.rename(database)
 
 
