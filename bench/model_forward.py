@@ -74,19 +74,22 @@ _TIMM_SHIM = {  # stand-ins for the official code's optional imports (only these
     "torchvision/utils.py": "",
     "omegaconf.py": "OmegaConf = None\n",
 }
+_YAML_SHIM = {"yaml.py": ""}  # imported by the official utils, never called by the network
 
 
 def _official_model(variant: str, ref_dir: str):
     """The official network from a checkout of github.com/ewrfcas/MVSFormer (import shims in a temp dir)."""
+    import importlib  # noqa: PLC0415
+    import importlib.util  # noqa: PLC0415
     import tempfile  # noqa: PLC0415
     shim = tempfile.mkdtemp(prefix="mvsformer_shim_")
-    for rel, text in _TIMM_SHIM.items():
+    shims = {**_TIMM_SHIM, **(_YAML_SHIM if importlib.util.find_spec("yaml") is None else {})}
+    for rel, text in shims.items():
         path = os.path.join(shim, rel)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "w") as f:
             f.write(text)
     sys.path[:0] = [shim, ref_dir]
-    import importlib  # noqa: PLC0415
     mm = importlib.import_module("models.mvsformer_model")
     from mvsrecon.model import get_variant  # noqa: PLC0415
     cfg = get_variant(variant)
@@ -100,10 +103,28 @@ def _official_model(variant: str, ref_dir: str):
     return (mm.TwinMVSNet if cfg.vit == "twins" else mm.DINOMVSNet)(args).eval()
 
 
+def _reset_peak() -> bool:
+    """Reset this process's VmHWM to its current resident size (Linux >= 4.0); False where refused."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def child(args) -> None:
-    """One configuration: build, (warm up), time ``--repeats`` forwards, print one JSON line."""
+    """One configuration: build, prime, (warm up), time ``--repeats`` forwards, print one JSON line.
+
+    The prime is one forward at 64x64 with one source, so that library code and one-time
+    buffers (oneDNN, cuDNN and cuBLAS handles) are in place before the measured forwards;
+    ``forward_mb`` is then the peak above what the process held before them (VmHWM reset
+    through /proc/self/clear_refs on the CPU, the allocator's peak on CUDA): what the memory
+    planner predicts.
+    """
     import torch  # noqa: PLC0415
 
+    from mvsrecon.depth.memory import free_memory, predict_peak  # noqa: PLC0415
     from mvsrecon.model import build_mvsformer, make_proj  # noqa: PLC0415
 
     torch.set_num_threads(args.threads)
@@ -111,31 +132,37 @@ def child(args) -> None:
     if dev.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
     H, W = args.height, args.width
-    S = args.num_sources
+    S = args.num_src
     torch.manual_seed(0)
+    free_mb = free_memory(dev) / 2 ** 20  # before the model: what --fit-memory free means
     if args.policy == "official-code":
         model = _official_model(args.variant, args.official_ref).to(dev)
     else:
         model = build_mvsformer(args.variant).to(dev)
-    K, poses = _scene(S, H, W)
-    projs = [make_proj(K, T, device=dev) for T in poses]
+    amp_dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.precision]
     gen = torch.Generator().manual_seed(1)
-    base_images = [torch.randn(1, 3, H, W, generator=gen) for _ in range(2)]
-    base_mb = status_mb("VmHWM")
+
+    def inputs(h: int, w: int, n: int):
+        K, poses = _scene(n, h, w)
+        return [torch.randn(1, 3, h, w, generator=gen) for _ in range(2)], [make_proj(K, T, device=dev) for T in poses]
 
     class LazySources:
         """Sources made on access (as a loader reading from disk would), none held between accesses."""
 
+        def __init__(self, images, projs):
+            self.images, self.projs = images, projs
+
         def __len__(self):
-            return S
+            return len(self.projs) - 1
 
         def __getitem__(self, i):
-            return base_images[1].roll(i * 7, dims=-1).to(dev), projs[i + 1]
+            return self.images[1].roll(i * 7, dims=-1).to(dev), self.projs[i + 1]
 
-    def forward():
+    def forward(images, projs):
+        n = len(projs) - 1
         with torch.inference_mode():
             if args.policy in ("official-call", "official-code"):
-                imgs = torch.stack([base_images[0]] + [base_images[1].roll(i * 7, dims=-1) for i in range(S)],
+                imgs = torch.stack([images[0]] + [images[1].roll(i * 7, dims=-1) for i in range(n)],
                                    dim=1).to(dev)  # 1,V,3,H,W
                 proj = {}
                 for s in range(1, 5):
@@ -143,86 +170,121 @@ def child(args) -> None:
                     p[:, :, 1, :2, :] *= 2.0 ** (s - 4)
                     proj[f"stage{s}"] = p
                 dv = torch.linspace(1.0, 2.2, 192, device=dev).unsqueeze(0)
-                kw = {} if args.policy == "official-code" else {"autocast_dtype": args.amp_dtype}
-                out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], **kw)
+                if args.policy == "official-code":
+                    with torch.autocast(dev.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+                        out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0])
+                else:
+                    out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], autocast_dtype=amp_dtype)
             else:
-                out = model.infer(base_images[0].to(dev), projs[0], LazySources(), 1.0, 2.2,
-                                  source_features=args.policy, autocast_dtype=args.amp_dtype)
+                out = model.infer(images[0].to(dev), projs[0], LazySources(images, projs), 1.0, 2.2,
+                                  source_features=args.policy, autocast_dtype=amp_dtype)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             return out
 
+    forward(*inputs(64, 64, 1))  # the prime (its outputs are dropped at once)
+    images, projs = inputs(H, W, S)
+    base_mb = status_mb("VmHWM")
+    hwm_reset = _reset_peak()
+    rss0 = status_mb("VmRSS")
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats(dev)
+        alloc0 = torch.cuda.memory_allocated(dev)
     times, cpu = [], []
     for r in range(args.warmup + args.repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        out = forward()
+        out = forward(images, projs)
         if r >= args.warmup:
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
         del out
-    res = dict(variant=args.variant, H=H, W=W, sources=S, policy=args.policy, threads=args.threads,
-               device=args.device, seconds=min(times), seconds_all=times, cpu_seconds=min(cpu), peak_mb=status_mb("VmHWM"),
-               baseline_mb=base_mb)
+    res = dict(variant=args.variant, H=H, W=W, sources=S, policy=args.policy, precision=args.precision,
+               threads=args.threads, device=args.device, device_name=_device_name(args.device),
+               seconds=min(times), seconds_all=times, cpu_seconds=min(cpu), peak_mb=status_mb("VmHWM"),
+               baseline_mb=base_mb, free_mb=free_mb)
     if dev.type == "cuda":
-        res["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
+        res["cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2 ** 20
+        res["forward_mb"] = (torch.cuda.max_memory_allocated(dev) - alloc0) / 2 ** 20
+        res["cuda_reserved_mb"] = torch.cuda.max_memory_reserved(dev) / 2 ** 20
+    elif hwm_reset:
+        res["forward_mb"] = status_mb("VmHWM") - rss0
+    if args.policy in ("recompute", "cache"):
+        res["predicted_mb"] = predict_peak(args.variant, H, W, S, args.policy, dev.type) / 2 ** 20
     emit(res)
 
 
-def run_config(args, variant, H, W, S, policy) -> dict:
+def _device_name(device: str) -> str:
+    import torch  # noqa: PLC0415
+    if device.startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    return _cpu_model()
+
+
+def run_config(args, variant, H, W, S, policy, precision="fp32") -> dict:
     cmd = [os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
            "--width", str(W), "--num-src", str(S), "--policy", policy, "--threads", str(args.threads),
            "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup),
-           "--official-ref", args.official_ref]
-    if args.amp:
-        cmd += ["--amp", args.amp]
+           "--official-ref", args.official_ref, "--precision", precision]
     r = run_child(cmd, env={"OMP_WAIT_POLICY": args.omp_wait_policy} if args.omp_wait_policy else None)
-    return r if "error" not in r else dict(variant=variant, H=H, W=W, sources=S, policy=policy, error=r["error"])
+    return r if "error" not in r else dict(variant=variant, H=H, W=W, sources=S, policy=policy, precision=precision,
+                                           error=r["error"])
 
 
 def _row(r: dict) -> str:
+    head = f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | {r['precision']} |"
     if "error" in r:
-        return f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | error: {r['error']} | | | |"
+        return head + f" error: {r['error']} | | | | | |"
     extra = f" (GPU {r['cuda_peak_mb']:.0f})" if "cuda_peak_mb" in r else ""
-    return (f"| {r['variant']} | {r['H']}x{r['W']} | {r['sources']} | {r['policy']} | {r['seconds']:.2f} | "
-            f"{r['cpu_seconds']:.2f} | {r['peak_mb']:.0f}{extra} | {r['baseline_mb']:.0f} |")
+    fwd = f"{r['forward_mb']:.0f}" if "forward_mb" in r else ""
+    pred = f"{r['predicted_mb']:.0f}" if "predicted_mb" in r else ""
+    return (head + f" {r['seconds']:.3f} | {r['cpu_seconds']:.2f} | {r['peak_mb']:.0f}{extra} | "
+            f"{r['baseline_mb']:.0f} | {fwd} | {pred} | {r['device_name']} |")
 
 
 def machine_line(args) -> str:
     import torch  # noqa: PLC0415
     dev = args.device
     if dev.startswith("cuda") and torch.cuda.is_available():
-        dev += f" ({torch.cuda.get_device_name(0)})"
+        dev += f" ({torch.cuda.get_device_name(torch.device(dev))})"
     return (f"machine: {_cpu_model()}, {os.cpu_count()} cores visible, {args.threads} torch threads, "
             f"torch {torch.__version__}, python {platform.python_version()}, device {dev}, "
             f"OMP_WAIT_POLICY={args.omp_wait_policy or os.environ.get('OMP_WAIT_POLICY', '(unset)')}, "
             f"warmup {args.warmup}, repeats {args.repeats}")
 
 
-def fit_memory(args, variant: str, policy: str, S: int) -> None:
-    """Largest 4:5 size (multiples of 64) whose peak stays under ``--fit-memory`` GiB.
+def _metric(r: dict) -> float:
+    """The memory a run needed from its device: the allocator's reserved peak on CUDA, VmHWM on the CPU."""
+    return r["cuda_reserved_mb"] if "cuda_reserved_mb" in r else r["peak_mb"]
+
+
+def fit_memory(args, variant: str, policy: str, S: int, precision: str) -> None:
+    """Largest 4:5 size (multiples of 64) whose peak stays under ``--fit-memory`` (GiB, or ``free``:
+    the device's free memory when the first run started).
 
     Peak memory is affine in the pixel count at a fixed number of views (every buffer is
     per-pixel or bounded: attention and correlation run in chunks), so two measured sizes
     give the line. With ``--fit-verify`` the predicted size is then run (stepping down until
     it fits); that needs a machine with that much memory and, on CPU, a long time.
     """
-    budget = args.fit_memory * 1024.0
-    pts = [run_config(args, variant, h, w, S, policy) for h, w in ((512, 640), (768, 960))]
+    pts = [run_config(args, variant, h, w, S, policy, precision) for h, w in args.fit_sizes]
     for r in pts:
         print(_row(r), flush=True)
     if any("error" in r for r in pts):
         return
-    (p0, m0), (p1, m1) = [(r["H"] * r["W"], r["peak_mb"]) for r in pts]
+    budget = pts[0]["free_mb"] if args.fit_memory == "free" else float(args.fit_memory) * 1024.0
+    (p0, m0), (p1, m1) = [(r["H"] * r["W"], _metric(r)) for r in pts]
     slope = (m1 - m0) / (p1 - p0)
     k = int(math.sqrt((p0 + (budget - m0) / slope) / (64 * 80)))  # H = 64k, W = 80k
     print(f"fit: peak ~ {m0 - slope * p0:.0f} MB + {slope * 2 ** 20:.0f} B/pixel -> predicted largest 4:5 size "
-          f"under {args.fit_memory} GiB: {64 * k}x{80 * k} ({m0 + slope * (5120 * k * k - p0):.0f} MB)", flush=True)
+          f"under {budget:.0f} MB: {64 * k}x{80 * k} ({m0 + slope * (5120 * k * k - p0):.0f} MB)", flush=True)
     while args.fit_verify and k > 0:
         h, w = 64 * k, 80 * k
-        r = run_config(args, variant, h, w, S, policy)
-        print(_row(r) + f"  predicted {m0 + slope * (h * w - p0):.0f} MB", flush=True)
-        if "error" not in r and r["peak_mb"] <= budget:
-            print(f"largest 4:5 size under {args.fit_memory} GiB for {variant} ({S} sources, {policy}): {h}x{w}")
+        r = run_config(args, variant, h, w, S, policy, precision)
+        print(_row(r) + f"  fit {m0 + slope * (h * w - p0):.0f} MB", flush=True)
+        if "error" not in r and _metric(r) <= budget:
+            print(f"largest 4:5 size under {budget:.0f} MB for {variant} ({S} sources, {policy}, {precision}): "
+                  f"{h}x{w} on {r['device_name']}", flush=True)
             return
         k -= 1
 
@@ -234,13 +296,17 @@ def main() -> None:
     ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20], help="numbers of source views")
     ap.add_argument("--policies", nargs="+", default=["recompute"],
                     help="source-feature policies: recompute, hybrid, cache, official-call, official-code")
+    ap.add_argument("--precisions", nargs="+", default=["fp32"], choices=["fp32", "bf16", "fp16"],
+                    help="arithmetic of the runs (bf16 / fp16: autocast)")
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads in each run")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (TF32 is switched off)")
-    ap.add_argument("--amp", default=None, choices=["bfloat16", "float16"], help="autocast dtype (default float32)")
     ap.add_argument("--repeats", type=int, default=1, help="timed forwards per run (the fastest is shown)")
     ap.add_argument("--warmup", type=int, default=1, help="untimed forwards first (oneDNN primitive creation)")
-    ap.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
-                    help="find the largest 4:5 size whose peak fits in GIB (uses the first --sources and --policies)")
+    ap.add_argument("--fit-memory", default=None, metavar="GIB",
+                    help="find the largest 4:5 size whose peak fits in GIB, or in the device's free memory with "
+                         "'free' (uses the first --sources, --policies and --precisions)")
+    ap.add_argument("--fit-sizes", nargs=2, default=["512x640", "768x960"], metavar="HxW",
+                    help="the two sizes --fit-memory measures")
     ap.add_argument("--fit-verify", action="store_true", help="with --fit-memory: also run the predicted size")
     ap.add_argument("--omp-wait-policy", default="PASSIVE",
                     help="OMP_WAIT_POLICY of the runs: PASSIVE keeps a shared machine's numbers stable, ACTIVE "
@@ -254,27 +320,31 @@ def main() -> None:
     ap.add_argument("--width", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--num-src", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--policy", help=argparse.SUPPRESS)
+    ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        import torch  # noqa: PLC0415
-        args.amp_dtype = getattr(torch, args.amp) if args.amp else None
         child(args)
         return
+    args.fit_sizes = [tuple(int(x) for x in size.lower().split("x")) for size in args.fit_sizes]
     print(machine_line(args))
-    print("peak = VmHWM of a fresh process per row (baseline: after building the model, before the first forward); "
+    print("peak = VmHWM of a fresh process per row (baseline: after building the model and one 64x64 forward); "
+          "forward = the peak above what the process held before the measured forwards (CPU: VmHWM reset, "
+          "CUDA: allocator peak); predicted = the memory planner's prediction of forward; "
           f"load average at start: {os.getloadavg()[0]:.1f}")
-    print("| variant | size | sources | policy | s / forward | CPU s | peak MB | baseline MB |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| variant | size | sources | policy | precision | s / forward | CPU s | peak MB | baseline MB | "
+          "forward MB | predicted MB | device |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     if args.fit_memory:
         for v in args.variants:
-            fit_memory(args, v, args.policies[0], args.sources[0])
+            fit_memory(args, v, args.policies[0], args.sources[0], args.precisions[0])
         return
     for v in args.variants:
         for size in args.sizes:
             H, W = (int(x) for x in size.lower().split("x"))
             for policy in args.policies:
-                for S in args.sources:
-                    print(_row(run_config(args, v, H, W, S, policy)), flush=True)
+                for precision in args.precisions:
+                    for S in args.sources:
+                        print(_row(run_config(args, v, H, W, S, policy, precision)), flush=True)
 
 
 if __name__ == "__main__":

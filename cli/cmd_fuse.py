@@ -37,7 +37,7 @@ def summary_table(s, out: Path) -> Table:
 
 
 @app.command("fuse")
-@with_config_options(FusionConfig, InferOptions, exclude=("shard", "weights", "autocast"))
+@with_config_options(FusionConfig, InferOptions, exclude=("shard", "weights", "precision"))
 def fuse_cmd(
     workspace: Path = typer.Argument(..., metavar="WORKSPACE", help="Depth workspace (the folder the depth stage wrote)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output PLY (default WORKSPACE/fusion/fused.ply); "

@@ -21,7 +21,7 @@ COMMANDS = {
     "infer": (DepthConfig, PrepareConfig, InferOptions),
     "fuse": (FusionConfig, InferOptions),
 }
-NOT_OPTIONS = {"fuse": {"shard", "weights", "autocast"}}
+NOT_OPTIONS = {"fuse": {"shard", "weights", "precision"}}
 
 
 def _default(f):

@@ -6,7 +6,8 @@ sha256 first), run the official call signature with ``tmps`` and with ``alt_tmps
 every output and intermediate the file holds with the README's tolerances. Cases differ in
 size, view count, range, poses and weight seed; nothing here assumes the ones we have.
 
-``MVSRECON_TEST_DEVICE=cuda`` runs the same comparison on the GPU (float32, TF32 off).
+``MVSRECON_TEST_DEVICE=cuda`` runs the same comparison on the GPU (float32, TF32 off). The reduced
+precisions (bf16, fp16 autocast) are held to their own depth-error bounds against the fp32 outputs.
 """
 from __future__ import annotations
 
@@ -161,3 +162,43 @@ def test_parity_catches_a_wrong_layer(monkeypatch):
     monkeypatch.setattr(cv.VisibilityNet, "__init__", broken)
     failures = run_case(CASES[0])
     assert failures, "a wrong BatchNorm eps went unnoticed"
+
+
+PRECISION_TOLERANCE = {
+    # precision: (median, 99th percentile, share of pixels above 1 %) of |depth - fp32| / fp32 (bench/README.md)
+    "bf16": (5e-3, 6e-2, 0.25),
+    "fp16": (1e-3, 1e-2, 5e-3),
+}
+
+
+def depth_error(got: np.ndarray, ref: np.ndarray) -> tuple[float, float, float]:
+    """(median, 99th percentile, share above 1 %) of the relative depth error of ``got`` against ``ref``."""
+    rel = np.abs(got.astype(np.float64) - ref) / np.abs(ref)
+    return float(np.median(rel)), float(np.quantile(rel, 0.99)), float((rel > 0.01).mean())
+
+
+@pytest.mark.skipif(not CASES, reason=f"no parity cases in {PARITY_DIR}")
+@pytest.mark.parametrize("precision", sorted(PRECISION_TOLERANCE))
+@pytest.mark.parametrize("path", CASES, ids=lambda p: p.name)
+def test_reduced_precision_depth_within_its_tolerance(path: Path, precision: str):
+    """Autocast (the feature networks and the U-Nets; softmax and regression stay fp32) against the
+    official fp32 depth, with the bounds that bench/README.md states for each precision."""
+    from mvsrecon.depth.mvsformer import PRECISIONS
+
+    torch.set_num_threads(2)
+    mw = _make_weights()
+    z = np.load(path)
+    variant = json.loads(str(z["meta_json"]))["variant"]
+    model = build_mvsformer(variant)
+    load_official_state_dict(model, mw.make_state_dict(str(PARITY_DIR / f"mvsformer_{variant}_manifest.json"),
+                                                       int(z["weight_seed"])))
+    dev = _device()
+    model.eval().to(dev)
+    proj = {f"stage{s}": torch.from_numpy(z[f"proj_matrices/stage{s}"]).to(dev) for s in range(1, 5)}
+    with torch.no_grad():
+        out = model(torch.from_numpy(z["imgs"]).to(dev), proj, torch.from_numpy(z["depth_values"]).to(dev),
+                    tmp=z["tmps"].tolist(), autocast_dtype=PRECISIONS[precision])
+    assert out["refined_depth"].dtype == torch.float32
+    got = depth_error(out["refined_depth"].cpu().numpy(), z["refined_depth"])
+    bound = PRECISION_TOLERANCE[precision]
+    assert all(g <= b for g, b in zip(got, bound)), f"{precision} on {dev}: median, p99, >1 % = {got}, bound {bound}"

@@ -28,11 +28,11 @@ def resolve_estimator(name: str = "auto", *, home: str | Path | None = None) -> 
 
 def make_estimator(name: str = "auto", *, device: str = "auto", home: str | Path | None = None,
                    weights: str | Path | None = None, temperatures: tuple[float, ...] | None = None,
-                   autocast: str | None = None) -> DepthEstimator:
+                   precision: str = "auto") -> DepthEstimator:
     """Build the estimator ``name`` (see :func:`resolve_estimator`) ready to run on ``device``.
 
     ``weights`` loads a specific checkpoint instead of the installed one, ``temperatures`` replace
-    the variant's (MVSFormer only).
+    the variant's and ``precision`` sets its arithmetic (MVSFormer only).
     """
     name = resolve_estimator(name, home=home)
     if name == "planesweep":
@@ -48,4 +48,4 @@ def make_estimator(name: str = "auto", *, device: str = "auto", home: str | Path
     model = load_mvsformer(name, path=weights, home=home, device=dev)
     path = Path(weights) if weights else installed_weights(name, home)
     return MVSFormerEstimator(model, name, weights_sha256=sha256_file(path), device=dev,
-                              temperatures=temperatures, autocast=autocast)
+                              temperatures=temperatures, precision=precision)

@@ -9,7 +9,10 @@ view is settled, the COLMAP ``stereo/`` export and the stage marker. Views are i
 """
 from __future__ import annotations
 
+import ctypes
 import json
+import queue
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -86,15 +89,20 @@ def scale_scene(scene: Scene, max_size: int | None) -> Scene:
 
 class ImageCache:
     """Loads view images on demand, resized to the stage's sizes, keeping at most ``capacity``
-    (memory bounded whatever the number of views)."""
+    (memory bounded whatever the number of views). Safe to share between threads."""
 
     def __init__(self, scene: Scene, capacity: int = 24):
         self.scene = scene
         self.capacity = max(1, capacity)
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
 
     def image(self, index: int) -> np.ndarray:
         """(H,W,3) uint8 RGB of view ``index`` at its scene size."""
+        with self._lock:
+            return self._image(index)
+
+    def _image(self, index: int) -> np.ndarray:
         if index in self._cache:
             self._cache.move_to_end(index)
             return self._cache[index]
@@ -207,19 +215,129 @@ class ViewExecutor(Protocol):
         ...
 
 
+class _Failed:
+    """An exception raised in a pipeline thread, carried to the caller's thread."""
+
+    def __init__(self, error: BaseException):
+        self.error = error
+
+
+class _Cancelled(BaseException):
+    """Raised inside the estimate thread to stop it between two Python steps."""
+
+
+_END = object()
+
+
+def _put(q: queue.Queue, item: Any, stop: threading.Event) -> bool:
+    """Put ``item`` into ``q``, waiting for room until ``stop`` is set; False when stopped."""
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.05)
+            return True
+        except queue.Full:
+            pass
+    return False
+
+
+def _get(q: queue.Queue, stop: threading.Event) -> Any:
+    """The next item of ``q``, or ``_END`` once ``stop`` is set."""
+    while not stop.is_set():
+        try:
+            return q.get(timeout=0.05)
+        except queue.Empty:
+            pass
+    return _END
+
+
 class LocalExecutor:
-    """The views one after the other in this process, with ``estimator``."""
+    """The views one after the other in this process, with ``estimator``, as a three-step pipeline.
+
+    A loader thread reads and decodes the images of up to ``prefetch`` views ahead (and runs the
+    estimator's optional ``prefetch(ref, sources) -> (ref, sources)``, e.g. resizing and pinning
+    them, off the estimate's path); an estimate thread runs the views in order; the caller writes
+    each outcome while the next view is estimated. At most one finished view waits to be written,
+    so memory stays bounded. When the caller stops iterating or anything raises, both threads
+    stop (the estimate thread between two Python steps of the view it is on) and the error
+    reaches the caller.
+    """
+
+    def __init__(self, prefetch: int = 1):
+        self.prefetch = max(1, prefetch)
 
     def run(self, estimator: DepthEstimator, tasks: Sequence[ViewTask], images: ImageCache) -> Iterator[ViewOutcome]:
-        for task in tasks:
-            t0 = time.perf_counter()
+        stop = threading.Event()
+        ahead = threading.Semaphore(self.prefetch)  # views loaded and not yet taken by the estimate thread
+        loaded: queue.Queue = queue.Queue()  # (task, ref, sources) | (task, EstimationError) | _Failed | _END
+        done: queue.Queue = queue.Queue(maxsize=1)  # ViewOutcome | _Failed | _END
+        stage_inputs = getattr(estimator, "prefetch", None)
+        guard, running = threading.Lock(), [False]  # running: the estimate thread is inside a view
+
+        def load() -> None:
             try:
-                result = estimator.estimate(images.view_data(task.index), LazySources(images, task.sources),
-                                            task.depth_range)
-            except EstimationError as e:
-                yield ViewOutcome(task, error=e.message, seconds=time.perf_counter() - t0)
-                continue
-            yield ViewOutcome(task, result, seconds=time.perf_counter() - t0)
+                for task in tasks:
+                    while not ahead.acquire(timeout=0.05):
+                        if stop.is_set():
+                            return
+                    try:
+                        ref = images.view_data(task.index)
+                        sources: Sequence[ViewData] = [images.view_data(s) for s in task.sources]
+                        if stage_inputs is not None:
+                            ref, sources = stage_inputs(ref, sources)
+                        loaded.put((task, ref, sources))
+                    except EstimationError as e:
+                        loaded.put((task, e))
+                    ref = sources = None  # the queue holds them now
+                loaded.put(_END)
+            except BaseException as e:  # noqa: BLE001 - carried to the caller's thread
+                loaded.put(_Failed(e))
+
+        def estimate() -> None:
+            try:
+                while (item := _get(loaded, stop)) is not _END:
+                    ahead.release()
+                    if isinstance(item, _Failed):
+                        _put(done, item, stop)
+                        return
+                    task, t0 = item[0], time.perf_counter()
+                    try:
+                        if isinstance(item[1], EstimationError):
+                            raise item[1]
+                        with guard:
+                            running[0] = True
+                        outcome = ViewOutcome(task, estimator.estimate(item[1], item[2], task.depth_range))
+                    except EstimationError as e:
+                        outcome = ViewOutcome(task, error=e.message)
+                    finally:
+                        with guard:
+                            running[0] = False
+                    outcome.seconds = time.perf_counter() - t0
+                    del item
+                    if not _put(done, outcome, stop):
+                        return
+                _put(done, _END, stop)
+            except _Cancelled:
+                pass
+            except BaseException as e:  # noqa: BLE001 - carried to the caller's thread
+                _put(done, _Failed(e), stop)
+
+        threads = [threading.Thread(target=load, name="mvsrecon-depth-load", daemon=True),
+                   threading.Thread(target=estimate, name="mvsrecon-depth-estimate", daemon=True)]
+        for t in threads:
+            t.start()
+        try:
+            while (item := done.get()) is not _END:
+                if isinstance(item, _Failed):
+                    raise item.error
+                yield item
+        finally:
+            stop.set()
+            with guard:  # mid-view (the caller stopped, or Ctrl-C): interrupt it between two Python steps
+                if running[0]:
+                    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(threads[1].ident),
+                                                               ctypes.py_object(_Cancelled))
+            for t in threads:
+                t.join(timeout=30)
 
 
 # ----------------------------------------------------------------------------- the stage

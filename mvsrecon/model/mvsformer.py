@@ -31,6 +31,7 @@ inputs that it accepts are not padded and agree with it.
 from __future__ import annotations
 
 import contextlib
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -67,12 +68,13 @@ class CascadeStage(nn.Module):
 
     def forward(self, volume: torch.Tensor, hypotheses: torch.Tensor, temperature: float) -> dict[str, torch.Tensor]:
         logits = self.regularizer(volume).float()  # B,G,D,H,W -> B,D,H,W
-        probability = F.softmax(logits, dim=1)  # B,D,H,W
-        if self.training:
-            index = logits.detach().argmax(dim=1, keepdim=True)  # B,1,H,W
-            depth = torch.gather(hypotheses, 1, index).squeeze(1)  # B,H,W
-        else:
-            depth = regress_depth(logits, hypotheses, temperature)  # B,H,W
+        with torch.autocast(logits.device.type, enabled=False):  # softmax over D and regression in fp32
+            probability = F.softmax(logits, dim=1)  # B,D,H,W
+            if self.training:
+                index = logits.detach().argmax(dim=1, keepdim=True)  # B,1,H,W
+                depth = torch.gather(hypotheses, 1, index).squeeze(1)  # B,H,W
+            else:
+                depth = regress_depth(logits, hypotheses, temperature)  # B,H,W
         return {
             "depth": depth,  # B,H,W
             "prob_volume": probability,  # B,D,H,W
@@ -96,9 +98,17 @@ def normalize_image(image: np.ndarray | torch.Tensor, device=None) -> torch.Tens
     if isinstance(image, np.ndarray) and not (image.flags.writeable and image.flags.c_contiguous):
         image = np.array(image, copy=True)  # torch refuses read-only arrays (e.g. memory-mapped images)
     t = torch.as_tensor(image, device=device).permute(2, 0, 1).float() / 255.0  # 3,H,W
-    mean = torch.tensor(IMAGENET_MEAN, device=t.device).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=t.device).view(3, 1, 1)
+    mean, std = _imagenet_stats(t.device)  # 3,1,1 ; 3,1,1
     return ((t - mean) / std).unsqueeze(0)  # 1,3,H,W
+
+
+@functools.lru_cache(maxsize=None)
+def _imagenet_stats(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, std) as (3,1,1) float32 on ``device``, made once per device: on a GPU a copy from the
+    host waits for the queued work, so one per image would stall the stream."""
+    with torch.inference_mode(False):  # plain tensors, usable outside inference mode too
+        return (torch.tensor(IMAGENET_MEAN, device=device).view(3, 1, 1),
+                torch.tensor(IMAGENET_STD, device=device).view(3, 1, 1))
 
 
 def make_proj(K: np.ndarray | torch.Tensor, T: np.ndarray | torch.Tensor, device=None) -> torch.Tensor:

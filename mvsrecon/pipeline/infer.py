@@ -97,7 +97,7 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
         scene, prepared = load_scene_for_depth(workspace, prepare or PrepareConfig(num_src=conf.num_src), progress,
                                                cache=out / "prepare", overwrite=overwrite)
         estimator = make_estimator(conf.estimator, device=options.device, weights=options.weights,
-                                   autocast=options.autocast)
+                                   precision=options.precision)
         depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard, progress=progress)
         return InferSummary(prepared, depth)
     finally:

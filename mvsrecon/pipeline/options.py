@@ -19,8 +19,9 @@ class InferOptions:
     """i/n: process every n-th view starting at i (n jobs sharing one output folder)."""
     weights: str | None = None
     """An MVSFormer checkpoint to use instead of the installed weights."""
-    autocast: str | None = None
-    """bf16 or fp16 autocast for MVSFormer on CUDA (default: float32)."""
+    precision: str = "auto"
+    """MVSFormer's arithmetic: auto (fp32 on the CPU, fp16 on CUDA), fp32, bf16 or fp16 (autocast;
+    depth error against fp32 in bench/README.md)."""
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
