@@ -27,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -111,6 +112,22 @@ def utilisation(clock: DeviceClock, spans: list, start, end) -> dict[str, float]
             "utilisation_stage": busy / stage if stage else 0.0, "utilisation_views": busy / views if views else 0.0}
 
 
+def enlarged(scene, factor: int):
+    """``scene`` with every view ``factor`` times larger (K scaled): the depth stage's image cache
+    enlarges the rendered images as it loads them, a cheap stand-in for a large render."""
+    import torch
+
+    from mvsrecon.geometry.warp import resize_intrinsics
+    from mvsrecon.scene.model import Scene
+
+    views = []
+    for v in scene.views:
+        size = (v.width * factor, v.height * factor)
+        K = resize_intrinsics(torch.from_numpy(v.K), (v.width, v.height), size).numpy()
+        views.append(replace(v, width=size[0], height=size[1], K=K))
+    return Scene(views=views, points=scene.points, point_colors=scene.point_colors, root=scene.root)
+
+
 def child(args) -> None:
     import torch
 
@@ -123,6 +140,8 @@ def child(args) -> None:
     scene = import_workspace(args.scene)
     if args.n_views < len(scene.views):
         scene = subset(scene, args.n_views)
+    if args.upsample > 1:
+        scene = enlarged(scene, args.upsample)
     prepare_scene(scene, PrepareConfig(num_src=args.n_sources))
     kw = {"precision": args.precision} if args.estimator != "planesweep" else {}
     clock = DeviceClock(args.device)
@@ -170,7 +189,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--estimator", default="planesweep", help="planesweep, mvsformer or mvsformer-p")
     ap.add_argument("--weights", default=None, help="MVSFormer checkpoint (default: random weights)")
-    ap.add_argument("--size", default="320x240", help="WxH of the rendered views")
+    ap.add_argument("--size", default="320x240", help="WxH of the views")
+    ap.add_argument("--upsample", type=int, default=1,
+                    help="render at --size / N and enlarge the images as they load (large sizes render slowly)")
     ap.add_argument("--views", type=int, default=40, help="views of the rendered scene")
     ap.add_argument("--view-counts", nargs="+", type=int, default=[10, 40], help="workspace sizes to run")
     ap.add_argument("--sources", nargs="+", type=int, default=[4, 10, 20], help="numbers of source views")
@@ -200,9 +221,10 @@ def main() -> None:
 
     work = Path(args.work)
     w, h = (int(v) for v in args.size.lower().split("x"))
-    scene = work / f"objects-{args.seed}-{args.views}-{w}x{h}"
+    rw, rh = w // args.upsample, h // args.upsample
+    scene = work / f"objects-{args.seed}-{args.views}-{rw}x{rh}"
     with ProgressView(Console(stderr=True)) as view:
-        run_synthetic(SyntheticConfig(seed=args.seed, views=args.views, width=w, height=h), scene, progress=view)
+        run_synthetic(SyntheticConfig(seed=args.seed, views=args.views, width=rw, height=rh), scene, progress=view)
     weights = args.weights
     if args.estimator != "planesweep" and weights is None:
         weights = str(random_weights(args.estimator, work / f"random-{args.estimator}.pth"))
@@ -221,7 +243,7 @@ def main() -> None:
             out = work / "out" / f"{args.estimator}-{n}-{s}-{precision}"
             cmd = [__file__, "--child", "--scene", str(scene), "--out", str(out), "--n-views", str(n),
                    "--n-sources", str(s), "--estimator", args.estimator, "--threads", str(args.threads),
-                   "--device", args.device, "--precision", precision]
+                   "--device", args.device, "--precision", precision, "--upsample", str(args.upsample)]
             if weights:
                 cmd += ["--weights", weights]
             r = run_child(cmd, threads=args.threads)
@@ -233,7 +255,8 @@ def main() -> None:
                 r["error_vs"] = {"precision": first["precision"], **depth_error(Path(first["out"]), out)}
             rows.append(r)
 
-    t = Table(title=f"depth stage ({args.estimator}), objects scene {w}x{h}, seed {args.seed}, "
+    t = Table(title=f"depth stage ({args.estimator}), objects scene {w}x{h}"
+                    f"{f' (rendered at {rw}x{rh}, enlarged)' if args.upsample > 1 else ''}, seed {args.seed}, "
                     f"{args.threads} thread(s), device {args.device}")
     for col in ("views", "sources", "precision", "policy", "depth maps", "total s", "s / view (median)", "CPU s",
                 "base MB", "peak MB", "GPU MB", "busy (stage)", "busy (views)", "device"):

@@ -1,34 +1,42 @@
-"""Time and peak memory of one MVSFormer forward, per variant, size and number of source views.
+"""Time and peak memory of one MVSFormer forward, per variant, size, number of source views and precision.
 
-Every configuration runs in a fresh subprocess, so each peak (``VmHWM`` from
-/proc/self/status: the process's resident-set high-water mark, baseline included) is
-independent of the others. Weights are random (timing does not depend on them); the scene is
-a synthetic ring of cameras around the reference.
+Every configuration runs in a fresh subprocess (``--one-process``: a variant's rows in one), so
+each peak (``VmHWM`` from /proc/self/status: the process's resident-set high-water mark, baseline
+included) is independent of the others. ``forward MB`` is the peak above what the process held
+just before the measured forwards (CUDA: the allocator's peak), and ``predicted MB`` the memory
+planner's prediction of it (``mvsrecon/depth/memory.py``). Weights are random (timing does not
+depend on them); the scene is a synthetic ring of cameras around the reference. Sizes are HxW.
 
     python bench/model_forward.py                                   # both variants, 512x640, 4/10/20 sources
     python bench/model_forward.py --variants mvsformer-p --sources 4 20 --policies hybrid cache
-    python bench/model_forward.py --sizes 1024x1280 --sources 10 --device cuda
+    python bench/model_forward.py --sizes 1152x1536 --device cuda --precisions fp32 bf16 fp16 --one-process
     python bench/model_forward.py --fit-memory 24 --sources 10 --fit-verify   # largest size under 24 GiB
+    python bench/model_forward.py --device cuda --fit-memory free --fit-verify  # ... in the GPU's free memory
 
 ``--policies`` picks how source features are kept between cascade stages (see
 ``mvsrecon/model/sources.py``); ``official-call`` runs our network through the official call
 signature (all views in one tensor, every source's features cached); ``official-code`` runs the
-official implementation itself from ``--official-ref`` (its optional imports timm, torchvision and
-omegaconf are replaced by stand-ins), the baseline to compare against on the same machine.
+official implementation itself from ``--official-ref`` (its optional imports timm, torchvision,
+omegaconf and, when it is not installed, yaml are replaced by stand-ins), the baseline to compare
+against on the same machine. ``--precisions bf16 fp16`` run under autocast.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Iterator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import cpu_model as _cpu_model  # noqa: E402
-from _common import emit, run_child, status_mb  # noqa: E402
+from _common import emit, status_mb  # noqa: E402
 
 
 def _scene(num_sources: int, height: int, width: int):
@@ -114,32 +122,43 @@ def _reset_peak() -> bool:
 
 
 def child(args) -> None:
-    """One configuration: build, prime, (warm up), time ``--repeats`` forwards, print one JSON line.
+    """Run ``--configs`` (a JSON list of [variant, H, W, sources, policy, precision]) one after the
+    other in this process; one ``RESULT`` line each.
 
-    The prime is one forward at 64x64 with one source, so that library code and one-time
-    buffers (oneDNN, cuDNN and cuBLAS handles) are in place before the measured forwards;
-    ``forward_mb`` is then the peak above what the process held before them (VmHWM reset
-    through /proc/self/clear_refs on the CPU, the allocator's peak on CUDA): what the memory
-    planner predicts.
+    A model is built once per (variant, policy) and primed with one forward at 64x64 with one
+    source, so that library code and one-time buffers (oneDNN, cuDNN and cuBLAS handles) are in
+    place before the measured forwards; ``forward_mb`` is the peak above what the process held
+    before them (VmHWM reset through /proc/self/clear_refs on the CPU, the allocator's peak on
+    CUDA): what the memory planner predicts. With several configs in one process, ``peak_mb``
+    (VmHWM) covers every config so far; the CUDA peaks are reset for each.
     """
     import torch  # noqa: PLC0415
 
-    from mvsrecon.depth.memory import free_memory, predict_peak  # noqa: PLC0415
-    from mvsrecon.model import build_mvsformer, make_proj  # noqa: PLC0415
+    from mvsrecon.depth.memory import free_memory  # noqa: PLC0415
 
     torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     if dev.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
-    H, W = args.height, args.width
-    S = args.num_src
-    torch.manual_seed(0)
-    free_mb = free_memory(dev) / 2 ** 20  # before the model: what --fit-memory free means
-    if args.policy == "official-code":
-        model = _official_model(args.variant, args.official_ref).to(dev)
-    else:
-        model = build_mvsformer(args.variant).to(dev)
-    amp_dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.precision]
+    free_mb = free_memory(dev) / 2 ** 20  # before any model: what --fit-memory free means
+    models: dict = {}
+    for variant, H, W, S, policy, precision in json.loads(args.configs):
+        try:
+            res = _measure(args, dev, models, variant, H, W, S, policy, precision)
+        except Exception as e:  # noqa: BLE001 - one row's failure (e.g. out of memory) is that row's result
+            res = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+        emit(dict(variant=variant, H=H, W=W, sources=S, policy=policy, precision=precision, free_mb=free_mb, **res))
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+
+
+def _measure(args, dev, models: dict, variant: str, H: int, W: int, S: int, policy: str, precision: str) -> dict:
+    import torch  # noqa: PLC0415
+
+    from mvsrecon.depth.memory import predict_peak  # noqa: PLC0415
+    from mvsrecon.model import build_mvsformer, make_proj  # noqa: PLC0415
+
+    amp_dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
     gen = torch.Generator().manual_seed(1)
 
     def inputs(h: int, w: int, n: int):
@@ -161,7 +180,7 @@ def child(args) -> None:
     def forward(images, projs):
         n = len(projs) - 1
         with torch.inference_mode():
-            if args.policy in ("official-call", "official-code"):
+            if policy in ("official-call", "official-code"):
                 imgs = torch.stack([images[0]] + [images[1].roll(i * 7, dims=-1) for i in range(n)],
                                    dim=1).to(dev)  # 1,V,3,H,W
                 proj = {}
@@ -170,19 +189,26 @@ def child(args) -> None:
                     p[:, :, 1, :2, :] *= 2.0 ** (s - 4)
                     proj[f"stage{s}"] = p
                 dv = torch.linspace(1.0, 2.2, 192, device=dev).unsqueeze(0)
-                if args.policy == "official-code":
+                if policy == "official-code":
                     with torch.autocast(dev.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
                         out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0])
                 else:
                     out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], autocast_dtype=amp_dtype)
             else:
                 out = model.infer(images[0].to(dev), projs[0], LazySources(images, projs), 1.0, 2.2,
-                                  source_features=args.policy, autocast_dtype=amp_dtype)
+                                  source_features=policy, autocast_dtype=amp_dtype)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             return out
 
-    forward(*inputs(64, 64, 1))  # the prime (its outputs are dropped at once)
+    key = (variant, policy == "official-code")
+    if key not in models:
+        torch.manual_seed(0)
+        models[key] = (_official_model(variant, args.official_ref) if policy == "official-code"
+                       else build_mvsformer(variant)).to(dev)
+        model = models[key]
+        forward(*inputs(64, 64, 1))  # the prime (its outputs are dropped at once)
+    model = models[key]
     images, projs = inputs(H, W, S)
     base_mb = status_mb("VmHWM")
     hwm_reset = _reset_peak()
@@ -190,7 +216,7 @@ def child(args) -> None:
     if dev.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats(dev)
-        alloc0 = torch.cuda.memory_allocated(dev)
+        alloc0, reserved0 = torch.cuda.memory_allocated(dev), torch.cuda.memory_reserved(dev)
     times, cpu = [], []
     for r in range(args.warmup + args.repeats):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -199,19 +225,19 @@ def child(args) -> None:
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
         del out
-    res = dict(variant=args.variant, H=H, W=W, sources=S, policy=args.policy, precision=args.precision,
-               threads=args.threads, device=args.device, device_name=_device_name(args.device),
+    res = dict(threads=args.threads, device=args.device, device_name=_device_name(args.device),
                seconds=min(times), seconds_all=times, cpu_seconds=min(cpu), peak_mb=status_mb("VmHWM"),
-               baseline_mb=base_mb, free_mb=free_mb)
+               baseline_mb=base_mb)
     if dev.type == "cuda":
         res["cuda_peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2 ** 20
         res["forward_mb"] = (torch.cuda.max_memory_allocated(dev) - alloc0) / 2 ** 20
         res["cuda_reserved_mb"] = torch.cuda.max_memory_reserved(dev) / 2 ** 20
+        res["reserved_growth_mb"] = (torch.cuda.max_memory_reserved(dev) - reserved0) / 2 ** 20
     elif hwm_reset:
         res["forward_mb"] = status_mb("VmHWM") - rss0
-    if args.policy in ("recompute", "cache"):
-        res["predicted_mb"] = predict_peak(args.variant, H, W, S, args.policy, dev.type) / 2 ** 20
-    emit(res)
+    if policy in ("recompute", "cache"):
+        res["predicted_mb"] = predict_peak(variant, H, W, S, policy, dev.type) / 2 ** 20
+    return res
 
 
 def _device_name(device: str) -> str:
@@ -221,14 +247,31 @@ def _device_name(device: str) -> str:
     return _cpu_model()
 
 
+def run_configs(args, configs: list[tuple]) -> Iterator[dict]:
+    """Run ``configs`` ([variant, H, W, sources, policy, precision] each) in one child process,
+    yielding each row as it finishes (a row the child did not reach carries its last error line)."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--configs", json.dumps(configs),
+           "--threads", str(args.threads), "--device", args.device, "--repeats", str(args.repeats),
+           "--warmup", str(args.warmup), "--official-ref", args.official_ref]
+    env = {**os.environ, **({"OMP_WAIT_POLICY": args.omp_wait_policy} if args.omp_wait_policy else {})}
+    with tempfile.TemporaryFile("w+") as err:
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+        done = 0
+        for line in p.stdout:
+            if line.startswith("RESULT "):
+                done += 1
+                yield json.loads(line[7:])
+        p.wait()
+        err.seek(0)
+        last = (err.read().strip().splitlines() or [f"exit code {p.returncode}"])[-1]
+    keys = ("variant", "H", "W", "sources", "policy", "precision")
+    for cfg in configs[done:]:
+        yield {**dict(zip(keys, cfg)), "error": last}
+
+
 def run_config(args, variant, H, W, S, policy, precision="fp32") -> dict:
-    cmd = [os.path.abspath(__file__), "--child", "--variant", variant, "--height", str(H),
-           "--width", str(W), "--num-src", str(S), "--policy", policy, "--threads", str(args.threads),
-           "--device", args.device, "--repeats", str(args.repeats), "--warmup", str(args.warmup),
-           "--official-ref", args.official_ref, "--precision", precision]
-    r = run_child(cmd, env={"OMP_WAIT_POLICY": args.omp_wait_policy} if args.omp_wait_policy else None)
-    return r if "error" not in r else dict(variant=variant, H=H, W=W, sources=S, policy=policy, precision=precision,
-                                           error=r["error"])
+    """One configuration in its own process (its VmHWM is its own)."""
+    return list(run_configs(args, [(variant, H, W, S, policy, precision)]))[0]
 
 
 def _row(r: dict) -> str:
@@ -308,6 +351,9 @@ def main() -> None:
     ap.add_argument("--fit-sizes", nargs=2, default=["512x640", "768x960"], metavar="HxW",
                     help="the two sizes --fit-memory measures")
     ap.add_argument("--fit-verify", action="store_true", help="with --fit-memory: also run the predicted size")
+    ap.add_argument("--one-process", action="store_true",
+                    help="run a variant's rows in one process (saves the start-ups on a GPU: CUDA peaks are reset "
+                         "per row, VmHWM is not)")
     ap.add_argument("--omp-wait-policy", default="PASSIVE",
                     help="OMP_WAIT_POLICY of the runs: PASSIVE keeps a shared machine's numbers stable, ACTIVE "
                          "spins (a little faster on an idle machine); '' leaves the environment as it is")
@@ -315,17 +361,13 @@ def main() -> None:
                     help="checkout of the official code, for --policies official-code (the baseline)")
     # child-only
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--variant", help=argparse.SUPPRESS)
-    ap.add_argument("--height", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--width", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--num-src", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--policy", help=argparse.SUPPRESS)
-    ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
+    ap.add_argument("--configs", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(args)
         return
     args.fit_sizes = [tuple(int(x) for x in size.lower().split("x")) for size in args.fit_sizes]
+    args.sizes = [tuple(int(x) for x in size.lower().split("x")) for size in args.sizes]
     print(machine_line(args))
     print("peak = VmHWM of a fresh process per row (baseline: after building the model and one 64x64 forward); "
           "forward = the peak above what the process held before the measured forwards (CPU: VmHWM reset, "
@@ -339,12 +381,14 @@ def main() -> None:
             fit_memory(args, v, args.policies[0], args.sources[0], args.precisions[0])
         return
     for v in args.variants:
-        for size in args.sizes:
-            H, W = (int(x) for x in size.lower().split("x"))
-            for policy in args.policies:
-                for precision in args.precisions:
-                    for S in args.sources:
-                        print(_row(run_config(args, v, H, W, S, policy, precision)), flush=True)
+        configs = [(v, H, W, S, policy, precision) for H, W in args.sizes for policy in args.policies
+                   for precision in args.precisions for S in args.sources]
+        if args.one_process:
+            for r in run_configs(args, configs):
+                print(_row(r), flush=True)
+        else:
+            for cfg in configs:
+                print(_row(run_config(args, *cfg)), flush=True)
 
 
 if __name__ == "__main__":

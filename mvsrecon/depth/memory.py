@@ -1,11 +1,12 @@
 """Memory planning for one MVSFormer view: its predicted peak, the free memory, the policy to run.
 
-The peak of a forward above what the process held before it is affine in the padded pixel count
-P (both sides rounded up to ``PAD_MULTIPLE``) at a given number of sources S:
-``base + P * (per_pixel + S * per_pixel_source)``, where ``per_pixel_source`` depends on how source
-features are kept between cascade stages (:mod:`mvsrecon.model.sources`): ``cache`` holds every
-source's stage 2-4 features, ``recompute`` only its ViT map. On CUDA the view's uint8 images are
-on the device too (3 bytes per pixel and view).
+The peak of a forward above what the process held before it is, at padded pixel count P (both
+sides rounded up to ``PAD_MULTIPLE``) and S sources, ``base + P * (per_pixel + S * per_pixel_source)``:
+every buffer is per pixel or bounded (attention and correlation run in chunks). ``per_pixel_source``
+depends on how source features are kept between cascade stages (:mod:`mvsrecon.model.sources`):
+``cache`` holds every source's stage 2-4 features, ``recompute`` only its ViT map. On the CPU,
+glibc keeps freed blocks below its mmap threshold (at most 32 MB) in its heap, which adds
+``min(P * heap_per_pixel, heap_cap)``; on CUDA the view's uint8 images are on the device too.
 
 Before a view, :func:`plan_view` takes the first policy whose prediction fits the free memory:
 ``cache`` (each source's features computed once), then ``recompute`` (streaming); if neither
@@ -30,19 +31,24 @@ HEADROOM = 0.9
 
 @dataclass(frozen=True)
 class PeakModel:
-    """Peak bytes of one forward: ``base + P * (per_pixel + num_src * per_pixel_source)``."""
+    """Peak bytes of one forward: ``base + P * (per_pixel + S * per_pixel_source)``, plus on the CPU
+    ``min(P * heap_per_pixel, heap_cap)``."""
 
     base: float
     per_pixel: float
     per_pixel_source: float
+    heap_per_pixel: float
+    heap_cap: float
 
 
+_MB = 2 ** 20
 PEAK_MODELS: dict[tuple[str, str], PeakModel] = {
-    # (variant, policy): fitted to bench/model_forward.py's forward_mb on the CPU (bench/README.md)
-    ("mvsformer", "recompute"): PeakModel(0.0, 0.0, 0.0),
-    ("mvsformer", "cache"): PeakModel(0.0, 0.0, 0.0),
-    ("mvsformer-p", "recompute"): PeakModel(0.0, 0.0, 0.0),
-    ("mvsformer-p", "cache"): PeakModel(0.0, 0.0, 0.0),
+    # (variant, policy): fitted to bench/model_forward.py's forward_mb on the CPU, 256x320 to 2048x2560,
+    # 2 and 8 sources (bench/README.md); every fitted point within 8 %
+    ("mvsformer", "recompute"): PeakModel(0 * _MB, 652, 15.0, 340, 180 * _MB),
+    ("mvsformer", "cache"): PeakModel(-5 * _MB, 545, 56.5, 490, 230 * _MB),
+    ("mvsformer-p", "recompute"): PeakModel(11 * _MB, 589, 24.3, 330, 220 * _MB),
+    ("mvsformer-p", "cache"): PeakModel(9 * _MB, 428, 52.3, 420, 340 * _MB),
 }
 POLICIES = ("cache", "recompute")
 """The planner's policies, fastest first."""
@@ -57,8 +63,11 @@ def predict_peak(variant: str, height: int, width: int, num_src: int, policy: st
                  device_type: str = "cpu") -> int:
     """Predicted peak bytes of one forward of ``variant`` at ``height`` x ``width`` with ``num_src`` sources."""
     m = PEAK_MODELS[(variant, policy)]
-    peak = m.base + padded_pixels(height, width) * (m.per_pixel + num_src * m.per_pixel_source)
-    if device_type == "cuda":
+    P = padded_pixels(height, width)
+    peak = m.base + P * (m.per_pixel + num_src * m.per_pixel_source)
+    if device_type == "cpu":
+        peak += min(P * m.heap_per_pixel, m.heap_cap)
+    else:
         peak += (num_src + 1) * 3 * height * width  # the uint8 images, uploaded once per view
     return int(peak)
 
