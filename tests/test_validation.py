@@ -134,7 +134,7 @@ def test_infer_and_fuse_with_a_bad_option_fail_at_once_and_change_nothing(scene,
     for args, flag in ((["infer", scene, "--estimator", "bogus"], "--estimator"),
                        (["infer", scene, "--shard", "3/2"], "--shard"),
                        (["infer", scene, "--num-src", "0"], "--num-src"),
-                       (["infer", scene, "--out", tmp_path / "new", "--autocast", "fp8"], "--autocast"),
+                       (["infer", scene, "--out", tmp_path / "new", "--precision", "fp8"], "--precision"),
                        (["fuse", ws, "--conf", "2"], "--conf"),
                        (["fuse", ws, "--num-src", "0"], "--num-src"),
                        (["fuse", ws, "--pix-base", "0"], "--pix-base"),
@@ -197,7 +197,7 @@ def test_a_num_src_the_views_have_is_not_warned_about(scene):
     (FusionConfig(min_views=0), "--min-views"), (FusionConfig(max_spread=-1), "--max-spread"),
     (FusionConfig(mark_radius=0), "--mark-radius"), (FusionConfig(voxel=0), "--voxel"),
     (InferOptions(threads=0), "--threads"), (InferOptions(shard="1"), "--shard"), (InferOptions(shard="2/2"), "--shard"),
-    (InferOptions(weights="missing.pth"), "--weights"), (InferOptions(autocast="fp8"), "--autocast"),
+    (InferOptions(weights="missing.pth"), "--weights"), (InferOptions(precision="fp8"), "--precision"),
     (InferOptions(device="gpu"), "--device"),
 ])
 def test_every_check_names_its_flag_not_its_field(conf, flag):

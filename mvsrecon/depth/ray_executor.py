@@ -54,13 +54,13 @@ class EstimatorSpec:
     """CPUs a CPU worker reserves and the torch threads it runs on."""
     weights: str | None = None
     """A checkpoint path that exists on every node (default: each node's installed weights)."""
-    autocast: str | None = None
+    precision: str = "auto"
 
     def build(self) -> DepthEstimator:
         """The estimator, built on the worker."""
         from .factory import make_estimator
 
-        return make_estimator(self.name, device=self.device, weights=self.weights, autocast=self.autocast)
+        return make_estimator(self.name, device=self.device, weights=self.weights, precision=self.precision)
 
 
 class Worker:

@@ -90,7 +90,7 @@ def make_executor(options: InferOptions, estimator: str) -> ViewExecutor | None:
         from ..depth.ray_executor import EstimatorSpec, RayExecutor
 
         spec = EstimatorSpec(estimator, device=options.device, threads=options.threads or 1,
-                             weights=options.weights, autocast=options.autocast)
+                             weights=options.weights, precision=options.precision)
         return RayExecutor(spec, address=options.ray_address)
     raise InputError(f"unknown executor {options.executor!r}", fix="use --executor local or --executor ray")
 
@@ -138,7 +138,7 @@ def infer_workspace(conf: DepthConfig, workspace: str | Path, out: str | Path | 
             # build their own): built on the CPU, as this machine may have no GPU, it costs one read of
             # the weights per stage, and keeps settings() the one definition of what is hashed
             estimator = make_estimator(conf.estimator, device=options.device if executor is None else "cpu",
-                                       weights=options.weights, autocast=options.autocast)
+                                       weights=options.weights, precision=options.precision)
             depth = run_depth(conf, scene, out, estimator=estimator, overwrite=overwrite, shard=shard,
                               executor=executor, progress=progress)
         return InferSummary(prepared, depth)

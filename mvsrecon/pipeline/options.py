@@ -14,7 +14,7 @@ from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
 
-AUTOCAST = ("bf16", "fp16", "bfloat16", "float16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
 
 
@@ -40,8 +40,9 @@ class InferOptions:
     """i/n: process every n-th view starting at i, 0 <= i < n (n jobs sharing one output folder)."""
     weights: str | None = None
     """An MVSFormer checkpoint to use instead of the installed weights."""
-    autocast: str | None = None
-    """bf16 or fp16 autocast for MVSFormer on CUDA (default: float32)."""
+    precision: str = "auto"
+    """MVSFormer's arithmetic: auto (fp32 on the CPU, fp16 on CUDA), fp32, bf16 or fp16 (autocast;
+    depth error against fp32 in bench/README.md)."""
     executor: str = "local"
     """local or ray: where the depth stage's views run (ray: on the workers of a Ray cluster, each on
     --threads CPUs (default 1) or one GPU with --device cuda)."""
@@ -60,8 +61,8 @@ class InferOptions:
             if not path.is_file():
                 raise InputError(f"--weights: {'a folder, not a file' if path.is_dir() else 'file not found'}",
                                  path, "pass an MVSFormer checkpoint (best.pth or its release .zip)")
-        if self.autocast is not None and self.autocast.lower() not in AUTOCAST:
-            raise InputError(f"unknown --autocast {self.autocast!r}", fix="use bf16 or fp16, or leave it out for float32")
+        if self.precision.lower() not in PRECISIONS:
+            raise InputError(f"unknown --precision {self.precision!r}", fix=f"use one of: {', '.join(PRECISIONS)}")
 
 
 def check_device(name: str | None) -> None:
