@@ -53,41 +53,56 @@ def mesh_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) 
     return scene.compute_distance(query).numpy().astype(np.float64)
 
 
+def camera_visibility(points: np.ndarray, cam: dict, depth: np.ndarray, *, rel_tol: float = 0.002,
+                      abs_tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Which points (N,3) one camera sees by its ground-truth depth map, and where.
+
+    ``cam`` is a dict with ``K`` (3,3, top-left pixel centre at 0), ``T`` (4,4 world-to-camera),
+    ``width`` and ``height``; ``depth`` its (H,W) z-depth map. A point is seen when it projects
+    inside the image in front of the camera and its depth lies within the depths of the four
+    pixels around it, widened by ``rel_tol`` (relative) and ``abs_tol``. Returns (seen (N,) bool,
+    xy (N,2) its pixel position, NaN where it is behind the camera).
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    K, T = np.asarray(cam["K"], float), np.asarray(cam["T"], float)
+    w, h = int(cam["width"]), int(cam["height"])
+    X = pts @ T[:3, :3].T + T[:3, 3]  # N,3 camera frame
+    z = X[:, 2]
+    front = z > 0
+    xy = np.full((len(pts), 2), np.nan)
+    uv = X[front] @ K.T
+    xy[front] = uv[:, :2] / uv[:, 2:3]
+    x, y = xy[:, 0], xy[:, 1]
+    with np.errstate(invalid="ignore"):
+        inside = front & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    idx = np.flatnonzero(inside)
+    x, y, zz = x[idx], y[idx], z[idx]
+    depth = np.asarray(depth, np.float64)
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, max(w - 2, 0))
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, max(h - 2, 0))
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    corners = np.stack([depth[y0, x0], depth[y0, x1], depth[y1, x0], depth[y1, x1]])  # 4,M
+    valid = (corners > 0).all(axis=0)
+    lo = corners.min(axis=0) * (1 - rel_tol) - abs_tol
+    hi = corners.max(axis=0) * (1 + rel_tol) + abs_tol
+    seen = np.zeros(len(pts), bool)
+    seen[idx[valid & (zz >= lo) & (zz <= hi)]] = True
+    return seen, xy
+
+
 def visible_mask(points: np.ndarray, cameras: list[dict], depth_for, *, rel_tol: float = 0.002,
                  abs_tol: float = 0.0, min_views: int = 1) -> np.ndarray:
     """(N,) bool: the points (N,3) that at least ``min_views`` cameras see, according to their
-    ground-truth depth maps.
-
-    ``cameras`` are dicts with ``K`` (3,3, top-left pixel centre at 0), ``T`` (4,4 world-to-camera),
-    ``width``, ``height`` and ``name``; ``depth_for(name)`` returns that camera's (H,W) z-depth map.
-    A point is seen when it projects inside the image in front of the camera and its depth lies
-    within the depths of the four pixels around it, widened by ``rel_tol`` (relative) and ``abs_tol``.
-    """
+    ground-truth depth maps (``depth_for(name)`` -> that camera's (H,W) z-depth map; the rule of
+    :func:`camera_visibility`, ``cameras`` its dicts with a ``name``)."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     count = np.zeros(len(pts), np.int64)
     for cam in cameras:
         todo = np.nonzero(count < min_views)[0]
         if todo.size == 0:
             break
-        K, T = np.asarray(cam["K"], float), np.asarray(cam["T"], float)
-        w, h = int(cam["width"]), int(cam["height"])
-        X = pts[todo] @ T[:3, :3].T + T[:3, 3]  # M,3 camera frame
-        z = X[:, 2]
-        front = z > 0
-        uv = (X[front] @ K.T)
-        x, y = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
-        inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-        idx = todo[front][inside]
-        x, y, zz = x[inside], y[inside], z[front][inside]
-        depth = np.asarray(depth_for(cam["name"]), np.float64)
-        x0 = np.clip(np.floor(x).astype(np.int64), 0, max(w - 2, 0))
-        y0 = np.clip(np.floor(y).astype(np.int64), 0, max(h - 2, 0))
-        x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-        corners = np.stack([depth[y0, x0], depth[y0, x1], depth[y1, x0], depth[y1, x1]])  # 4,M
-        valid = (corners > 0).all(axis=0)
-        lo = corners.min(axis=0) * (1 - rel_tol) - abs_tol
-        hi = corners.max(axis=0) * (1 + rel_tol) + abs_tol
-        count[idx[valid & (zz >= lo) & (zz <= hi)]] += 1
+        seen, _ = camera_visibility(pts[todo], cam, depth_for(cam["name"]), rel_tol=rel_tol, abs_tol=abs_tol)
+        count[todo[seen]] += 1
     return count >= min_views
 
 
