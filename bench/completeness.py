@@ -10,16 +10,18 @@ depth workspaces are fused with the same fusion settings (``--methods``, default
 * **ceiling**: the scene's exact GT depth maps with confidence 1 (``gt_depth_workspace``, same
   view selection): what the fusion rule keeps when every depth is right.
 
-Scores (as ``mvsrecon eval points`` computes them, :func:`mvsrecon.eval.point_distances`): F at
-tau = 1 % and 0.5 % of the scene extent, precision and recall at 1 %, and recall at 1 % over
-the GT surface seen by at least two cameras (``eval points --min-views 2``).
+Scores are those of ``mvsrecon eval points`` (:func:`mvsrecon.eval.point_distances`), measured
+on one set S of GT surface samples per scene so that the two clouds and the breakdown share it:
+``--samples`` points drawn uniformly on the GT mesh (seed 0), kept where at least one camera
+sees them by its GT depth (the rule of ``eval points``,
+:func:`mvsrecon.eval.ground_truth.camera_visibility`); ``eval points`` draws as many as the
+cloud's density asks, with the same expectation. Reported: F at tau = 1 % and 0.5 % of the
+scene extent, precision (exact distance to the mesh) and recall, and recall over the samples
+that at least two cameras see (``eval points --min-views 2``).
 
-**Breakdown** (at tau = 1 %). It is counted over one common set S of GT surface samples, so that
-the parts add up: points drawn uniformly on the GT mesh (seed 0, as many as ``eval points``
-would draw for the denser of the two clouds) and kept where at least one camera sees them by
-its GT depth (the rule of ``eval points``: :func:`mvsrecon.eval.ground_truth.camera_visibility`).
-A sample is *covered* by a cloud when a cloud point lies within tau. For each sample and each
-camera that sees it, the estimate's pixel there (the nearest pixel to the projection) is
+**Breakdown** (at the first tau). A sample is *covered* by a cloud when a cloud point lies within
+tau. For each sample and each camera that sees it, the estimate's pixel there (the nearest pixel
+to the projection) is
 
 * *low*: no depth, or confidence below the fusion's ``conf``;
 * *wrong*: confidence >= ``conf`` and depth off that pixel's GT depth by more than 1 %;
@@ -52,7 +54,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -123,25 +124,52 @@ def fuse(conf, ws: Path, threads: int) -> np.ndarray:
     return np.asarray(points.xyz, np.float64)
 
 
-def scores(cloud: np.ndarray, gt, taus: list[float]) -> dict:
-    """F at each tau, P / R at the first, and R over the surface seen by >= 2 cameras."""
-    from mvsrecon.eval import distance_metrics, point_distances
+class Surface:
+    """The seen GT surface of a scene as the scores count it: ``samples`` points drawn uniformly
+    on the GT mesh (seed 0), kept where at least one camera sees them by its GT depth (the rule of
+    ``eval points``), with per camera which samples it sees and at which pixel (nearest)."""
+
+    def __init__(self, gt, samples: int):
+        from mvsrecon.eval import sample_mesh
+        from mvsrecon.eval.ground_truth import camera_visibility
+        from mvsrecon.io import read_pfm
+
+        pts = sample_mesh(gt.points, gt.faces, samples, seed=0)
+        seen_by = []
+        for cam in gt.cameras:
+            seen, xy = camera_visibility(pts, cam, read_pfm(gt.depth_dir / f"{cam['name']}.pfm"))
+            seen_by.append((seen, xy))
+        n_seen = np.sum([s for s, _ in seen_by], axis=0)
+        keep = n_seen >= 1
+        self.points, self.n_seen = pts[keep], n_seen[keep]
+        self.views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for cam, (seen, xy) in zip(gt.cameras, seen_by):
+            seen, xy = seen[keep], xy[keep]
+            x = np.clip(np.rint(xy[seen, 0]), 0, int(cam["width"]) - 1).astype(np.int64)
+            y = np.clip(np.rint(xy[seen, 1]), 0, int(cam["height"]) - 1).astype(np.int64)
+            self.views[cam["name"]] = (np.flatnonzero(seen), y, x)
+
+
+def scores(cloud: np.ndarray, gt, surface: Surface, taus: list[float]) -> tuple[dict, np.ndarray]:
+    """F, P, R at each tau, R over the surface seen by >= 2 cameras at each tau; and the
+    completeness distances (surface sample -> cloud)."""
+    from mvsrecon.eval import distance_metrics, mesh_distances, nearest_distances
 
     near = 2 * max(taus) * gt.extent
-    acc, comp, _, _ = point_distances(cloud, gt, exact_within=near)
+    acc = mesh_distances(cloud, gt.points, gt.faces)
+    comp = nearest_distances(surface.points, cloud, exact_within=near)
     out = {"points": int(len(cloud))}
     for t in taus:
         m = distance_metrics(acc, comp, t * gt.extent)
         out[f"f@{t:g}"] = m["fscore"]
         out[f"p@{t:g}"] = m["precision"]
         out[f"r@{t:g}"] = m["recall"]
-    _, comp2, _, _ = point_distances(cloud, gt, exact_within=near, min_views=2)
-    out["r2@0.01"] = float((comp2 < 0.01 * gt.extent).mean())
-    return out
+        out[f"r2@{t:g}"] = float((comp[surface.n_seen >= 2] < t * gt.extent).mean())
+    return out, comp
 
 
-def pixel_classes(est_ws: Path, gt, conf_min: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per camera name: (class (H,W) int8: -1 no GT depth, 0 low, 1 wrong, 2 good; GT depth (H,W))."""
+def pixel_classes(est_ws: Path, gt, conf_min: float) -> dict[str, np.ndarray]:
+    """Per camera name: (H,W) int8 classes: -1 no GT depth, 0 low, 1 wrong, 2 good."""
     from mvsrecon.depth.workspace import confidence_path, depth_path
     from mvsrecon.io import read_pfm
 
@@ -153,48 +181,28 @@ def pixel_classes(est_ws: Path, gt, conf_min: float) -> dict[str, tuple[np.ndarr
         c = read_pfm(confidence_path(est_ws, name)).astype(np.float64)
         confident = (d > 0) & (c >= conf_min)
         right = np.abs(d - g) <= 0.01 * np.maximum(g, 1e-12)
-        cls = np.where(confident, np.where(right, 2, 1), 0).astype(np.int8)
-        out[name] = (np.where(g > 0, cls, -1).astype(np.int8), g)
+        cls = np.where(confident, np.where(right, 2, 1), 0)
+        out[name] = np.where(g > 0, cls, -1).astype(np.int8)
     return out
 
 
-def breakdown(est: np.ndarray, ceil: np.ndarray, gt, classes: dict, need: int, tau: float) -> dict:
-    """The breakdown of the module docstring, as fractions of the common sample set S."""
-    from mvsrecon.eval import nearest_distances, point_spacing, sample_mesh, triangle_areas
-    from mvsrecon.eval.ground_truth import camera_visibility
-    from mvsrecon.io import read_pfm
-
-    area = float(triangle_areas(gt.points, gt.faces).sum())
-    n = 10000
-    for cloud in (est, ceil):
-        spacing = point_spacing(cloud, seed=0) if len(cloud) > 1 else 0.0
-        n = max(n, len(cloud), math.ceil(area / spacing ** 2) if spacing > 0 else 0)
-    pts = sample_mesh(gt.points, gt.faces, min(n, 5_000_000), seed=0)
-    n_seen = np.zeros(len(pts), np.int64)
-    n_conf = np.zeros(len(pts), np.int64)
-    n_good = np.zeros(len(pts), np.int64)
-    for cam in gt.cameras:
-        cls, g = classes[cam["name"]]
-        seen, xy = camera_visibility(pts, cam, read_pfm(gt.depth_dir / f"{cam['name']}.pfm"))
-        H, W = cls.shape
-        x = np.clip(np.rint(xy[seen, 0]).astype(np.int64), 0, W - 1)
-        y = np.clip(np.rint(xy[seen, 1]).astype(np.int64), 0, H - 1)
-        c = cls[y, x]
-        idx = np.flatnonzero(seen)
-        n_seen[idx] += 1
+def breakdown(comp_est: np.ndarray, comp_ceil: np.ndarray, surface: Surface, classes: dict, need: int,
+              radius: float) -> dict:
+    """The breakdown of the module docstring, as fractions of the seen surface samples."""
+    n_conf = np.zeros(len(surface.points), np.int64)
+    n_good = np.zeros(len(surface.points), np.int64)
+    for name, (idx, y, x) in surface.views.items():
+        c = classes[name][y, x]
         n_conf[idx] += c >= 1
         n_good[idx] += c == 2
-    keep = n_seen >= 1
-    pts, n_seen, n_conf, n_good = pts[keep], n_seen[keep], n_conf[keep], n_good[keep]
-    radius = tau * gt.extent
-    cov_e = nearest_distances(pts, est, exact_within=2 * radius) < radius
-    cov_c = nearest_distances(pts, ceil, exact_within=2 * radius) < radius
+    n_seen = surface.n_seen
+    cov_e, cov_c = comp_est < radius, comp_ceil < radius
     lost = cov_c & ~cov_e
     few = lost & (n_seen < need)
     low = lost & ~few & (n_conf < need)
     wrong = lost & ~few & ~low & (n_good < need)
     rejected = lost & ~few & ~low & ~wrong
-    N = float(len(pts))
+    N = float(len(n_seen))
     frac = lambda m: float(m.sum() / N)  # noqa: E731
     return {"samples": int(N), "need": need, "recall_ceiling": frac(cov_c), "recall_estimate": frac(cov_e),
             "ceiling_misses": frac(~cov_c), "ceiling_misses_few": frac(~cov_c & (n_seen < need)),
@@ -205,7 +213,7 @@ def breakdown(est: np.ndarray, ceil: np.ndarray, gt, classes: dict, need: int, t
 def pixel_shares(classes: dict) -> dict:
     """Over every pixel with a GT depth, the fraction low / wrong / good."""
     counts = np.zeros(3)
-    for cls, _ in classes.values():
+    for cls in classes.values():
         counts += np.bincount(cls[cls >= 0].ravel(), minlength=3)[:3]
     tot = max(counts.sum(), 1.0)
     return {"low": counts[0] / tot, "wrong": counts[1] / tot, "good": counts[2] / tot}
@@ -221,6 +229,7 @@ def main() -> None:
                     help="fusion settings: 'default' (FusionConfig()) or bench/fusion.py's METHOD[@CONF][+FIELD=VALUE]")
     ap.add_argument("--taus", default="0.01,0.005", help="F-score thresholds as fractions of the extent "
                                                          "(the first one is the breakdown's)")
+    ap.add_argument("--samples", type=int, default=1_000_000, help="GT surface samples drawn per scene")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="/tmp/mvsrecon_bench_completeness")
     ap.add_argument("--json", default=None, help="also write the rows here")
@@ -240,13 +249,15 @@ def main() -> None:
             print(f"{kind} seed {seed}", file=sys.stderr, flush=True)
             scene_dir, est_ws, gt_ws = prepare(work, kind, seed, args.views, size, args.threads)
             gt = load_ground_truth(scene_dir / "gt")
+            surface = Surface(gt, args.samples)
             for spec in args.methods:
                 conf = fusion_config(spec)
-                est, ceil = fuse(conf, est_ws, args.threads), fuse(conf, gt_ws, args.threads)
+                est, comp_e = scores(fuse(conf, est_ws, args.threads), gt, surface, taus)
+                ceil, comp_c = scores(fuse(conf, gt_ws, args.threads), gt, surface, taus)
                 classes = pixel_classes(est_ws, gt, conf.conf)
-                row = {"kind": kind, "seed": seed, "method": spec, "estimate": scores(est, gt, taus),
-                       "ceiling": scores(ceil, gt, taus), "pixels": pixel_shares(classes),
-                       "breakdown": breakdown(est, ceil, gt, classes, views_needed(conf), taus[0])}
+                row = {"kind": kind, "seed": seed, "method": spec, "estimate": est, "ceiling": ceil,
+                       "pixels": pixel_shares(classes), "breakdown": breakdown(
+                           comp_e, comp_c, surface, classes, views_needed(conf), taus[0] * gt.extent)}
                 rows.append(row)
                 e, c = row["estimate"], row["ceiling"]
                 print(f"  {spec}: F {e['f@0.01']:.4f} / ceiling {c['f@0.01']:.4f}", file=sys.stderr, flush=True)
@@ -268,7 +279,7 @@ def main() -> None:
                         f"({m('estimate', f'f@{x:g}') / m('ceiling', f'f@{x:g}'):.3f})" for x in taus],
                       f"{m('estimate', f'p@{t0}'):.4f}",
                       f"{m('estimate', f'r@{t0}'):.4f} / {m('ceiling', f'r@{t0}'):.4f}",
-                      f"{m('estimate', 'r2@0.01'):.4f} / {m('ceiling', 'r2@0.01'):.4f}",
+                      f"{m('estimate', f'r2@{t0}'):.4f} / {m('ceiling', f'r2@{t0}'):.4f}",
                       f"{m('estimate', 'points'):,.0f}")
         console.print(t)
         b = Table(title=f"recall breakdown ({title}), fractions of the seen GT surface at tau = {100 * taus[0]:g} %")
