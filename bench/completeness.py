@@ -27,9 +27,8 @@ to the projection) is
 * *wrong*: confidence >= ``conf`` and depth off that pixel's GT depth by more than 1 %;
 * *good*: confidence >= ``conf`` and depth within 1 %.
 
-``need`` is the number of views the fusion rule needs for a point: the reference and two
-agreeing sources for ``dynamic`` (its rule starts at m = 2), the reference and ``min_views``
-for ``static``. Every sample of S falls in exactly one of:
+``need`` is the number of views the fusion rule needs for a point: the reference and
+``min_views`` agreeing sources. Every sample of S falls in exactly one of:
 
 * *ceiling misses*: not covered by the ceiling (the fusion rule's own loss on exact depth);
 * *lost* (covered by the ceiling, not by the estimate), by the first that applies:
@@ -77,7 +76,7 @@ def fusion_config(spec: str):
 
 def views_needed(conf) -> int:
     """Views (the reference included) the fusion rule needs to keep a point."""
-    return 3 if conf.method == "dynamic" else 1 + conf.min_views
+    return 1 + conf.min_views
 
 
 def estimator_tag() -> str:

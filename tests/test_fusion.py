@@ -25,7 +25,7 @@ def test_exact_depth_fuses_onto_the_surface(tmp_path):
     # normals are the plane normal, confidences the input ones, visibility lists well formed
     assert np.allclose(pts.normals, [0, 0, 1], atol=1e-5)
     assert np.allclose(pts.confidence, 1.0)
-    assert pts.vis_counts.min() >= 3 and pts.vis_counts.sum() == pts.vis_indices.size
+    assert pts.vis_counts.min() >= 1 + FusionConfig().min_views and pts.vis_counts.sum() == pts.vis_indices.size
     assert pts.vis_indices.max() < 6
     assert summary.kept == len(pts) and summary.pixels == 6 * 64 * 48
     assert summary.kept + summary.already_fused + summary.inconsistent + summary.low_confidence == summary.pixels
@@ -112,6 +112,25 @@ def test_static_needs_min_views(tmp_path):
     two, _ = fuse_scene(FusionConfig(method="static", min_views=2), scene, tmp_path, device="cpu")
     three, _ = fuse_scene(FusionConfig(method="static", min_views=3), scene, tmp_path, device="cpu")
     assert len(two) > 0 and len(three) == 0  # only two sources exist
+
+
+@pytest.mark.parametrize("backend", ["kernels", "torch"])
+def test_dynamic_min_views_is_its_smallest_level(tmp_path, backend):
+    """n sources at level n for n from min_views: with one source, only min_views = 1 keeps a pixel
+    (a round trip within level 1: 1 / pix_base px and 1 / depth_base); with noise of 1e-3, far
+    above level 1's 1 / 1300, the two-view level keeps few pixels and level 2 with two sources many."""
+    scene, _ = make_workspace(tmp_path / "two", n=2)
+    keep = lambda m, root=tmp_path / "two", s=scene: len(  # noqa: E731
+        fuse_scene(FusionConfig(min_views=m), s, root, device="cpu", backend=backend)[0])
+    assert keep(1) > 1000 and keep(2) == 0
+    noisy, _ = make_workspace(tmp_path / "three", n=3, noise=1e-3, seed=3)
+    one, _ = fuse_scene(FusionConfig(min_views=1, mark_fused=False), noisy, tmp_path / "three", device="cpu",
+                        backend=backend)
+    two, _ = fuse_scene(FusionConfig(min_views=2, mark_fused=False), noisy, tmp_path / "three", device="cpu",
+                        backend=backend)
+    three, _ = fuse_scene(FusionConfig(min_views=3), noisy, tmp_path / "three", device="cpu", backend=backend)
+    pairs = lambda p: {(int(v), int(q)) for v, q in p.origin}  # noqa: E731
+    assert len(three) == 0 and pairs(two) <= pairs(one) and len(one) > len(two) > 1000
 
 
 def test_missing_normals_give_no_normals(tmp_path):

@@ -77,12 +77,12 @@ def test_fuse_marking_and_read_options(plane_ws, tmp_path, capsys):
 def test_two_clouds_with_other_options_share_a_folder(plane_ws, tmp_path, capsys):
     a, b = tmp_path / "clouds" / "a.ply", tmp_path / "clouds" / "b.ply"
     main(["fuse", str(plane_ws), "--out", str(a), "--device", "cpu"])
-    main(["fuse", str(plane_ws), "--method", "static", "--min-views", "1", "--out", str(b), "--device", "cpu"])
+    main(["fuse", str(plane_ws), "--method", "static", "--min-views", "2", "--out", str(b), "--device", "cpu"])
     assert json.loads(marker_path(a).read_text())["config"]["fusion"]["method"] == "dynamic"
     assert json.loads(marker_path(b).read_text())["config"]["fusion"]["method"] == "static"
     assert read_ply(a)["xyz"].shape != read_ply(b)["xyz"].shape
     capsys.readouterr()
-    main(["fuse", str(plane_ws), "--method", "static", "--min-views", "1", "--out", str(b), "--device", "cpu"])
+    main(["fuse", str(plane_ws), "--method", "static", "--min-views", "2", "--out", str(b), "--device", "cpu"])
     assert "already fused" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
         main(["fuse", str(plane_ws), "--out", str(b), "--device", "cpu"])

@@ -111,11 +111,11 @@ def test_fused_pixels_mark_and_merge():
     assert not marks.get(1).any()
 
 
-@pytest.mark.parametrize("method,mark_radius,max_spread", [("dynamic", 1.0, MAX_SPREAD), ("static", 1.0, MAX_SPREAD),
-                                                           ("dynamic", 0.5, 0.01), ("static", 1.5, 0.01)])
-def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread):
+@pytest.mark.parametrize("method,mark_radius,max_spread,min_views", [
+    ("dynamic", 1.0, MAX_SPREAD, 1), ("static", 1.0, MAX_SPREAD, 1), ("dynamic", 0.5, 0.01, 2), ("static", 1.5, 0.01, 2)])
+def test_backends_make_the_same_points(tmp_path, method, mark_radius, max_spread, min_views):
     scene, _ = make_workspace(tmp_path, n=6, noise=2e-3, outliers=0.1, seed=5, confidence="noise")
-    conf = FusionConfig(method=method, conf=0.3, mark_radius=mark_radius, max_spread=max_spread)
+    conf = FusionConfig(method=method, conf=0.3, mark_radius=mark_radius, max_spread=max_spread, min_views=min_views)
     a, sa = fuse_scene(conf, scene, tmp_path, device="cpu", backend="kernels")
     b, sb = fuse_scene(conf, scene, tmp_path, device="cpu", backend="torch")
     assert len(a) > 1000 and sa.pixels == sb.pixels and sa.low_confidence == sb.low_confidence

@@ -27,8 +27,11 @@ class FusionConfig:
     """static: largest reprojection error (pixels) of an agreeing source."""
     max_depth_diff: float = 0.01
     """static: largest relative depth difference of an agreeing source."""
-    min_views: int = 2
-    """static: number of agreeing sources needed (the reference itself not counted)."""
+    min_views: int = 1
+    """Number of agreeing sources needed (the reference itself not counted). dynamic: the smallest
+    n of its "n sources agree at level n", so 1 keeps surface that the reference and one source see
+    when their round trip passes level 1 (1 / pix_base px, 1 / depth_base in depth) and 2 is Yan et
+    al.'s rule; static: how many sources within its thresholds (MVSFormer's DTU setting: 2)."""
     voxel: float | None = None
     """Merge the points inside each voxel of this size (world units); None = no merging."""
     max_spread: float = 0.05

@@ -36,7 +36,7 @@ RoundTrip.__doc__ = """``geometry.consistency.round_trip_maps`` (float64) of S s
 ``K_src t``); back (S,3,3), bt (S,3) the way back; kinv (3,3) the reference's K^-1."""
 Options = namedtuple("Options", "dynamic thr_a thr_b min_views max_spread tiny average mark_radius")
 Options.__doc__ = """dynamic: a source agrees at level m when ``max(err * thr_a, dd * thr_b) < m``, a
-pixel is kept when for some m in 2..S at least m sources agree at level m; static: a source agrees
+pixel is kept when for some m in min_views..S at least m sources agree at level m; static: a source agrees
 when ``err < thr_a`` and ``dd < thr_b``, kept when at least min_views do. tiny: the smallest normal
 float of the banks' dtype; the rest as in ``FusionConfig`` (mark_radius less ``MARK_SLACK``)."""
 Outputs = namedtuple("Outputs", "keep agree xyz attr ref_normal mark")
@@ -216,14 +216,16 @@ def fuse_pixels(idx, ref, src, maps, opt, out):
         for n in range(lo, hi):
             i = n - lo
             ok = False
-            if dynamic:  # for some m in 2..S at least m sources agree at level m
+            if dynamic:  # for some m in min_views..S at least m sources agree at level m
                 # hist[b]: sources whose smallest passing level is b (level < m iff floor(level) + 1 <= m)
                 hist[:] = 0
                 for j in range(S):
                     if level[i, j] < bar:
                         hist[int(level[i, j]) + 1] += 1
-                k = hist[1]
-                for m in range(2, S + 1):
+                k = 0
+                for m in range(1, min_views):
+                    k += hist[m]
+                for m in range(min_views, S + 1):
                     k += hist[m]
                     if k >= m:
                         ok = True

@@ -112,7 +112,8 @@ def fuse_reference(conf: FusionConfig, scene: Scene, r: int, sources: list[int],
         rep = reproject(d, pix, K_ref, T_ref, src_depth, K_src, T_src, src_lookup=src_lookup,
                         max_spread=conf.max_spread)
         if conf.method == "dynamic":
-            keep, agree = dynamic_agreement(rep, pix_base=conf.pix_base, depth_base=conf.depth_base)
+            keep, agree = dynamic_agreement(rep, pix_base=conf.pix_base, depth_base=conf.depth_base,
+                                             min_level=conf.min_views)
         else:
             keep, agree = static_agreement(rep, max_reproj=conf.max_reproj, max_depth_diff=conf.max_depth_diff,
                                            min_views=conf.min_views)
