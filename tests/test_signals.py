@@ -69,12 +69,17 @@ def assert_clean_stop(text: str) -> None:
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("signals") / "scene"
-    run_synthetic(SyntheticConfig(seed=2, views=8, width=320, height=240), out)
+    run_synthetic(SyntheticConfig(seed=2, views=6, width=320, height=240), out)
     return out
 
 
 def infer_args(scene: Path, out: Path) -> list[str]:
     return ["infer", str(scene), "--out", str(out), "--num-src", "3", "--estimator", "planesweep", "--threads", "1"]
+
+
+def records(out: Path) -> list[Path]:
+    """The views' records (written last, atomically: a view is done when it has one), not temp files."""
+    return [p for p in (out / "views").glob("*.json") if not p.name.startswith(".")]
 
 
 def maps(out: Path) -> dict[str, bytes]:
@@ -86,12 +91,11 @@ def test_sigterm_mid_depth_stage_then_rerun_equals_an_uninterrupted_run(scene, t
     ref, out = tmp_path / "ref", tmp_path / "out"
     main(infer_args(scene, ref))  # uninterrupted, in this process (also compiles the kernels, once)
     proc = start(infer_args(scene, out), tmp_path / "stderr.txt")
-    wait_for(proc, lambda: any((out / "views").glob("*.json")), "finished view")
+    wait_for(proc, lambda: records(out), "finished view")
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 143
     assert_clean_stop((tmp_path / "stderr.txt").read_text())
-    done = list((out / "views").glob("*.json"))
-    assert read_marker(out) is None and 0 < len(done) < 8  # stopped mid-stage
+    assert read_marker(out) is None and 0 < len(records(out)) < 6  # stopped mid-stage
     assert not list(out.rglob(".tmp-*"))  # the view it was writing left no temp file
     main(infer_args(scene, out))
     assert read_marker(out)["complete"]
