@@ -120,9 +120,9 @@ class ProgressView:
                 self._state = f"{ev.stage}: {ev.name} …"
                 self._line(self._state)
                 self._start_heartbeat()
-            elif ev.status in ("end", "failed"):
+            elif ev.status in ("end", "failed", "interrupted"):
                 seconds = time.perf_counter() - self._steps.pop(key, time.perf_counter())
-                word = "done" if ev.status == "end" else "FAILED"
+                word = {"end": "done", "failed": "FAILED"}.get(ev.status, ev.status)
                 self._line(f"{ev.stage}: {ev.name} {word} ({seconds:.1f} s)")
                 self._state = ""
             else:
@@ -138,6 +138,9 @@ class ProgressView:
                 bar.update(task, total=total, completed=total)
             elif ev.status == "failed":
                 bar.update(task, description=f"[red]{ev.name}[/]", failed=True)
+                bar.stop_task(task)
+            elif ev.status == "interrupted":
+                bar.update(task, description=f"[yellow]{ev.name} (interrupted)[/]")
                 bar.stop_task(task)
             else:
                 bar.update(task, total=ev.total, completed=ev.done or 0, opaque=ev.total is None)

@@ -137,7 +137,7 @@ class Event:
     * ``"item"``: one item finished; ``name`` is the item, ``status`` done / reused / skipped /
       failed, ``info`` what to show beside it (``seconds``, ``points``, ``reason``, ...);
     * ``"step"``: a named step (``name``) changes ``status``: begin / running (one more of its
-      ``total`` items ``done``) / end / failed;
+      ``total`` items ``done``) / end / failed / interrupted (Ctrl-C or a stopping signal);
     * ``"message"``: a warning or note (``status`` warning / info, the text in ``name``);
     * ``"end"``: the stage finished (``info["summary"]``: its summary dataclass).
     """
@@ -189,7 +189,7 @@ class Steps:
         self._emit("running")
 
     def end(self, status: str = "end") -> None:
-        """End the open step (``status`` end or failed), if any."""
+        """End the open step (``status`` end, failed or interrupted), if any."""
         if self._open is not None:
             self.times.append((self._open[0], round(time.perf_counter() - self._open[1], 3)))
             self._emit(status)
@@ -199,4 +199,7 @@ class Steps:
         return self
 
     def __exit__(self, exc_type: Any, *_: Any) -> None:
-        self.end("failed" if exc_type is not None else "end")
+        if exc_type is None:
+            self.end("end")
+        else:
+            self.end("interrupted" if issubclass(exc_type, KeyboardInterrupt) else "failed")

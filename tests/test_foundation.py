@@ -64,3 +64,16 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
 def test_error_message_has_path_and_fix(tmp_path):
     e = MvsreconError("bad thing", tmp_path, "do this")
     assert str(tmp_path) in str(e) and "do this" in str(e)
+
+
+def test_steps_mark_an_interrupted_step_apart_from_a_failed_one():
+    from mvsrecon.stage import Steps
+
+    events = []
+    for exc, status in ((KeyboardInterrupt, "interrupted"), (ValueError, "failed")):
+        events.clear()
+        with pytest.raises(exc):
+            with Steps(events.append, "s") as steps:
+                steps.begin("work")
+                raise exc
+        assert [(e.name, e.status) for e in events] == [("work", "begin"), ("work", status)]

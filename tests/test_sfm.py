@@ -192,7 +192,7 @@ def test_ctrl_c_during_extraction_then_a_rerun_resumes(synthetic, tmp_path):
     events = []
     with pytest.raises(KeyboardInterrupt):
         run_sfm(conf, images, out, progress=_ctrl_c_when("extracting features", 0.6, events))
-    assert (events[-1].kind, events[-1].name, events[-1].status) == ("step", "extracting features", "failed")
+    assert (events[-1].kind, events[-1].name, events[-1].status) == ("step", "extracting features", "interrupted")
     marker = read_marker(out)
     assert marker is not None and marker["complete"] is False
     assert not (out / "sparse").exists() and not (out / "dense").exists()
