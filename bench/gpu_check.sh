@@ -25,12 +25,12 @@ LOG="$OUT/gpu_check.log"
 START=$(date +%s)
 
 if [ "${SMOKE:-0}" = 1 ]; then
-  DEV=cpu; DEADLINE=${DEADLINE:-1500}
-  HW=128x160; SRC="1 2"; BIG=192x256; FIT_SIZES="64x80 128x160"; FIT_BUDGET=0.6
+  DEV=cpu; DEADLINE=${DEADLINE:-3000}; SLOW=6  # bf16 and fp16 are emulated on most CPUs: x10 slower
+  HW=64x80; SRC="1 2"; BIG=128x128; FIT_SIZES="64x64 128x128"; FIT_BUDGET=0.45
   SCENE=(--size 96x64 --upsample 2 --views 4 --view-counts 4 --sources 2); THREADS=2
   PARITY=(-k "dino and (parity_catches or fp16)")
 else
-  DEV=cuda; DEADLINE=${DEADLINE:-560}
+  DEV=cuda; DEADLINE=${DEADLINE:-560}; SLOW=1
   HW=1152x1536; SRC="4 10 20"; BIG=2048x3072; FIT_SIZES="1024x1280 2048x2560"; FIT_BUDGET=free
   SCENE=(--size 1536x1152 --upsample 2 --views 20 --view-counts 20 --sources 10); THREADS=8
   PARITY=()
@@ -39,7 +39,7 @@ fi
 say() { echo "$*" | tee -a "$LOG"; }
 # step LIMIT_S TITLE CMD...: run CMD with min(LIMIT_S, time left) seconds, output to stdout and the log
 step() {
-  local limit=$1 title=$2 left
+  local limit=$(( $1 * SLOW )) title=$2 left
   shift 2
   left=$(( DEADLINE - ($(date +%s) - START) ))
   [ "$limit" -gt "$left" ] && limit=$left

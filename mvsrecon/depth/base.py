@@ -3,8 +3,9 @@
 An estimator takes a reference view, its ranked source views and a depth range, and
 returns depth, confidence and (optionally) normals at the reference's native resolution.
 Sources come as a ``Sequence`` so that an estimator can stream over them (index them one
-at a time, possibly more than once); the pipeline passes a lazy sequence that loads each
-image on access, so an estimator should not hold all source images at once unless it must.
+at a time, possibly more than once): the local executor passes them loaded ahead (a list),
+others may pass a lazy sequence that loads each image on access, so an estimator should not
+hold all source images at once unless it must.
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ else on the machine.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import torch
@@ -74,16 +75,19 @@ def predict_peak(variant: str, height: int, width: int, num_src: int, policy: st
 
 def free_memory(device: torch.device | str) -> int:
     """Bytes a forward on ``device`` can still get: CUDA's free memory plus what torch's allocator
-    holds unused; on the CPU, the kernel's MemAvailable."""
+    holds unused; on the CPU, the kernel's MemAvailable (elsewhere: the free physical pages)."""
     device = torch.device(device)
     if device.type == "cuda":
         free, _ = torch.cuda.mem_get_info(device)
         return int(free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device))
-    with open("/proc/meminfo") as f:
-        for line in f:
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    raise OSError("no MemAvailable in /proc/meminfo")
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
 
 
 def largest_size(variant: str, height: int, width: int, num_src: int, policy: str, budget: int,
