@@ -163,10 +163,12 @@ def _measure(args, dev, models: dict, variant: str, H: int, W: int, S: int, poli
 
     def inputs(h: int, w: int, n: int):
         K, poses = _scene(n, h, w)
-        return [torch.randn(1, 3, h, w, generator=gen) for _ in range(2)], [make_proj(K, T, device=dev) for T in poses]
+        # on the device, where the estimator puts a view's images
+        images = [torch.randn(1, 3, h, w, generator=gen).to(dev) for _ in range(2)]
+        return images, [make_proj(K, T, device=dev) for T in poses]
 
     class LazySources:
-        """Sources made on access (as a loader reading from disk would), none held between accesses."""
+        """Sources made on access (a shifted copy of one image), none held between accesses."""
 
         def __init__(self, images, projs):
             self.images, self.projs = images, projs
@@ -175,14 +177,14 @@ def _measure(args, dev, models: dict, variant: str, H: int, W: int, S: int, poli
             return len(self.projs) - 1
 
         def __getitem__(self, i):
-            return self.images[1].roll(i * 7, dims=-1).to(dev), self.projs[i + 1]
+            return self.images[1].roll(i * 7, dims=-1), self.projs[i + 1]
 
     def forward(images, projs):
         n = len(projs) - 1
         with torch.inference_mode():
             if policy in ("official-call", "official-code"):
-                imgs = torch.stack([images[0]] + [images[1].roll(i * 7, dims=-1) for i in range(n)],
-                                   dim=1).to(dev)  # 1,V,3,H,W
+                sources = [images[1].roll(i * 7, dims=-1) for i in range(n)]
+                imgs = torch.stack([images[0]] + sources, dim=1)  # 1,V,3,H,W
                 proj = {}
                 for s in range(1, 5):
                     p = torch.cat(projs, dim=0).unsqueeze(0).clone()  # 1,V,2,4,4
@@ -195,7 +197,7 @@ def _measure(args, dev, models: dict, variant: str, H: int, W: int, S: int, poli
                 else:
                     out = model(imgs, proj, dv, tmp=[5.0, 5.0, 5.0, 1.0], autocast_dtype=amp_dtype)
             else:
-                out = model.infer(images[0].to(dev), projs[0], LazySources(images, projs), 1.0, 2.2,
+                out = model.infer(images[0], projs[0], LazySources(images, projs), 1.0, 2.2,
                                   source_features=policy, autocast_dtype=amp_dtype)
             if dev.type == "cuda":
                 torch.cuda.synchronize()

@@ -127,7 +127,8 @@ def test_stopping_mid_view_interrupts_the_estimate(scene, tmp_path):
     from mvsrecon.depth.stage import ImageCache, ViewTask
 
     names = [v.name for v in scene.views]
-    tasks = [ViewTask(k, v.name, [s for s, _ in v.sources[:2]], tuple(v.depth_range)) for k, v in enumerate(scene.views)]
+    tasks = [ViewTask(k, v.name, [s for s, _ in v.sources[:2]], tuple(v.depth_range))
+             for k, v in enumerate(scene.views)]
     outcomes = LocalExecutor().run(Scripted({names[1]: "spin"}), tasks, ImageCache(scene))
     assert next(outcomes).task.name == names[0]
     time.sleep(0.3)  # view 1 is spinning now
@@ -262,7 +263,10 @@ def _check_planner(variant, policy, num_src, sizes):
         pytest.skip("needs Linux's /proc/self/clear_refs to reset the peak")
     misses = []
     for h, w in sizes:
-        got, want = _measured_peak(variant, policy, num_src, (h, w)), memory.predict_peak(variant, h, w, num_src, policy)
+        got = _measured_peak(variant, policy, num_src, (h, w))
+        want = memory.predict_peak(variant, h, w, num_src, policy)
+        print(f"{variant} {policy} {h}x{w} {num_src} sources: predicted {want / 2 ** 20:.0f} MB, "
+              f"measured {got / 2 ** 20:.0f} MB ({100 * (want / got - 1):+.1f} %)")
         if abs(want / got - 1) > 0.15:
             misses.append(f"{h}x{w}: predicted {want / 2 ** 20:.0f} MB, measured {got / 2 ** 20:.0f} MB")
     assert not misses, f"{variant} {policy} {num_src} sources: " + "; ".join(misses)
