@@ -28,7 +28,7 @@ if [ "${SMOKE:-0}" = 1 ]; then
   DEV=cpu; DEADLINE=${DEADLINE:-3000}; SLOW=6  # bf16 and fp16 are emulated on most CPUs: x10 slower
   HW=64x80; SRC="1 2"; BIG=128x128; FIT_SIZES="64x64 128x128"; FIT_BUDGET=0.45
   SCENE=(--size 96x64 --upsample 2 --views 4 --view-counts 4 --sources 2); THREADS=2
-  PARITY=(-k "dino and (parity_catches or fp16)")
+  PARITY=(-k "dino and bf16")
 else
   DEV=cuda; DEADLINE=${DEADLINE:-560}; SLOW=1
   HW=1152x1536; SRC="4 10 20"; BIG=2048x3072; FIT_SIZES="1024x1280 2048x2560"; FIT_BUDGET=free

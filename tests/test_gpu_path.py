@@ -226,7 +226,7 @@ _MEASURE = textwrap.dedent('''
     from model_forward import _scene
     from mvsrecon.model import build_mvsformer, make_proj
     torch.set_num_threads(2)  # as in the planner's fit
-    variant, policy, S, (h, w) = {args!r}
+    variant, policy, S, sizes = {args!r}
     model = build_mvsformer(variant)
 
     def forward(h, w, n):
@@ -243,41 +243,57 @@ _MEASURE = textwrap.dedent('''
                 return int(line.split()[1]) * 1024
 
     forward(64, 64, 1)  # library code and one-time buffers in place first
-    open("/proc/self/clear_refs", "w").write("5")  # VmHWM := VmRSS
-    before = status("VmRSS")
-    forward(h, w, S)
-    print(json.dumps(status("VmHWM") - before))
+    peaks = []
+    for h, w in sizes:
+        open("/proc/self/clear_refs", "w").write("5")  # VmHWM := VmRSS
+        before = status("VmRSS")
+        forward(h, w, S)
+        peaks.append(status("VmHWM") - before)
+    print(json.dumps(peaks))
 ''')
+NO_HEAP = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "0"}
+"""glibc maps every block of 64 kB or more on its own and returns each freed one at once: what
+the process holds is then what its tensors hold, the same from run to run."""
 
 
-def _measured_peak(variant: str, policy: str, num_src: int, size: tuple[int, int]) -> int:
-    """Peak bytes of one forward above what its fresh process held before it (VmHWM reset on Linux)."""
-    code = _MEASURE.format(bench=str(ROOT / "bench"), args=(variant, policy, num_src, size))
+def _measured_peaks(variant: str, policy: str, num_src: int, sizes, env=None) -> list[int]:
+    """Peak bytes of one forward per size above what its process held before it (VmHWM reset)."""
+    if not Path("/proc/self/clear_refs").exists():
+        pytest.skip("needs Linux's /proc/self/clear_refs to reset the peak")
+    code = _MEASURE.format(bench=str(ROOT / "bench"), args=(variant, policy, num_src, list(sizes)))
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                       env={**os.environ, "OMP_NUM_THREADS": "2"})
+                       env={**os.environ, "OMP_NUM_THREADS": "2", **(env or {})})
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def _check_planner(variant, policy, num_src, sizes):
-    if not Path("/proc/self/clear_refs").exists():
-        pytest.skip("needs Linux's /proc/self/clear_refs to reset the peak")
+def _misses(variant, policy, num_src, sizes, measured, predict) -> list[str]:
     misses = []
-    for h, w in sizes:
-        got = _measured_peak(variant, policy, num_src, (h, w))
-        want = memory.predict_peak(variant, h, w, num_src, policy)
+    for (h, w), got in zip(sizes, measured):
+        want = predict(variant, h, w, num_src, policy)
         print(f"{variant} {policy} {h}x{w} {num_src} sources: predicted {want / 2 ** 20:.0f} MB, "
               f"measured {got / 2 ** 20:.0f} MB ({100 * (want / got - 1):+.1f} %)")
         if abs(want / got - 1) > 0.15:
             misses.append(f"{h}x{w}: predicted {want / 2 ** 20:.0f} MB, measured {got / 2 ** 20:.0f} MB")
-    assert not misses, f"{variant} {policy} {num_src} sources: " + "; ".join(misses)
+    return misses
 
 
-def test_planner_predicts_the_peak_within_15_percent():
-    _check_planner("mvsformer-p", "recompute", 2, [(256, 320), (320, 384), (384, 512)])
+@pytest.mark.parametrize("variant", ["mvsformer", "mvsformer-p"])
+def test_planner_predicts_the_network_peak_within_15_percent(variant):
+    """The allocator-independent part of the prediction (all of it on CUDA but the images), against
+    a process whose allocator keeps nothing it freed: there the sizes can share one process."""
+    sizes = [(256, 320), (320, 384), (384, 512)]
+    measured = _measured_peaks(variant, "recompute", 2, sizes, env=NO_HEAP)
+    misses = _misses(variant, "recompute", 2, sizes, measured, memory.network_peak)
+    assert not misses, f"{variant}: " + "; ".join(misses)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["mvsformer", "mvsformer-p"])
 @pytest.mark.parametrize("policy", ["recompute", "cache"])
-def test_planner_predicts_larger_peaks_within_15_percent(variant, policy):
-    _check_planner(variant, policy, 6, [(320, 384), (640, 768), (1024, 1280)])
+def test_planner_predicts_the_cpu_peak_within_15_percent(variant, policy):
+    """The whole CPU prediction against fresh processes with glibc's usual heap (which keeps freed
+    blocks, so each size runs alone; the median of three runs, as the heap's reuse varies)."""
+    sizes = [(320, 384), (640, 768), (1024, 1280)]
+    measured = [sorted(_measured_peaks(variant, policy, 6, [size])[0] for _ in range(3))[1] for size in sizes]
+    misses = _misses(variant, policy, 6, sizes, measured, memory.predict_peak)
+    assert not misses, f"{variant} {policy}: " + "; ".join(misses)

@@ -178,7 +178,8 @@ def depth_error(got: np.ndarray, ref: np.ndarray) -> tuple[float, float, float]:
 
 
 @pytest.mark.skipif(not CASES, reason=f"no parity cases in {PARITY_DIR}")
-@pytest.mark.parametrize("precision", sorted(PRECISION_TOLERANCE))
+@pytest.mark.parametrize("precision", [  # fp16 is CUDA's default; on most CPUs it is emulated (slow)
+    "bf16", pytest.param("fp16", marks=pytest.mark.slow if DEVICE == "cpu" else ())])
 @pytest.mark.parametrize("path", CASES, ids=lambda p: p.name)
 def test_reduced_precision_depth_within_its_tolerance(path: Path, precision: str):
     """Autocast (the feature networks and the U-Nets; softmax and regression stay fp32) against the

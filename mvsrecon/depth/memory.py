@@ -60,17 +60,22 @@ def padded_pixels(height: int, width: int) -> int:
     return (-(-height // PAD_MULTIPLE) * PAD_MULTIPLE) * (-(-width // PAD_MULTIPLE) * PAD_MULTIPLE)
 
 
+def network_peak(variant: str, height: int, width: int, num_src: int, policy: str = "recompute") -> int:
+    """Peak bytes of the tensors of one forward at ``height`` x ``width`` with ``num_src`` sources,
+    whatever the allocator keeps besides: ``base + P * (per_pixel + num_src * per_pixel_source)``."""
+    m = PEAK_MODELS[(variant, policy)]
+    return int(m.base + padded_pixels(height, width) * (m.per_pixel + num_src * m.per_pixel_source))
+
+
 def predict_peak(variant: str, height: int, width: int, num_src: int, policy: str = "recompute",
                  device_type: str = "cpu") -> int:
-    """Predicted peak bytes of one forward of ``variant`` at ``height`` x ``width`` with ``num_src`` sources."""
-    m = PEAK_MODELS[(variant, policy)]
-    P = padded_pixels(height, width)
-    peak = m.base + P * (m.per_pixel + num_src * m.per_pixel_source)
+    """Predicted peak bytes of one forward of ``variant`` on a ``device_type`` device: the network's
+    (:func:`network_peak`) plus glibc's heap on the CPU, plus the view's uint8 images on CUDA."""
+    peak = network_peak(variant, height, width, num_src, policy)
     if device_type == "cpu":
-        peak += min(P * m.heap_per_pixel, m.heap_cap)
-    else:
-        peak += (num_src + 1) * 3 * height * width  # the uint8 images, uploaded once per view
-    return int(peak)
+        m = PEAK_MODELS[(variant, policy)]
+        return int(peak + min(padded_pixels(height, width) * m.heap_per_pixel, m.heap_cap))
+    return peak + (num_src + 1) * 3 * height * width  # the images, uploaded once per view
 
 
 def free_memory(device: torch.device | str) -> int:
