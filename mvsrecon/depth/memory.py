@@ -45,7 +45,8 @@ class PeakModel:
 _MB = 2 ** 20
 PEAK_MODELS: dict[tuple[str, str], PeakModel] = {
     # (variant, policy): fitted to bench/model_forward.py's forward_mb on the CPU, 256x320 to 2048x2560,
-    # 2 and 8 sources (bench/README.md); every fitted point within 8 %
+    # 2 and 8 sources (bench/README.md); every fitted point within 8 %. Not yet checked on CUDA
+    # (bench/gpu_check.sh prints the prediction beside the allocator's peak).
     ("mvsformer", "recompute"): PeakModel(0 * _MB, 652, 15.0, 340, 180 * _MB),
     ("mvsformer", "cache"): PeakModel(-5 * _MB, 545, 56.5, 490, 230 * _MB),
     ("mvsformer-p", "recompute"): PeakModel(11 * _MB, 589, 24.3, 330, 220 * _MB),
