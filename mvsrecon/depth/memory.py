@@ -18,6 +18,7 @@ else on the machine.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import torch
@@ -44,7 +45,8 @@ class PeakModel:
 _MB = 2 ** 20
 PEAK_MODELS: dict[tuple[str, str], PeakModel] = {
     # (variant, policy): fitted to bench/model_forward.py's forward_mb on the CPU, 256x320 to 2048x2560,
-    # 2 and 8 sources (bench/README.md); every fitted point within 8 %
+    # 2 and 8 sources (bench/README.md); every fitted point within 8 %. Not yet checked on CUDA
+    # (bench/gpu_check.sh prints the prediction beside the allocator's peak).
     ("mvsformer", "recompute"): PeakModel(0 * _MB, 652, 15.0, 340, 180 * _MB),
     ("mvsformer", "cache"): PeakModel(-5 * _MB, 545, 56.5, 490, 230 * _MB),
     ("mvsformer-p", "recompute"): PeakModel(11 * _MB, 589, 24.3, 330, 220 * _MB),
@@ -59,31 +61,39 @@ def padded_pixels(height: int, width: int) -> int:
     return (-(-height // PAD_MULTIPLE) * PAD_MULTIPLE) * (-(-width // PAD_MULTIPLE) * PAD_MULTIPLE)
 
 
+def network_peak(variant: str, height: int, width: int, num_src: int, policy: str = "recompute") -> int:
+    """Peak bytes of the tensors of one forward at ``height`` x ``width`` with ``num_src`` sources,
+    whatever the allocator keeps besides: ``base + P * (per_pixel + num_src * per_pixel_source)``."""
+    m = PEAK_MODELS[(variant, policy)]
+    return int(m.base + padded_pixels(height, width) * (m.per_pixel + num_src * m.per_pixel_source))
+
+
 def predict_peak(variant: str, height: int, width: int, num_src: int, policy: str = "recompute",
                  device_type: str = "cpu") -> int:
-    """Predicted peak bytes of one forward of ``variant`` at ``height`` x ``width`` with ``num_src`` sources."""
-    m = PEAK_MODELS[(variant, policy)]
-    P = padded_pixels(height, width)
-    peak = m.base + P * (m.per_pixel + num_src * m.per_pixel_source)
+    """Predicted peak bytes of one forward of ``variant`` on a ``device_type`` device: the network's
+    (:func:`network_peak`) plus glibc's heap on the CPU, plus the view's uint8 images on CUDA."""
+    peak = network_peak(variant, height, width, num_src, policy)
     if device_type == "cpu":
-        peak += min(P * m.heap_per_pixel, m.heap_cap)
-    else:
-        peak += (num_src + 1) * 3 * height * width  # the uint8 images, uploaded once per view
-    return int(peak)
+        m = PEAK_MODELS[(variant, policy)]
+        return int(peak + min(padded_pixels(height, width) * m.heap_per_pixel, m.heap_cap))
+    return peak + (num_src + 1) * 3 * height * width  # the images, uploaded once per view
 
 
 def free_memory(device: torch.device | str) -> int:
     """Bytes a forward on ``device`` can still get: CUDA's free memory plus what torch's allocator
-    holds unused; on the CPU, the kernel's MemAvailable."""
+    holds unused; on the CPU, the kernel's MemAvailable (elsewhere: the free physical pages)."""
     device = torch.device(device)
     if device.type == "cuda":
         free, _ = torch.cuda.mem_get_info(device)
         return int(free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device))
-    with open("/proc/meminfo") as f:
-        for line in f:
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    raise OSError("no MemAvailable in /proc/meminfo")
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
 
 
 def largest_size(variant: str, height: int, width: int, num_src: int, policy: str, budget: int,
