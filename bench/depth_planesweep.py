@@ -24,11 +24,11 @@ relative error of those pixels, of all pixels, and the fraction of all pixels wi
     python bench/depth_planesweep.py --sizes 640x480 --backends torch kernels --repeat 3
     python bench/depth_planesweep.py --calibrate     # refit the confidence model (see below)
 
-``--calibrate`` renders ``objects``, ``room`` and ``facade`` scenes with seeds that the tests do
-not use, runs the estimator, and fits the logistic model of
-:func:`mvsrecon.depth.planesweep.calibrated_confidence` (label: relative error < 1 %) by Newton's
-method; it prints the model (to paste into ``CONFIDENCE_MODEL``) and a reliability table on the
-tests' scenes (seeds 0 and 1).
+``--calibrate`` renders ``objects``, ``room`` and ``facade`` scenes (640x480 and 320x240) with
+seeds that the tests and bench/completeness.py do not use, runs the estimator, and fits the
+logistic model of :func:`mvsrecon.depth.planesweep.calibrated_confidence` (label: relative error
+< 1 %) by Newton's method; it prints the model (to paste into ``CONFIDENCE_MODEL``) and a
+reliability table on the tests' scenes (seeds 0 and 1).
 """
 from __future__ import annotations
 
@@ -246,8 +246,8 @@ def calibrate(args) -> None:
     est = ps.PlaneSweepEstimator()
     rng = np.random.default_rng(0)
     Xs, ys, ws = [], [], []
-    cases = [(k, s, (320, 240), refs) for k in ("objects", "room", "facade") for s in (10, 11)
-             for refs in [(1, 4, 6)]] + [("objects", 12, (640, 480), (2, 5))]
+    cases = ([(k, s, (640, 480), (1, 4, 6)) for k in ("objects", "room", "facade") for s in (10, 11)]
+             + [(k, 10, (320, 240), (1, 4, 6)) for k in ("objects", "room", "facade")])
     for kind, seed, size, refs in cases:
         data, gts, views = scene_case(work, kind, seed, 8, size, args.sources)
         for r in refs:
@@ -266,8 +266,8 @@ def calibrate(args) -> None:
     weights, bias = _fit_logistic(X, y, w * len(ws))
     model = {"target": ps.CONFIDENCE_MODEL["target"], "weights": [round(float(v), 4) for v in weights],
              "bias": round(float(bias), 4),
-             "fitted_on": f"bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 320x240 and "
-                          f"objects seed 12 640x480, {args.sources} sources, {len(ws)} views"}
+             "fitted_on": f"bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 640x480 and "
+                          f"seed 10 320x240, {args.sources} sources, {len(ws)} views"}
     print("CONFIDENCE_MODEL =", json.dumps(model, indent=4))
 
     print("\nreliability on the tests' scenes (objects, seeds 0 and 1, 320x240, 6 views, view 2):")

@@ -122,6 +122,35 @@ def test_scales_adapt_to_the_image_size():
     assert conf.scales(200, 150) == [1]
 
 
+def test_finer_bands_follow_the_neighbours_across_a_depth_edge():
+    """A pixel's own band, and with neighbour_radius the bands around the farthest and the nearest
+    previous estimate within that radius: beside an edge both sides' surfaces are searched."""
+    from mvsrecon.depth.planesweep import _Stage
+
+    q = torch.full((4, 4), 0.5)
+    q[:, 2:] = 0.25  # a depth edge between columns 1 and 2 (inverse depths)
+    step = torch.full((4, 4), 0.01)
+    prev = _Stage(q=q, score=q, mass=q, n_valid=q, step=step)
+    own = PlaneSweepEstimator._bands(prev, 2.0, 5, 0, (4, 4), 0.1, 1.0)  # 5,H,W
+    assert own.shape == (5, 4, 4) and torch.allclose(own[2], q) and torch.allclose(own[4] - own[0], 2 * 2 * step)
+    bands = PlaneSweepEstimator._bands(prev, 2.0, 5, 1, (4, 4), 0.1, 1.0)  # 15,H,W: own, farthest, nearest
+    centre = bands[2::5]  # 3,H,W
+    assert torch.allclose(bands[:5], own)
+    col = lambda v: torch.full((4,), v)  # noqa: E731
+    assert torch.allclose(centre[1, :, 1], col(0.25)) and torch.allclose(centre[2, :, 2], col(0.5))  # beside the edge
+    assert torch.allclose(centre[1, :, 0], col(0.5)) and torch.allclose(centre[2, :, 3], col(0.25))  # away from it
+
+
+def test_neighbour_bands_recover_the_surfaces_beside_depth_edges(planes):
+    views, depths = planes
+    gt = depths[0]
+    wrong = {}
+    for radius in (0, 1):
+        res = PlaneSweepEstimator(neighbour_radius=radius).estimate(views[0], views[1:], S.loose_range(gt))
+        wrong[radius] = ((rel_error(res.depth, gt) >= 0.01) & (gt > 0)).sum()
+    assert wrong[1] < 0.75 * wrong[0]  # measured 769 against 1362 pixels off by 1 % or more (of 76,800)
+
+
 def test_plane_scene_accuracy_and_outputs(planes):
     views, depths = planes
     gt = depths[0]
@@ -448,15 +477,15 @@ def _synthetic_case(tmp_path_factory, seed: int):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_accuracy_on_rendered_objects(tmp_path_factory, seed):
     """conf >= 0.5 keeps >= 70 % of the ground-truth pixels at a median error below 0.5 % (the
-    bar); asserted a little below what was measured (seed 0 / 1): coverage 0.78 / 0.90, median
-    error of the kept pixels 0.157 % / 0.159 % (of all pixels: 0.24 % / 0.19 %; learned peers
-    reach 0.15-0.37 % on such scenes before filtering)."""
+    bar); asserted a little below what was measured (seed 0 / 1): coverage 0.855 / 0.941, median
+    error of the kept pixels 0.198 % / 0.198 % (of all pixels: 0.255 % / 0.215 %; learned peers
+    reach 0.15-0.37 % on such scenes before filtering), kept pixels within 1 %: 0.849 / 0.915."""
     ref, sources, depth_range, gt = _synthetic_case(tmp_path_factory, seed)
     res = PlaneSweepEstimator().estimate(ref, sources, depth_range)
     valid = gt > 0
     keep = valid & (res.confidence >= 0.5)
     rel = rel_error(res.depth, gt)
-    assert keep.sum() / valid.sum() >= 0.74
+    assert keep.sum() / valid.sum() >= 0.82
     assert np.median(rel[keep]) < 0.0025
-    assert (rel[keep] < 0.01).mean() > 0.82  # the kept pixels are mostly right to 1 % (measured 0.88 / 0.9)
+    assert (rel[keep] < 0.01).mean() > 0.82  # the kept pixels are mostly right to 1 %
     assert np.isfinite(res.depth).all() and np.isfinite(res.confidence).all()

@@ -10,7 +10,11 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    seen at a grazing angle, which fronto-parallel windows match badly; Gallup et al.'s
    multi-direction plane sweep). Each finer stage
    searches a per-pixel band of ``band`` previous steps either side of the upsampled estimate,
-   like the cascade of the MVSFormer network. Because every hypothesis of a band is the
+   like the cascade of the MVSFormer network, and two more bands around the nearest and the
+   farthest previous estimate close by (``neighbour_radius``): beside a depth edge the coarser
+   stage's wide windows fatten the front surface and upsampling blends the two sides, so a
+   pixel's own band can miss its surface while a neighbour's holds it (the bands are plane
+   families, step 4 picks the best). Because every hypothesis of a band is the
    previous surface shifted in inverse depth, a window compares the reference with the source
    warped through that surface, so finer stages follow slanted surfaces too.
 2. **Photo-consistency.** For each source (accessed one at a time) the source's grey image is
@@ -59,7 +63,7 @@ from ..geometry.warp import (grid_rays, inside_grid, inside_image, project_inver
 from .base import DepthResult, ViewData
 from .ncc import RefWindows, box_mean, insert_best_k, ncc, reference_windows
 
-ALGORITHM_VERSION = 1
+ALGORITHM_VERSION = 2
 """Bumped whenever a change alters the output for the same settings (part of settings())."""
 
 NO_EVIDENCE = 0.0
@@ -85,10 +89,13 @@ class PlaneSweepConfig:
     tilts_deg: tuple[float, ...] = (60.0,)
     """Extra plane families at the first stage: normals tilted this far from the optical axis
     toward the image's down direction (60: a ground plane under a camera pitched 30 deg down)."""
-    fine_hypotheses: int = 16
-    """Hypotheses per pixel at each finer stage."""
+    fine_hypotheses: int = 8
+    """Hypotheses per band and pixel at each finer stage."""
     band: float = 2.0
     """Half-width of a finer stage's band, in steps of the stage before."""
+    neighbour_radius: int = 1
+    """Finer stages also search a band around the nearest and one around the farthest estimate
+    of the stage before within this many of its pixels (0: only the band around the pixel's own)."""
     final_stages: int = 1
     """Stages at full resolution (each narrows the previous one's band)."""
     window_radius: int = 3
@@ -113,10 +120,11 @@ class PlaneSweepConfig:
     def validate(self) -> None:
         if (self.coarsest_scale < 1 or len(self.coarse_hypotheses) != 2 or min(self.coarse_hypotheses) < 2
                 or self.coarse_hypotheses[0] > self.coarse_hypotheses[1] or self.coarse_step_px <= 0
-                or self.fine_hypotheses < 2 or self.final_stages < 1):
+                or self.fine_hypotheses < 2 or self.final_stages < 1 or self.neighbour_radius < 0):
             raise InputError("plane-sweep settings out of range",
                              fix="coarsest_scale >= 1, coarse_hypotheses = (min, max) with 2 <= min <= max, "
-                                 "coarse_step_px > 0, fine_hypotheses >= 2, final_stages >= 1")
+                                 "coarse_step_px > 0, fine_hypotheses >= 2, final_stages >= 1, "
+                                 "neighbour_radius >= 0")
         if len(self.top_k) != 2 or min(self.top_k) < 1 or self.window_radius < 1 or self.band <= 0:
             raise InputError("plane-sweep settings out of range",
                              fix="top_k = (first stage, finer stages) >= 1, window_radius >= 1, band > 0")
@@ -145,17 +153,15 @@ CONFIDENCE_FEATURES = ("score", "coarse_score", "coarse_mass", "fine_mass", "dis
 
 CONFIDENCE_MODEL = {
     "target": "P(|depth - true depth| / true depth < 0.01)",
-    "weights": [5.8871, 10.8102, 2.5419, 0.137, -1.886, -2.1759],
-    "bias": -13.1618,
-    "fitted_on": "bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 320x240 and "
-                 "objects seed 12 640x480, 10 sources, 20 views",
+    "weights": [9.5365, 7.4078, 1.6493, 0.6144, -0.6443, -4.6837],
+    "bias": -10.3568,
+    "fitted_on": "bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 640x480 and "
+                 "seed 10 320x240, 10 sources, 27 views",
 }
 """Logistic-regression weights of :func:`calibrated_confidence`, fitted by
 ``python bench/depth_planesweep.py --calibrate`` on rendered scenes with seeds the tests do not
-use. On the tests' scenes (held out) the fraction of pixels within 1 % per confidence decile was
-0.05-0.09 / 0.12-0.24 / 0.22 / 0.28-0.32 / 0.33-0.39 / 0.41-0.51 / 0.53-0.64 / 0.61-0.75 /
-0.72-0.84 / 0.97 (deciles 0-0.1 ... 0.9-1): close to calibrated, a little over-confident in the
-middle. Refit after any change that alters the cost curves (and bump ALGORITHM_VERSION)."""
+use (its reliability table on held-out scenes is in bench/README.md). Refit after any change that
+alters the cost curves (and bump ALGORITHM_VERSION)."""
 
 
 def confidence_features(score: torch.Tensor, coarse_score: torch.Tensor, coarse_mass: torch.Tensor,
@@ -468,7 +474,7 @@ class PlaneSweepEstimator:
             k = min(c.top_k[0], len(used))
         else:
             Df = c.fine_hypotheses
-            hyp = self._band(prev, c.band, Df, (W, H), q_lo, q_hi)  # D,H,W
+            hyp = self._bands(prev, c.band, Df, c.neighbour_radius, (W, H), q_lo, q_hi)  # D,H,W
             k = min(c.top_k[1], len(used))
         D = hyp.shape[0]
         in_range = None  # finer stages stay inside the range by construction
@@ -502,20 +508,29 @@ class PlaneSweepEstimator:
         return stage
 
     @staticmethod
-    def _band(prev: _Stage, band: float, D: int, size: tuple[int, int], q_lo: float, q_hi: float
-              ) -> torch.Tensor:
-        """Per-pixel inverse-depth hypotheses of a finer stage: (D,H,W), ``band`` previous steps
-        either side of the upsampled previous estimate (shifted to stay inside the range)."""
+    def _bands(prev: _Stage, band: float, D: int, radius: int, size: tuple[int, int], q_lo: float,
+               q_hi: float) -> torch.Tensor:
+        """Per-pixel inverse-depth hypotheses of a finer stage: (B*D,H,W), B bands of D, each
+        ``band`` previous steps either side of a centre (shifted to stay inside the range): the
+        upsampled previous estimate, and with ``radius`` > 0 the upsampled farthest and nearest
+        previous estimates within ``radius`` previous-stage pixels (B = 3)."""
         W, H = size
 
         def up(x: torch.Tensor) -> torch.Tensor:
             return F.interpolate(x[None, None], size=(H, W), mode="bilinear", align_corners=False)[0, 0]
 
-        q = up(prev.q)  # H,W
+        centres = [prev.q]  # h,w each
+        if radius > 0:
+            k = 2 * radius + 1
+            centres += [-F.max_pool2d(-prev.q[None, None], k, 1, radius)[0, 0],  # farthest
+                        F.max_pool2d(prev.q[None, None], k, 1, radius)[0, 0]]  # nearest
         half = (band * up(prev.step)).clamp(min=1e-9, max=0.5 * (q_hi - q_lo))  # H,W
-        centre = torch.maximum(torch.minimum(q, q_hi - half), q_lo + half)  # H,W
         t = torch.linspace(-1.0, 1.0, D).reshape(D, 1, 1)  # D,1,1
-        return centre + t * half  # D,H,W
+        out = []
+        for q in centres:
+            centre = torch.maximum(torch.minimum(up(q), q_hi - half), q_lo + half)  # H,W
+            out.append(centre + t * half)  # D,H,W
+        return torch.cat(out)  # B*D,H,W
 
     def _finish(self, stages: list[_Stage], grey_ref: torch.Tensor, K_ref: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, torch.Tensor]:
