@@ -16,7 +16,7 @@ pycolmap has no confidence input: the comparison is of the geometric checks alon
 Measured tables (with the machine) are in bench/README.md.
 
 Recall is over the GT surface seen by at least ``--min-views`` cameras, so surface seen by one or
-two views only (which our checks, needing two agreeing sources, never keep) bounds it.
+two views only (which our checks with ``min_views=2`` never keep) bounds it.
 """
 from __future__ import annotations
 

@@ -116,9 +116,8 @@ def test_static_needs_min_views(tmp_path):
 
 @pytest.mark.parametrize("backend", ["kernels", "torch"])
 def test_dynamic_min_views_is_its_smallest_level(tmp_path, backend):
-    """n sources at level n for n from min_views: with one source, only min_views = 1 keeps a pixel
-    (a round trip within level 1: 1 / pix_base px and 1 / depth_base); with noise of 1e-3, far
-    above level 1's 1 / 1300, the two-view level keeps few pixels and level 2 with two sources many."""
+    """n sources at level n for n from min_views: with one source only min_views = 1 keeps pixels;
+    with two noisy ones, min_views = 1 keeps what 2 keeps and more, and 3 keeps nothing."""
     scene, _ = make_workspace(tmp_path / "two", n=2)
     keep = lambda m, root=tmp_path / "two", s=scene: len(  # noqa: E731
         fuse_scene(FusionConfig(min_views=m), s, root, device="cpu", backend=backend)[0])

@@ -28,10 +28,9 @@ class FusionConfig:
     max_depth_diff: float = 0.01
     """static: largest relative depth difference of an agreeing source."""
     min_views: int = 1
-    """Number of agreeing sources needed (the reference itself not counted). dynamic: the smallest
-    n of its "n sources agree at level n", so 1 keeps surface that the reference and one source see
-    when their round trip passes level 1 (1 / pix_base px, 1 / depth_base in depth) and 2 is Yan et
-    al.'s rule; static: how many sources within its thresholds (MVSFormer's DTU setting: 2)."""
+    """Agreeing sources a pixel needs (the reference not counted). dynamic: the smallest n of its
+    "n sources agree at level n" (1: also surface seen by the reference and one source, whose round
+    trip is within level 1; 2: Yan et al.); static: sources within its thresholds (DTU setting: 2)."""
     voxel: float | None = None
     """Merge the points inside each voxel of this size (world units); None = no merging."""
     max_spread: float = 0.05
