@@ -79,19 +79,28 @@ def views_needed(conf) -> int:
     return 1 + conf.min_views
 
 
+PLANESWEEP: dict = {}
+"""Plane-sweep settings that differ from the defaults (``--planesweep FIELD=VALUE ...``)."""
+
+
+def estimator():
+    """The plane sweep this run measures: the defaults, changed by :data:`PLANESWEEP`."""
+    from mvsrecon.depth.planesweep import PlaneSweepEstimator
+
+    return PlaneSweepEstimator(**PLANESWEEP)
+
+
 def estimator_tag() -> str:
     """A short hash of the plane sweep's settings (the cache key of its depth maps)."""
     from mvsrecon.config import config_hash
-    from mvsrecon.depth.planesweep import PlaneSweepEstimator
 
-    return config_hash(PlaneSweepEstimator().settings())[:10]
+    return config_hash(estimator().settings())[:10]
 
 
 def prepare(work: Path, kind: str, seed: int, views: int, size: tuple[int, int], threads: int):
     """Render the scene and make both depth workspaces (cached) -> (scene dir, estimate ws, GT ws)."""
     import torch
 
-    from mvsrecon.depth.planesweep import PlaneSweepEstimator
     from mvsrecon.depth.stage import DepthConfig, run_depth
     from mvsrecon.pipeline.infer import load_scene_for_depth
     from mvsrecon.scene.prepare import PrepareConfig
@@ -108,7 +117,7 @@ def prepare(work: Path, kind: str, seed: int, views: int, size: tuple[int, int],
     torch.set_num_threads(threads)
     scene, _ = load_scene_for_depth(scene_dir, PrepareConfig())
     t0 = time.perf_counter()
-    s = run_depth(DepthConfig(estimator="planesweep"), scene, est_ws, estimator=PlaneSweepEstimator())
+    s = run_depth(DepthConfig(estimator="planesweep"), scene, est_ws, estimator=estimator())
     if s.computed:
         print(f"  depth: {len(s.computed)} views in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     return scene_dir, est_ws, gt_ws
@@ -230,9 +239,14 @@ def main() -> None:
                                                          "(the first one is the breakdown's)")
     ap.add_argument("--samples", type=int, default=1_000_000, help="GT surface samples drawn per scene")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--planesweep", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="plane-sweep settings other than the defaults (values as JSON), e.g. min_std=0.005")
     ap.add_argument("--work", default="/tmp/mvsrecon_bench_completeness")
     ap.add_argument("--json", default=None, help="also write the rows here")
     args = ap.parse_args()
+    for item in args.planesweep:
+        field, _, value = item.partition("=")
+        PLANESWEEP[field] = json.loads(value)
 
     from rich.console import Console
     from rich.table import Table

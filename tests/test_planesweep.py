@@ -242,6 +242,47 @@ def test_occluded_source_does_not_spoil_the_surface():
     assert ok_k > ok_all + 0.01  # averaging every source does worse there (measured 0.975)
 
 
+def test_a_surface_only_one_source_sees_is_found_and_trusted():
+    """Small slabs just in front of three of four sources hide the middle of the wall from them:
+    there the reference and one source alone see it. The mean of the best two scores averages in
+    an occluded source and halves the winner's score, so the depth comes out right but
+    unconfident; the best source alone (the default ``top_k`` at the finer stages) carries it."""
+    ex, ey, ez = np.eye(3)
+    P = np.array([0.0, 0.0, 5.0])
+    wall = [S.Patch(P, np.cos(0.25) * ex + np.sin(0.25) * ez, ey, (6.0, 6.0), 1)]
+    centres = S.camera_centres(5, 0.6)
+    slabs = [S.Patch(c + 0.15 * (P - c) / np.linalg.norm(P - c), ex, ey, (0.035, 0.035), 7) for c in centres[2:]]
+    K = S.intrinsics(320, 240)
+    views, gts = [], []
+    for i, c in enumerate(centres):
+        T = S.look_at(c, P)
+        img, d = S.render(wall + slabs, K, T, 320, 240)
+        views.append(ViewData(image=img, K=K.copy(), T=T, name=f"v{i}"))
+        gts.append(d)
+    gt = gts[0]
+    assert gt.min() > 4.0  # no slab in the reference
+    seen_by = np.zeros(gt.shape, int)  # sources that see each reference pixel's wall point
+    q = torch.from_numpy(1.0 / gt.astype(np.float64))[None]
+    for j in range(1, 5):
+        a, b = source_rays(torch.tensor(K), torch.tensor(K), torch.tensor(views[j].T @ np.linalg.inv(views[0].T)),
+                           240, 320)
+        xy, _ = project_inverse_depths(a, b, q)
+        z = ((a[2] + b[2] * q) / q)[0].numpy()
+        x, y = xy[0, ..., 0].numpy(), xy[0, ..., 1].numpy()
+        inside = (x >= 0) & (x <= 319) & (y >= 0) & (y <= 239)
+        hit = gts[j][y.round().astype(int).clip(0, 239), x.round().astype(int).clip(0, 319)]
+        seen_by += inside & (hit >= 0.97 * z)
+    lone = seen_by == 1
+    assert 0.15 < lone.mean() < 0.3  # measured 0.227
+    rng = S.loose_range(gt)
+    assert PlaneSweepConfig().top_k == (1, 1)
+    for top_k, ok_min, trusted in (((1, 1), 0.99, (0.9, 1.0)), ((1, 2), 0.95, (0.0, 0.3))):
+        r = PlaneSweepEstimator(**FAST, top_k=top_k).estimate(views[0], views[1:], rng)
+        assert (rel_error(r.depth, gt)[lone] < 0.01).mean() > ok_min  # measured 1.000 / 0.984
+        lo, hi = trusted
+        assert lo <= (r.confidence[lone] >= 0.5).mean() <= hi  # measured 1.000 / 0.038
+
+
 def test_bad_depth_ranges_are_estimation_errors(planes):
     views, _ = planes
     est = PlaneSweepEstimator(**FAST)

@@ -23,8 +23,9 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    ``(2r+1)^2`` window, computed with box filters (:mod:`mvsrecon.depth.ncc`).
 3. **Occlusion-robust aggregation.** Per pixel and hypothesis a running best-``k`` of the
    sources' NCC is kept and averaged, so a source that is occluded or out of view there does not
-   spoil the match (``top_k``: 1 at the first stage, whose large windows straddle occlusions
-   most, 2 after). Samples outside a source count as "no evidence" (NCC 0), not as a mismatch.
+   spoil the match (``top_k``: 1 at every stage by default: a surface that only one source sees
+   then scores, and is trusted, as much as one that many see; with 2 its score is averaged with
+   an occluded source's, and its confidence falls although its depth is right). Samples outside a source count as "no evidence" (NCC 0), not as a mismatch.
    The first stage's scores are box-filtered (``aggregate_radius``); finer stages use shiftable
    windows (``shift_radius``: each pixel takes the best window near it), which keeps depth edges
    from fattening.
@@ -63,7 +64,7 @@ from ..geometry.warp import (grid_rays, inside_grid, inside_image, project_inver
 from .base import DepthResult, ViewData
 from .ncc import RefWindows, box_mean, insert_best_k, ncc, reference_windows
 
-ALGORITHM_VERSION = 2
+ALGORITHM_VERSION = 3
 """Bumped whenever a change alters the output for the same settings (part of settings())."""
 
 NO_EVIDENCE = 0.0
@@ -100,7 +101,7 @@ class PlaneSweepConfig:
     """Stages at full resolution (each narrows the previous one's band)."""
     window_radius: int = 3
     """NCC window radius (side 2r+1) at every stage."""
-    top_k: tuple[int, int] = (1, 2)
+    top_k: tuple[int, int] = (1, 1)
     """Best sources averaged per pixel and hypothesis: (first stage, finer stages)."""
     aggregate_radius: int = 2
     """Box filter over the first stage's scores before its winner is taken (0: none)."""
@@ -153,8 +154,8 @@ CONFIDENCE_FEATURES = ("score", "coarse_score", "coarse_mass", "fine_mass", "dis
 
 CONFIDENCE_MODEL = {
     "target": "P(|depth - true depth| / true depth < 0.01)",
-    "weights": [9.5365, 7.4078, 1.6493, 0.6144, -0.6443, -4.6837],
-    "bias": -10.3568,
+    "weights": [46.6324, 4.8017, 0.9171, 2.9817, -0.3498, 0.0659],
+    "bias": -50.3831,
     "fitted_on": "bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 640x480 and "
                  "seed 10 320x240, 10 sources, 27 views",
 }
