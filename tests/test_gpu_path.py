@@ -12,6 +12,7 @@ import sys
 import textwrap
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -140,12 +141,20 @@ def test_stopping_mid_view_interrupts_the_estimate(scene, tmp_path):
 def test_ctrl_c_while_waiting_stops_the_threads(scene, tmp_path):
     names = [v.name for v in scene.views]
     main = threading.main_thread().ident
+    # Ctrl-C as a fresh process handles it. In the full default run (twice, not alone or with the
+    # test files before this one) SIGINT once had another handler here, and was lost: say which.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    if previous is not signal.default_int_handler:
+        warnings.warn(f"SIGINT was handled by {previous!r} before this test", stacklevel=1)
     timer = threading.Timer(1.0, signal.pthread_kill, (main, signal.SIGINT))
     timer.start()
     t0 = time.time()
-    with pytest.raises(KeyboardInterrupt):
-        run_depth(DepthConfig(num_src=2), scene, tmp_path / "c", estimator=Scripted({names[1]: "spin"}))
-    timer.join()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_depth(DepthConfig(num_src=2), scene, tmp_path / "c", estimator=Scripted({names[1]: "spin"}))
+    finally:
+        timer.join()
+        signal.signal(signal.SIGINT, previous)
     assert time.time() - t0 < 10 and not _our_threads()
 
 

@@ -57,23 +57,24 @@ def _estimate_and_ceiling(root: Path, kind: str, seed: int, views: int, size: tu
 
 
 def test_the_defaults_on_a_small_rendered_scene(tmp_path):
-    """objects, seed 0, 6 views, 320x240. Measured: F 0.749 (ceiling 0.924), precision 0.9983,
-    recall over the surface two cameras see 0.758 (before the two-view fusion rule and the
-    neighbour bands: F 0.590 (ceiling 0.777), recall 0.535)."""
+    """objects, seed 0, 6 views, 320x240. Measured: F 0.794 (ceiling 0.924), precision 0.9985,
+    recall over the surface two cameras see 0.825 (with one source's score averaged with another's
+    and 7x7 windows, ALGORITHM_VERSION 2: F 0.749, recall 0.758; before the two-view fusion rule and
+    the neighbour bands: F 0.590 (ceiling 0.777), recall 0.535)."""
     est, ceiling = _estimate_and_ceiling(tmp_path, "objects", 0, 6, (320, 240))
-    assert est.f > 0.73 and est.precision > 0.995 and est.recall_two_views > 0.74
-    assert est.f > 0.79 * ceiling.f
+    assert est.f > 0.775 and est.precision > 0.995 and est.recall_two_views > 0.80
+    assert est.f > 0.84 * ceiling.f
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind,f,ratio,recall_two_views", [
-    ("objects", 0.875, 0.91, 0.895),  # measured F 0.886, ratio to the ceiling 0.921, recall 0.905
-    ("room", 0.93, 0.97, 0.965),  # measured 0.938, 0.977, 0.974
-    ("facade", 0.965, 0.98, 0.985),  # measured 0.974, 0.987, 0.992
+    ("objects", 0.915, 0.955, 0.96),  # measured F 0.928, ratio to the ceiling 0.964, recall 0.969
+    ("room", 0.94, 0.98, 0.98),  # measured 0.951, 0.990, 0.986
+    ("facade", 0.97, 0.985, 0.99),  # measured 0.980, 0.994, 0.998
 ])
 def test_the_defaults_at_full_size(tmp_path, kind, f, ratio, recall_two_views):
-    """Seed 0, 12 views, 640x480, as bench/completeness.py runs them; precision measured
-    0.9997-0.9998. About two minutes each on two busy cores."""
+    """Seed 0, 12 views, 640x480, as bench/completeness.py runs them (measured there, on its
+    own sample of the surface); precision measured 0.9997-0.99996. About two minutes each on two busy cores."""
     est, ceiling = _estimate_and_ceiling(tmp_path, kind, 0, 12, (640, 480))
     assert est.f > f and est.f > ratio * ceiling.f
     assert est.precision > 0.999 and est.recall_two_views > recall_two_views
