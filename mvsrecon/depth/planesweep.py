@@ -413,7 +413,8 @@ class PlaneSweepEstimator:
                                     stages[-1] if stages else None, threads)
             stage.info["time_s"] = round(time.perf_counter() - ts, 3)
             stages.append(stage)
-        depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
+        with _torch_threads(threads):  # no kernel runs now: torch may take every thread
+            depth, conf, normal, features = self._finish(stages, grey_ref, K_ref)
 
         info = {
             "estimator": self.name,
