@@ -20,6 +20,8 @@ from mvsrecon.depth.planesweep import (PlaneSweepConfig, PlaneSweepEstimator, _g
                                        tilted_plane_hypotheses)
 from mvsrecon.depth.planesweep_kernels import run_tasks, split_work
 from mvsrecon.errors import EstimationError, InputError
+from mvsrecon.eval.ground_truth import camera_visibility
+from mvsrecon.geometry.camera import backproject
 from mvsrecon.geometry.warp import project_inverse_depths, resize_intrinsics, source_rays
 
 FAST = {"coarse_hypotheses": (24, 48), "tilts_deg": (), "fine_hypotheses": 8}
@@ -261,26 +263,19 @@ def test_a_surface_only_one_source_sees_is_found_and_trusted():
         gts.append(d)
     gt = gts[0]
     assert gt.min() > 4.0  # no slab in the reference
-    seen_by = np.zeros(gt.shape, int)  # sources that see each reference pixel's wall point
-    q = torch.from_numpy(1.0 / gt.astype(np.float64))[None]
-    for j in range(1, 5):
-        a, b = source_rays(torch.tensor(K), torch.tensor(K), torch.tensor(views[j].T @ np.linalg.inv(views[0].T)),
-                           240, 320)
-        xy, _ = project_inverse_depths(a, b, q)
-        z = ((a[2] + b[2] * q) / q)[0].numpy()
-        x, y = xy[0, ..., 0].numpy(), xy[0, ..., 1].numpy()
-        inside = (x >= 0) & (x <= 319) & (y >= 0) & (y <= 239)
-        hit = gts[j][y.round().astype(int).clip(0, 239), x.round().astype(int).clip(0, 319)]
-        seen_by += inside & (hit >= 0.97 * z)
+    y, x = torch.meshgrid(torch.arange(240.0), torch.arange(320.0), indexing="ij")
+    points = backproject(x, y, torch.from_numpy(gt).double(), torch.tensor(K), torch.tensor(views[0].T)).reshape(-1, 3)
+    seen_by = sum(camera_visibility(points.numpy(), {"K": K, "T": views[j].T, "width": 320, "height": 240}, gts[j])[0]
+                  for j in range(1, 5)).reshape(gt.shape)  # sources that see each reference pixel's wall point
     lone = seen_by == 1
-    assert 0.15 < lone.mean() < 0.3  # measured 0.227
+    assert 0.15 < lone.mean() < 0.3  # measured 0.223
     rng = S.loose_range(gt)
     assert PlaneSweepConfig().top_k == (1, 1)
     for top_k, ok_min, trusted in (((1, 1), 0.99, (0.9, 1.0)), ((1, 2), 0.95, (0.0, 0.3))):
         r = PlaneSweepEstimator(**FAST, top_k=top_k).estimate(views[0], views[1:], rng)
-        assert (rel_error(r.depth, gt)[lone] < 0.01).mean() > ok_min  # measured 1.000 / 0.984
+        assert (rel_error(r.depth, gt)[lone] < 0.01).mean() > ok_min  # measured 1.000 / 0.981
         lo, hi = trusted
-        assert lo <= (r.confidence[lone] >= 0.5).mean() <= hi  # measured 1.000 / 0.038
+        assert lo <= (r.confidence[lone] >= 0.5).mean() <= hi  # measured 1.000 / 0.040
 
 
 def test_bad_depth_ranges_are_estimation_errors(planes):
