@@ -13,6 +13,7 @@ import textwrap
 import threading
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import torch
 from mvsrecon.depth import memory
 from mvsrecon.depth.base import DepthResult, ViewData
 from mvsrecon.depth.mvsformer import MVSFormerEstimator, resolve_precision
-from mvsrecon.depth.stage import DepthConfig, LazySources, LocalExecutor, ViewOutcome, run_depth
+from mvsrecon.depth.stage import DepthConfig, LocalExecutor, ViewOutcome, run_depth
 from mvsrecon.errors import EstimationError, InputError
 from mvsrecon.model import build_mvsformer
 from mvsrecon.pipeline.infer import load_scene_for_depth
@@ -44,6 +45,22 @@ def scene(tmp_path_factory):
 def network():
     torch.manual_seed(0)
     return build_mvsformer("mvsformer-p")
+
+
+class LazySources(Sequence):
+    """The ranked sources of one reference as a sequence that loads each image on access (what
+    the depth stage passed estimators before the pipeline)."""
+
+    def __init__(self, cache, indices):
+        self.cache, self.indices = cache, list(indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return LazySources(self.cache, self.indices[i])
+        return self.cache.view_data(self.indices[i])
 
 
 class SequentialExecutor:

@@ -126,21 +126,6 @@ class ImageCache:
         return ViewData(image=self.image(index), K=view.K, T=view.T, name=view.name)
 
 
-class LazySources(Sequence[ViewData]):
-    """The ranked sources of one reference as a sequence that loads each image on access."""
-
-    def __init__(self, cache: ImageCache, indices: Sequence[int]):
-        self.cache, self.indices = cache, list(indices)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i):  # type: ignore[override]
-        if isinstance(i, slice):
-            return LazySources(self.cache, self.indices[i])
-        return self.cache.view_data(self.indices[i])
-
-
 # ----------------------------------------------------------------------------- one view
 
 
