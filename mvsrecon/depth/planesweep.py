@@ -25,7 +25,8 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
    sources' NCC is kept and averaged, so a source that is occluded or out of view there does not
    spoil the match (``top_k``: 1 at every stage by default: a surface that only one source sees
    then scores, and is trusted, as much as one that many see; with 2 its score is averaged with
-   an occluded source's, and its confidence falls although its depth is right). Samples outside a source count as "no evidence" (NCC 0), not as a mismatch.
+   an occluded source's, and its confidence falls although its depth is right). Samples outside
+   a source count as "no evidence" (NCC 0), not as a mismatch.
    The first stage's scores are box-filtered (``aggregate_radius``); finer stages use shiftable
    windows (``shift_radius``: each pixel takes the best window near it), which keeps depth edges
    from fattening.
