@@ -90,6 +90,8 @@ no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine 
     (["--weights", "missing.pth"], "--weights"),
     (["--matcher", "vocabtree"], "--matcher"),
     (["--until", "mesh"], "--until"),
+    (["--executor", "dask"], "--executor"),
+    (["--ray-address", "10.0.0.1:6379"], "--ray-address"),
 ])
 def test_run_with_a_bad_option_fails_at_once_and_writes_nothing(photos, tmp_path, capsys, args, flag):
     out = tmp_path / "out"
@@ -199,6 +201,7 @@ def test_a_num_src_the_views_have_is_not_warned_about(scene):
     (InferOptions(threads=0), "--threads"), (InferOptions(shard="1"), "--shard"), (InferOptions(shard="2/2"), "--shard"),
     (InferOptions(weights="missing.pth"), "--weights"), (InferOptions(precision="fp8"), "--precision"),
     (InferOptions(device="gpu"), "--device"),
+    (InferOptions(executor="dask"), "--executor"), (InferOptions(ray_address="10.0.0.1:6379"), "--ray-address"),
 ])
 def test_every_check_names_its_flag_not_its_field(conf, flag):
     with pytest.raises(InputError) as e:

@@ -13,14 +13,13 @@ from pathlib import Path
 import torch
 
 from ..depth.stage import STAGE as DEPTH, DepthConfig, DepthSummary, ViewExecutor, run_depth
-from ..errors import InputError
 from ..scene.model import Scene
 from ..scene.prepare import PrepareConfig
 from ..scene.stage import STAGE as PREPARE, PrepareSummary, stage_config as prepare_stage_config
 from ..stage import Progress, Steps, check_stage, emit, write_marker
 from ..utils.lock import folder_lock
 from .checks import check_infer
-from .options import InferOptions, parse_shard
+from .options import InferOptions, check_executor, parse_shard
 
 
 def needs_preparation(scene: Scene) -> bool:
@@ -82,17 +81,14 @@ def num_src_cap(num_src: int, scene: Scene) -> str | None:
 def make_executor(options: InferOptions, estimator: str) -> ViewExecutor | None:
     """The executor ``options.executor`` names for the concrete ``estimator`` (None: the depth
     stage's local default)."""
+    check_executor(options.executor, options.ray_address)
     if options.executor == "local":
-        if options.ray_address:
-            raise InputError("--ray-address is for --executor ray", fix="add --executor ray, or drop --ray-address")
         return None
-    if options.executor == "ray":
-        from ..depth.ray_executor import EstimatorSpec, RayExecutor
+    from ..depth.ray_executor import EstimatorSpec, RayExecutor
 
-        spec = EstimatorSpec(estimator, device=options.device, threads=options.threads or 1,
-                             weights=options.weights, precision=options.precision)
-        return RayExecutor(spec, address=options.ray_address)
-    raise InputError(f"unknown executor {options.executor!r}", fix="use --executor local or --executor ray")
+    spec = EstimatorSpec(estimator, device=options.device, threads=options.threads or 1,
+                         weights=options.weights, precision=options.precision)
+    return RayExecutor(spec, address=options.ray_address)
 
 
 @dataclass

@@ -15,6 +15,7 @@ from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+EXECUTORS = ("local", "ray")
 DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
 
 
@@ -63,6 +64,7 @@ class InferOptions:
                                  path, "pass an MVSFormer checkpoint (best.pth or its release .zip)")
         if self.precision.lower() not in PRECISIONS:
             raise InputError(f"unknown --precision {self.precision!r}", fix=f"use one of: {', '.join(PRECISIONS)}")
+        check_executor(self.executor, self.ray_address)
 
 
 def check_device(name: str | None) -> None:
@@ -75,6 +77,14 @@ def check_device(name: str | None) -> None:
     from ..utils.device import resolve_device
 
     resolve_device(name)
+
+
+def check_executor(executor: str, ray_address: str | None) -> None:
+    """InputError naming --executor for a name other than local or ray, or --ray-address without ray."""
+    if executor not in EXECUTORS:
+        raise InputError(f"unknown --executor {executor!r}", fix="use --executor local or --executor ray")
+    if executor == "local" and ray_address:
+        raise InputError("--ray-address is for --executor ray", fix="add --executor ray, or drop --ray-address")
 
 
 def check_threads(threads: int | None) -> None:
