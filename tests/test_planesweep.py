@@ -420,6 +420,64 @@ def test_kernel_winners_match_torch(sweep_case, mode, families):
     assert torch.allclose(a.step, b.step, rtol=1e-6, atol=0)
 
 
+@pytest.mark.parametrize("radius", [1, 3])
+@pytest.mark.parametrize("width", [1, 2, 5, 23])
+def test_kernel_max_filter_matches_max_pool(radius, width):
+    """The shiftable windows' maximum (r passes of a 3-wide maximum, out of place) equals
+    max_pool2d's, bit for bit, also on images narrower than the window."""
+    g = torch.Generator().manual_seed(width)
+    best = torch.rand(1, 3, 9, width, generator=g)
+    want = F.max_pool2d(best[0].unsqueeze(0), 2 * radius + 1, stride=1, padding=radius)[0]
+    out = np.empty((3, 9, width), np.float32)
+    from mvsrecon.depth.planesweep_kernels import filter_scores
+
+    filter_scores(best.numpy(), 0, 3, 2, radius, out)
+    assert torch.equal(torch.from_numpy(out), want)
+
+
+def test_kernel_exp_is_accurate_where_the_soft_max_needs_it():
+    """The vectorisable e^x of the winners' soft-max: relative error < 5e-6 on [-87, 0]
+    (measured 3.9e-6), 1 at 0, and no overflow or NaN below the clamp."""
+    from numba import njit
+
+    from mvsrecon.depth.planesweep_kernels import _exp_neg
+
+    @njit
+    def ev(x, out):
+        for i in range(x.shape[0]):
+            out[i] = _exp_neg(x[i])
+
+    x = -np.linspace(0.0, 87.0, 200001).astype(np.float32)
+    out = np.empty_like(x)
+    ev(x, out)
+    assert np.abs(out / np.exp(x.astype(np.float64)) - 1).max() < 5e-6 and out[0] == 1.0
+    far = np.array([-100.0, -1e30, -np.inf], np.float32)
+    out = np.empty_like(far)
+    ev(far, out)
+    assert np.isfinite(out).all() and (out >= 0).all() and out.max() < 2e-38
+
+
+def test_kernel_helpers_equal_the_tensor_operations():
+    """The work between the sweeps on kernels: plane families, finer bands and grey images are the
+    torch path's values exactly."""
+    from mvsrecon.depth.planesweep import _Stage
+
+    K = torch.tensor([[90.0, 0, 40], [0, 90, 30], [0, 0, 1]], dtype=torch.float64)
+    for tilt in (0.0, 80.0, -30.0):
+        a = tilted_plane_hypotheses(K, tilt, 7, (80, 60), 0.1, 0.9)
+        assert torch.equal(tilted_plane_hypotheses(K, tilt, 7, (80, 60), 0.1, 0.9, threads=2), a)
+    assert (tilted_plane_hypotheses(K, 80.0, 7, (80, 60), 0.1, 0.9) == -1).any()  # rays that miss the planes
+    g = torch.Generator().manual_seed(3)
+    q = 0.2 + 0.5 * torch.rand(15, 20, generator=g)
+    prev = _Stage(q=q, score=q, mass=q, n_valid=q, step=0.02 * torch.rand(15, 20, generator=g))
+    for radius in (0, 2):
+        a = PlaneSweepEstimator._bands(prev, 2.0, 8, radius, (40, 30), 0.2, 0.7)
+        assert torch.equal(PlaneSweepEstimator._bands(prev, 2.0, 8, radius, (40, 30), 0.2, 0.7, threads=2), a)
+    for channels in (3, 4):
+        img = np.random.default_rng(channels).integers(0, 256, (21, 33, channels), dtype=np.uint8)
+        assert torch.allclose(_grey(img, "x", threads=2), _grey(img, "x"), rtol=0, atol=1e-7)
+
+
 def test_backends_agree_on_a_scene(planes):
     """The whole estimate (two stages, two plane families) of both backends: the same depth to
     float round-off (a near tie at the first stage may go the other way at a few pixels; measured:

@@ -202,8 +202,10 @@ def calibrated_confidence(features: torch.Tensor, model: dict | None = None) -> 
 # --------------------------------------------------------------------------- images and cameras
 
 
-def _grey(image: np.ndarray, what: str) -> torch.Tensor:
-    """(H,W,3) / (H,W,4) / (H,W,1) / (H,W) image -> (H,W) float32 grey in [-0.5, 0.5]."""
+def _grey(image: np.ndarray, what: str, threads: int = 0) -> torch.Tensor:
+    """(H,W,3) / (H,W,4) / (H,W,1) / (H,W) image -> (H,W) float32 grey in [-0.5, 0.5]; with
+    ``threads`` > 0 an 8-bit colour image converts by a compiled kernel on that many threads
+    (one pass instead of four tensor operations; the same values up to float rounding)."""
     a = np.asarray(image)
     if a.ndim == 3 and a.shape[2] in (3, 4):
         a = a[..., :3]
@@ -214,6 +216,12 @@ def _grey(image: np.ndarray, what: str) -> torch.Tensor:
                               fix="pass RGB uint8 images")
     if a.shape[0] < 2 or a.shape[1] < 2:
         raise EstimationError(f"{what}: image of shape {a.shape} is too small", fix="pass the full image")
+    if threads > 0 and a.dtype == np.uint8 and a.ndim == 3:
+        from . import planesweep_kernels as kern
+
+        out = np.empty(a.shape[:2], np.float32)
+        kern.run_tasks(kern.grey_rows, [(a, y0, y1, out) for y0, y1 in kern.blocks(a.shape[0], threads)], threads)
+        return torch.from_numpy(out)
     if a.dtype == np.uint8:
         scale = 1.0 / 255.0
     elif a.dtype == np.uint16:
@@ -301,14 +309,16 @@ def overlap_and_parallax(K_ref: np.ndarray, K_src: np.ndarray, T_rel: np.ndarray
 
 
 def tilted_plane_hypotheses(K: torch.Tensor, tilt_deg: float, D: int, size: tuple[int, int],
-                            q_lo: float, q_hi: float, min_ratio: float = 0.3) -> torch.Tensor:
+                            q_lo: float, q_hi: float, min_ratio: float = 0.3, threads: int = 0) -> torch.Tensor:
     """Inverse depths of a family of parallel planes, per pixel.
 
     K (3,3) intrinsics of a (W,H) image; planes ``n^T X = d`` with ``n = (0, sin t, cos t)`` in
     the camera frame (t = 0: fronto-parallel) -> (D,H,W) inverse depths ``q = (n . K^-1 u) / d``
     with ``1/d`` uniform over the values that put the pixels, whose rays meet the planes at
     least ``min_ratio`` as squarely as the squarest ray, inside ``[q_lo, q_hi]``. Pixels whose
-    ray does not meet the planes in front of the camera get -1 (out of every range).
+    ray does not meet the planes in front of the camera get -1 (out of every range). With
+    ``threads`` > 0 the (D,H,W) planes are written by a compiled kernel on that many threads (the
+    same values).
     """
     W, H = size
     t = math.radians(tilt_deg)
@@ -322,6 +332,13 @@ def tilted_plane_hypotheses(K: torch.Tensor, tilt_deg: float, D: int, size: tupl
         return torch.full((D, H, W), -1.0)
     low = max(float(cos_in[cos_in > 0].min()), min_ratio * top)
     w = torch.linspace(q_lo / top, q_hi / low, D, dtype=torch.float64).reshape(D, 1, 1)
+    if threads > 0:
+        from . import planesweep_kernels as kern
+
+        out = np.empty((D, H, W), np.float32)
+        c, wn = cos_in.contiguous().numpy(), w.reshape(D).numpy()
+        kern.run_tasks(kern.plane_family, [(c, wn, d0, d1, out) for d0, d1 in kern.blocks(D, threads)], threads)
+        return torch.from_numpy(out)
     q = cos_in.unsqueeze(0) * w  # D,H,W
     return torch.where(cos_in.unsqueeze(0) > 0, q, torch.full_like(q, -1.0)).float()
 
@@ -354,6 +371,8 @@ class _Stage:
     step: torch.Tensor
     """Inverse-depth step from the winner to its nearest neighbouring hypothesis."""
     info: dict = field(default_factory=dict)
+    texture: torch.Tensor | None = None
+    """(H,W) bool: the reference's window is textured (``min_std``), at this stage's size."""
 
 
 class PlaneSweepEstimator:
@@ -395,7 +414,7 @@ class PlaneSweepEstimator:
         t0 = time.perf_counter()
         near, far = _check_range(depth_range, ref.name)
         K_ref, T_ref = _check_camera(ref, f"reference view {ref.name!r}")
-        grey_ref = _grey(ref.image, f"reference view {ref.name!r}")
+        grey_ref = _grey(ref.image, f"reference view {ref.name!r}", threads if self.conf.backend == "kernels" else 0)
         H, W = grey_ref.shape
         q_lo, q_hi = 1.0 / far, 1.0 / near
 
@@ -469,17 +488,18 @@ class PlaneSweepEstimator:
         W, H = _level_size(W0, H0, scale)
         K_l = resize_intrinsics(torch.from_numpy(K_ref), (W0, H0), (W, H))
         refw = reference_windows(_resize(grey_ref, (W, H)), c.window_radius, c.min_std)
+        kthreads = threads if c.backend == "kernels" else 0  # the work between the sweeps on kernels too
 
         if prev is None:  # plane families over the whole range
             parallax = float(np.median(sorted(s.parallax for s in used)[:3])) / scale
             lo, hi = c.coarse_hypotheses
             Df = int(min(hi, max(lo, math.ceil(parallax / c.coarse_step_px) + 1)))
-            hyp = torch.cat([tilted_plane_hypotheses(K_l, t, Df, (W, H), q_lo, q_hi)
+            hyp = torch.cat([tilted_plane_hypotheses(K_l, t, Df, (W, H), q_lo, q_hi, threads=kthreads)
                              for t in (0.0, *c.tilts_deg)])  # D,H,W
             k = min(c.top_k[0], len(used))
         else:
             Df = c.fine_hypotheses
-            hyp = self._bands(prev, c.band, Df, c.neighbour_radius, (W, H), q_lo, q_hi)  # D,H,W
+            hyp = self._bands(prev, c.band, Df, c.neighbour_radius, (W, H), q_lo, q_hi, kthreads)  # D,H,W
             k = min(c.top_k[1], len(used))
         D = hyp.shape[0]
         in_range = None  # finer stages stay inside the range by construction
@@ -487,13 +507,17 @@ class PlaneSweepEstimator:
             lo, hi = q_lo * (1 - 1e-4), q_hi * (1 + 1e-4)
             in_range = (lo, hi) if c.backend == "kernels" else (hyp >= lo) & (hyp <= hi)  # D,H,W
 
-        best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
-        seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W sources that see each hypothesis
+        if kthreads and NO_EVIDENCE == 0.0:  # calloc: the pages are zeroed where the kernels first touch them
+            best = torch.from_numpy(np.zeros((k, D, H, W), np.float32))  # k,D,H,W
+            seen = torch.from_numpy(np.zeros((D, H, W), np.uint8))  # D,H,W sources that see each hypothesis
+        else:
+            best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
+            seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W
         chunk = max(1, c.chunk_pixels // (H * W))
         for s in used:
             Ws0, Hs0 = s.size
             Ws, Hs = _level_size(Ws0, Hs0, scale)
-            grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}"), (Ws, Hs))  # Hs,Ws
+            grey_s = _resize(_grey(sources[s.index].image, f"source view {s.name!r}", kthreads), (Ws, Hs))  # Hs,Ws
             K_s = resize_intrinsics(torch.from_numpy(s.K), (Ws0, Hs0), (Ws, Hs))
             T_rel = torch.from_numpy(s.T_rel)
             if c.backend == "kernels":
@@ -508,17 +532,19 @@ class PlaneSweepEstimator:
             score = best.mean(0)  # D,H,W
             del best
             stage = _winners_torch(score, seen, hyp, D // Df, mode, radius, c.temperature)
+        stage.texture = refw.inv_std > 0
         stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": D // Df,
                       "sources": len(used), "top_k": k, "chunk": chunk}
         return stage
 
     @staticmethod
     def _bands(prev: _Stage, band: float, D: int, radius: int, size: tuple[int, int], q_lo: float,
-               q_hi: float) -> torch.Tensor:
+               q_hi: float, threads: int = 0) -> torch.Tensor:
         """Per-pixel inverse-depth hypotheses of a finer stage: (B*D,H,W), B bands of D, each
         ``band`` previous steps either side of a centre (shifted to stay inside the range): the
         upsampled previous estimate, and with ``radius`` > 0 the upsampled farthest and nearest
-        previous estimates within ``radius`` previous-stage pixels (B = 3)."""
+        previous estimates within ``radius`` previous-stage pixels (B = 3). With ``threads`` > 0
+        the bands are written by a compiled kernel on that many threads (the same values)."""
         W, H = size
 
         def up(x: torch.Tensor) -> torch.Tensor:
@@ -530,6 +556,14 @@ class PlaneSweepEstimator:
             centres += [-F.max_pool2d(-prev.q[None, None], k, 1, radius)[0, 0],  # farthest
                         F.max_pool2d(prev.q[None, None], k, 1, radius)[0, 0]]  # nearest
         half = (band * up(prev.step)).clamp(min=1e-9, max=0.5 * (q_hi - q_lo))  # H,W
+        if threads > 0:
+            from . import planesweep_kernels as kern
+
+            ups = torch.stack([up(q) for q in centres]).numpy()  # B,H,W
+            out = np.empty((len(centres) * D, H, W), np.float32)
+            args = (ups, half.numpy(), torch.linspace(-1.0, 1.0, D).numpy(), q_lo, q_hi)
+            kern.run_tasks(kern.band_planes, [args + (y0, y1, out) for y0, y1 in kern.blocks(H, threads)], threads)
+            return torch.from_numpy(out)
         t = torch.linspace(-1.0, 1.0, D).reshape(D, 1, 1)  # D,1,1
         out = []
         for q in centres:
@@ -556,7 +590,8 @@ class PlaneSweepEstimator:
         features = torch.nan_to_num(features, nan=0.0, posinf=0.0, neginf=0.0)
         conf = calibrated_confidence(features)
 
-        texture = reference_windows(grey_ref, self.conf.window_radius, self.conf.min_std).inv_std > 0
+        texture = last.texture if last.texture is not None and tuple(last.texture.shape) == (H, W) else \
+            reference_windows(grey_ref, self.conf.window_radius, self.conf.min_std).inv_std > 0
         valid = texture & (up(last.n_valid) >= 0.5) & (q > 0) & torch.isfinite(q)
         depth = torch.where(valid, 1.0 / q.clamp(min=1e-12), torch.zeros_like(q))
         valid &= torch.isfinite(depth) & torch.isfinite(conf)

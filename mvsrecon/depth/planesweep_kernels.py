@@ -11,8 +11,11 @@ the image. :func:`filter_scores` and :func:`pick_winners` then do the torch path
 best-k, box or max filter, winner-take-all and choice of plane family.
 
 The loops are written so that LLVM vectorises those without gathers: plain loop indices (an
-offset index gets numba's negative-index wraparound, a select per read) and
-``error_model="numpy"`` (Python's check for a division by zero is a branch per division).
+offset index gets numba's negative-index wraparound, a select per read),
+``error_model="numpy"`` (Python's check for a division by zero is a branch per division), and
+no ``a[x] = max(a[x], b[x])`` (a maximum stored back where it was read becomes a store of ``b``
+only where it is larger: a masked store, microcoded on AMD, 4x slower): such updates write
+into another row (two rows taking turns).
 
 The kernels release the GIL (``nogil``) instead of using numba's parallel loops:
 :func:`run_tasks` hands blocks to a few Python threads that each take the next block when done.
@@ -35,14 +38,16 @@ _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
-def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out, idx, fxs, fys):
+def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, sr_out, ok_out, idx, fxs, fys, xs):
     """Reference row ``yy`` warped through its inverse depths ``hrow`` (W,) from the source
     ``flat`` (Hs*Ws,): bilinear samples into ``s_out`` (border repeated, as ``grid_sample``
     with ``padding_mode="border"``), the samples times the reference row ``rrow`` into
     ``sr_out``, and into ``ok_out`` whether the sample is valid (in front of the source, inside
     it, and with ``check_range`` its inverse depth inside ``[lo, hi]``). The projection runs in
-    float32, as the torch path's sampling grid does (8 lanes instead of 4). idx, fxs, fys (W,)
-    are scratch."""
+    float32, as the torch path's sampling grid does (8 lanes instead of 4). idx (W,) uint32, fxs,
+    fys (W,) float32 are scratch; xs (W,) float32 holds 0..W-1 (converting the loop index to
+    float is a scalar instruction per lane, loading it is not). The sample indices are unsigned
+    (no negative-index wraparound per read), so a source has fewer than 2^32 pixels."""
     f32 = np.float32
     xmax, ymax = f32(Ws - 1.0), f32(Hs - 1.0)
     c0 = f32(M[0, 1] * yy + M[0, 2])
@@ -53,10 +58,10 @@ def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, s
     eps, zero = f32(1e-6), f32(0.0)
     W = hrow.shape[0]
     xm, ym = np.int32(Ws - 2), np.int32(Hs - 2)
-    ws = np.uint64(Ws)
+    ws, wsu = np.int32(Ws), np.uint32(Ws)
     for x in range(W):  # projection, the sample's top-left corner and its weights (vectorises)
         q = hrow[x]
-        xf = f32(x)
+        xf = xs[x]
         w = m20 * xf + c2 + b2 * q
         iw = f32(1.0) / max(w, eps)
         px = (m00 * xf + c0 + b0 * q) * iw
@@ -64,18 +69,18 @@ def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, s
         good = (w > eps) & (px >= zero) & (px <= xmax) & (py >= zero) & (py <= ymax)
         if check_range:
             good = good & (hrow[x] >= lo) & (hrow[x] <= hi)
-        ok_out[x] = good
+        ok_out[x] = np.uint8(good)
         px = min(max(px, zero), xmax)
         py = min(max(py, zero), ymax)
         x0 = min(np.int32(px), xm)
         y0 = min(np.int32(py), ym)
         fxs[x] = px - f32(x0)
         fys[x] = py - f32(y0)
-        idx[x] = np.uint64(y0) * ws + np.uint64(x0)
-    one = np.uint64(1)
+        idx[x] = np.uint32(y0 * ws + x0)
+    one = np.uint32(1)
     for x in range(W):  # the samples (gathers: scalar)
         i = idx[x]
-        j = i + ws
+        j = i + wsu
         fx, fy = fxs[x], fys[x]
         top = flat[i] + fx * (flat[i + one] - flat[i])
         bot = flat[j] + fx * (flat[j + one] - flat[j])
@@ -106,7 +111,7 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
     R = 2 * r + 1
     ring_s = np.empty((R, W), np.float32)  # the warped rows the windows span (row yy in slot yy % R)...
     ring_sr = np.empty((R, W), np.float32)  # ... times the reference
-    ring_ok = np.empty((R, W), np.bool_)
+    ring_ok = np.empty((R, W), np.uint8)
     c_s = np.empty(W)  # column sums over the window's rows of s, s^2, s * ref
     c_ss = np.empty(W)
     c_sr = np.empty(W)
@@ -117,7 +122,8 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
     b_ss = np.empty(W)
     b_sr = np.empty(W)
     sim = np.empty(W, np.float32)  # a row's NCC
-    idx = np.empty(W, np.uint64)
+    idx = np.empty(W, np.uint32)
+    xs = np.arange(W).astype(np.float32)
     fxs = np.empty(W, np.float32)
     fys = np.empty(W, np.float32)
     inv_nx = np.empty(W)  # 1 / window width
@@ -135,7 +141,7 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
                 if not first and yy - R >= 0:  # the row leaving the window has the same slot
                     _sub_row(ring_s[s], ring_sr[s], c_s, c_ss, c_sr)
                 _warp_row(flat, Hs, Ws, M, bv, hyp[d, yy], yy, lo, hi, check_range, ref[yy], ring_s[s],
-                          ring_sr[s], ring_ok[s], idx, fxs, fys)
+                          ring_sr[s], ring_ok[s], idx, fxs, fys, xs)
                 for x in range(W):
                     v = ring_s[s, x]
                     c_s[x] += v
@@ -213,11 +219,15 @@ def filter_scores(best, d0, d1, mode, radius, out):
     ``best[0]``), then with mode 1 its mean over each ``(2 radius + 1)^2`` window cut to the
     image (``box_mean``), with mode 2 its maximum there (``max_pool2d`` with -inf padding), with
     mode 0 unfiltered; into out (D,H,W) float32, which may be ``best[1]`` (read only through
-    ``best[0]`` once the mean is taken)."""
+    ``best[0]`` once the mean is taken). Means are summed in float64, maxima taken in float32
+    (exact)."""
     k, _, H, W = best.shape
     r = radius if mode else 0
     R = 2 * r + 1
-    ring = np.empty((R, W))  # the rows of the window, filtered along x
+    ring = np.empty((R, W))  # mode 0 / 1: the rows of the window, filtered along x
+    ring32 = np.empty((R, W), np.float32)  # mode 2: the same
+    t1 = np.empty(W, np.float32)  # scratch rows of the running maximum (taking turns)
+    t2 = np.empty(W, np.float32)
     acc = np.empty(W)
     inv_nx = np.empty(W)
     for x in range(W):
@@ -233,50 +243,105 @@ def filter_scores(best, d0, d1, mode, radius, out):
                         acc[x] += best[i, d, y, x]
                 for x in range(W):
                     best[0, d, y, x] = np.float32(acc[x] * inv_k)
+        src, dst = best[0, d], out[d]
         for y in range(-r, H):
             yy = y + r  # the row entering the window
             if yy < H:
-                _filter_row(best[0, d, yy], ring[yy % R], r, mode, inv_nx)
+                if mode == 2:
+                    _row_max(src[yy], ring32[yy % R], t1, r)
+                else:
+                    _filter_row(src[yy], ring[yy % R], r, inv_nx)
             if y < 0:
                 continue
             lo_y, hi_y = max(y - r, 0), min(y + r, H - 1)
+            o = dst[y]
+            if mode == 2:
+                cur = ring32[lo_y % R]
+                if hi_y == lo_y:
+                    o[:] = cur
+                for yy in range(lo_y + 1, hi_y + 1):
+                    nxt = o if yy == hi_y else (t1 if (yy - lo_y) % 2 else t2)
+                    _max_into(cur, ring32[yy % R], nxt)
+                    cur = nxt
+                continue
             acc[:] = ring[lo_y % R]
             for yy in range(lo_y + 1, hi_y + 1):
                 slot = ring[yy % R]
-                if mode == 2:
-                    for x in range(W):
-                        acc[x] = max(acc[x], slot[x])
-                else:
-                    for x in range(W):
-                        acc[x] += slot[x]
-            inv_n = 1.0 if mode == 2 else 1.0 / (hi_y - lo_y + 1)
+                for x in range(W):
+                    acc[x] += slot[x]
+            inv_n = 1.0 / (hi_y - lo_y + 1)
             for x in range(W):
-                out[d, y, x] = np.float32(acc[x] * inv_n)
+                o[x] = np.float32(acc[x] * inv_n)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
-def _filter_row(row, slot, r, mode, inv_nx):
-    """slot (W,) float64: the row's maximum (mode 2) or mean (else) over [x - r, x + r] cut to
-    the row; a pass per offset, each over plain indices (so that it vectorises)."""
+def _filter_row(row, slot, r, inv_nx):
+    """slot (W,) float64: the row's mean over [x - r, x + r] cut to the row; a pass per
+    offset, each over plain indices (so that it vectorises)."""
     W = row.shape[0]
     for x in range(W):
         slot[x] = row[x]
     for j in range(1, r + 1):
         ahead, lo_part = row[j:], slot[:max(W - j, 0)]  # x takes x + j
         behind, hi_part = row[:max(W - j, 0)], slot[j:]  # x takes x - j
-        if mode == 2:
-            for x in range(lo_part.shape[0]):
-                lo_part[x] = max(lo_part[x], ahead[x])
-            for x in range(hi_part.shape[0]):
-                hi_part[x] = max(hi_part[x], behind[x])
-        else:
-            for x in range(lo_part.shape[0]):
-                lo_part[x] += ahead[x]
-            for x in range(hi_part.shape[0]):
-                hi_part[x] += behind[x]
-    if mode != 2:
-        for x in range(W):
-            slot[x] *= inv_nx[x]
+        for x in range(lo_part.shape[0]):
+            lo_part[x] += ahead[x]
+        for x in range(hi_part.shape[0]):
+            hi_part[x] += behind[x]
+    for x in range(W):
+        slot[x] *= inv_nx[x]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+def _row_max(row, out, tmp, r):
+    """out (W,) float32: the row's maximum over [x - r, x + r] cut to the row, as r passes of
+    the maximum over [x - 1, x + 1] (they compose), written out of place, tmp (W,) scratch."""
+    W = row.shape[0]
+    if r == 0 or W == 1:
+        out[:] = row
+        return
+    n = W - 2
+    cur = row
+    for j in range(r):
+        nxt = out if (r - j) % 2 == 1 else tmp  # the last pass writes into out
+        a, b, c, o = cur[:n], cur[1:n + 1], cur[2:], nxt[1:n + 1]
+        for x in range(n):
+            o[x] = max(max(a[x], b[x]), c[x])
+        nxt[0] = max(cur[0], cur[1])
+        nxt[W - 1] = max(cur[W - 2], cur[W - 1])
+        cur = nxt
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _max_into(a, b, out):
+    """out = the elementwise maximum of a and b (all (W,); out is neither)."""
+    for x in range(out.shape[0]):
+        out[x] = max(a[x], b[x])
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _exp_neg(x):
+    """e^x in float32 for x <= 0 (clamped at -87, where e^x reaches float32's smallest normal),
+    vectorisable (``math.exp`` is a scalar call, 6-10 ns): 2^(x log2 e) with the exponent split
+    into an integer n and a remainder in [-1/2, 1/2], a degree-6 Taylor polynomial for 2^remainder
+    and 2^-n as a product of seven powers picked by the bits of -n. Relative error <= 4e-6 (most
+    of it the float32 rounding of x log2 e at large |x|)."""
+    f32 = np.float32
+    y = max(x, f32(-87.0)) * f32(1.4426950408889634)  # log2(e)
+    n = np.floor(y + f32(0.5))
+    t = (y - n) * f32(0.6931471805599453)  # ln 2
+    p = f32(1.0) + t * (f32(1.0) + t * (f32(0.5) + t * (f32(1.0 / 6.0) + t * (f32(1.0 / 24.0) + t * (
+        f32(1.0 / 120.0) + t * f32(1.0 / 720.0))))))
+    m = np.int32(-n)  # 0..126
+    s = f32(1.0)
+    s *= f32(0.5) if m & 1 else f32(1.0)
+    s *= f32(0.25) if m & 2 else f32(1.0)
+    s *= f32(0.0625) if m & 4 else f32(1.0)
+    s *= f32(0.00390625) if m & 8 else f32(1.0)
+    s *= f32(1.52587890625e-05) if m & 16 else f32(1.0)
+    s *= f32(2.3283064365386963e-10) if m & 32 else f32(1.0)
+    s *= f32(5.421010862427522e-20) if m & 64 else f32(1.0)
+    return p * s
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
@@ -284,52 +349,105 @@ def pick_winners(score, seen, hyp, families, temperature, y0, y1, q_out, score_o
     """Winner-take-all of rows y0..y1-1, as ``PlaneSweepEstimator._winner`` and ``_pick_family``:
     per family of ``D / families`` consecutive hypotheses of score (D,H,W) float32, the best
     hypothesis (the first of equals), refined by a parabola through its neighbours, with the
-    soft-max mass (temperature) within one step of it and the sources that see it (seen
-    (D,H,W)); then per pixel the family whose winner scores best. hyp (D,H,W) float32 inverse
-    depths with a uniform step per pixel. Writes q_out, score_out, mass_out, nv_out, step_out (H,W)."""
+    soft-max mass (temperature; float32, :func:`_exp_neg`) within one step of it and the sources
+    that see it (seen (D,H,W)); then per pixel the family whose winner scores best. hyp (D,H,W)
+    float32 inverse depths with a uniform step per pixel. Writes q_out, score_out, mass_out,
+    nv_out, step_out (H,W)."""
     D, H, W = score.shape
     Df = D // families
-    top = np.empty(W)
-    arg = np.empty(W, np.int64)
-    den = np.empty(W)
-    inv_t = 1.0 / temperature
+    f32 = np.float32
+    tops = np.empty((2, W), np.float32)  # the running maximum and its index, two rows taking turns
+    args = np.empty((2, W), np.int32)
+    arg0 = np.zeros(W, np.int32)
+    den = np.empty(W, np.float32)
+    inv_t = f32(1.0 / temperature)
     for y in range(y0, y1):
         for f in range(families):
             base = f * Df
-            top[:] = score[base, y]
-            arg[:] = 0
+            top, arg = score[base, y], arg0
             for j in range(1, Df):
-                row = score[base + j, y]
+                row, jj = score[base + j, y], np.int32(j)
+                t_new, a_new = tops[j % 2], args[j % 2]
                 for x in range(W):
-                    if row[x] > top[x]:
-                        top[x] = row[x]
-                        arg[x] = j
+                    v, t = row[x], top[x]
+                    better = v > t
+                    t_new[x] = v if better else t
+                    a_new[x] = jj if better else arg[x]
+                top, arg = t_new, a_new
             den[:] = 0.0
             for j in range(Df):
                 row = score[base + j, y]
                 for x in range(W):
-                    den[x] += math.exp((row[x] - top[x]) * inv_t)
+                    den[x] += _exp_neg((row[x] - top[x]) * inv_t)
             for x in range(W):
                 i = arg[x]
                 im, ip = base + max(i - 1, 0), base + min(i + 1, Df - 1)
-                s0, sm, sp = top[x], np.float64(score[im, y, x]), np.float64(score[ip, y, x])
+                s0, sm, sp = top[x], score[im, y, x], score[ip, y, x]
                 if f > 0 and not s0 > score_out[y, x]:
                     continue
                 step = abs(np.float64(hyp[base + 1, y, x]) - hyp[base, y, x]) if Df > 1 else 0.0
-                curv = sm - 2.0 * s0 + sp  # < 0 at a strict maximum
+                curv = np.float64(sm) - 2.0 * s0 + sp  # < 0 at a strict maximum
                 offset = 0.0
                 if i > 0 and i < Df - 1 and curv < -1e-6:
-                    offset = min(max(0.5 * (sm - sp) / curv, -0.5), 0.5)
-                mass = 1.0
+                    offset = min(max(0.5 * (np.float64(sm) - sp) / curv, -0.5), 0.5)
+                mass = f32(1.0)
                 if i > 0:
-                    mass += math.exp((sm - s0) * inv_t)
+                    mass += _exp_neg((sm - s0) * inv_t)
                 if i < Df - 1:
-                    mass += math.exp((sp - s0) * inv_t)
+                    mass += _exp_neg((sp - s0) * inv_t)
                 q_out[y, x] = np.float32(hyp[base + i, y, x] + offset * step)
-                score_out[y, x] = np.float32(s0)
-                mass_out[y, x] = np.float32(min(max(mass / den[x], 0.0), 1.0))
+                score_out[y, x] = s0
+                mass_out[y, x] = min(max(mass / den[x], f32(0.0)), f32(1.0))
                 nv_out[y, x] = seen[base + i, y, x]
                 step_out[y, x] = np.float32(step)
+
+
+# ---------------------------------------------------------------- the work between the sweeps
+# (no fastmath: these round exactly as the torch path's tensor operations do)
+
+
+@njit(cache=True, nogil=True)
+def grey_rows(image, y0, y1, out):
+    """Rows y0..y1-1 of an (H,W,C) uint8 RGB(A) image (C >= 3) into out (H,W) float32:
+    ``(0.299 R + 0.587 G + 0.114 B) / 255 - 0.5`` (as ``planesweep._grey``)."""
+    w0, w1, w2 = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    scale, half = np.float32(1.0 / 255.0), np.float32(0.5)
+    for y in range(y0, y1):
+        row, o = image[y], out[y]
+        for x in range(row.shape[0]):
+            g = np.float32(row[x, 0]) * w0 + np.float32(row[x, 1]) * w1 + np.float32(row[x, 2]) * w2
+            o[x] = g * scale - half
+
+
+@njit(cache=True, nogil=True)
+def plane_family(cos_in, w, d0, d1, out):
+    """Planes d0..d1-1 of a family (``planesweep.tilted_plane_hypotheses``): out[d] (H,W)
+    float32 = cos_in (H,W) float64 times w[d] (D,) float64 where cos_in > 0, else -1."""
+    H, W = cos_in.shape
+    for d in range(d0, d1):
+        wd = w[d]
+        for y in range(H):
+            c, o = cos_in[y], out[d, y]
+            for x in range(W):
+                o[x] = np.float32(c[x] * wd) if c[x] > 0 else np.float32(-1.0)
+
+
+@njit(cache=True, nogil=True)
+def band_planes(centres, half, t, q_lo, q_hi, y0, y1, out):
+    """Rows y0..y1-1 of a finer stage's bands (``PlaneSweepEstimator._bands``): band b's
+    hypothesis j is ``c + t[j] * half`` with ``c`` = centres[b] (B,H,W) float32 kept within
+    ``[q_lo + half, q_hi - half]``; half (H,W), t (D,) float32 -> out (B*D,H,W)."""
+    B, D = centres.shape[0], t.shape[0]
+    lo, hi = np.float32(q_lo), np.float32(q_hi)
+    for b in range(B):
+        for y in range(y0, y1):
+            c_row, h_row = centres[b, y], half[y]
+            for j in range(D):
+                o, tj = out[b * D + j, y], t[j]
+                for x in range(c_row.shape[0]):
+                    h = h_row[x]
+                    c = max(min(c_row[x], hi - h), lo + h)
+                    o[x] = c + tj * h
 
 
 def run_tasks(fn, tasks: list[tuple], threads: int) -> None:
@@ -362,6 +480,12 @@ def run_tasks(fn, tasks: list[tuple], threads: int) -> None:
         raise errors[0]
 
 
+def blocks(n: int, threads: int) -> list[tuple[int, int]]:
+    """About 8 blocks per thread covering range(n): [(i0, i1), ...], none empty."""
+    edges = np.linspace(0, n, min(n, 8 * max(1, threads)) + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
 def split_work(D: int, H: int, threads: int, radius: int) -> list[tuple[int, int, int, int]]:
     """Blocks (d0, d1, y0, y1) covering D hypotheses x H rows: whole columns of hypotheses while
     there are enough of them for every thread to take several blocks, else bands of rows (a band
@@ -387,3 +511,6 @@ def warm_up() -> None:
     filter_scores(best, 0, 2, 1, 1, best[1])
     out = [np.empty((4, 4), f32) for _ in range(5)]
     pick_winners(best[1], seen, hyp, 1, 0.05, 0, 4, *out)
+    grey_rows(np.zeros((4, 4, 3), np.uint8), 0, 4, src)
+    plane_family(np.ones((4, 4)), np.ones(2), 0, 2, hyp)
+    band_planes(hyp, src, np.ones(2, f32), 0.1, 1.0, 0, 4, np.empty((4, 4, 4), f32))
