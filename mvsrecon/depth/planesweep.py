@@ -219,8 +219,9 @@ def _grey(image: np.ndarray, what: str, threads: int = 0) -> torch.Tensor:
     if threads > 0 and a.dtype == np.uint8 and a.ndim == 3:
         from . import planesweep_kernels as kern
 
+        rgb = np.ascontiguousarray(image)  # all channels (the kernel reads the first three): one compiled layout
         out = np.empty(a.shape[:2], np.float32)
-        kern.run_tasks(kern.grey_rows, [(a, y0, y1, out) for y0, y1 in kern.blocks(a.shape[0], threads)], threads)
+        kern.run_tasks(kern.grey_rows, [(rgb, y0, y1, out) for y0, y1 in kern.blocks(a.shape[0], threads)], threads)
         return torch.from_numpy(out)
     if a.dtype == np.uint8:
         scale = 1.0 / 255.0
