@@ -23,6 +23,12 @@ relative error of those pixels, of all pixels, and the fraction of all pixels wi
     python bench/depth_planesweep.py [--sizes 640x480 1152x864 3072x2048] [--sources 10] [--threads 2] [--load]
     python bench/depth_planesweep.py --sizes 640x480 --backends torch kernels --repeat 3
     python bench/depth_planesweep.py --calibrate     # refit the confidence model (see below)
+    python bench/depth_planesweep.py --profile --sizes 640x480 [--repeat 3]  # time per operation
+
+``--profile`` runs the estimator in this process (``--threads`` threads, after one warm-up
+estimate) with a timer around each of the plane sweep's steps (the module's functions and each
+kind of compiled kernel, nested: a kernel's time is inside its caller's) and prints their seconds
+per view, the stages' times and the machine's load.
 
 ``--calibrate`` renders ``objects``, ``room`` and ``facade`` scenes (640x480 and 320x240) with
 seeds that the tests and bench/completeness.py do not use, runs the estimator, and fits the
@@ -219,6 +225,72 @@ def table(args) -> None:
 # ----------------------------------------------------------------------------- calibration
 
 
+def profile(args) -> None:
+    """Seconds per view of each step of the estimate (in process; see the module docstring)."""
+    import collections
+    import functools
+
+    import torch
+    from rich.console import Console
+    from rich.table import Table
+
+    import mvsrecon.depth.planesweep as ps
+    import mvsrecon.depth.planesweep_kernels as kern
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    torch.set_num_threads(args.threads)
+    kern.warm_up()
+    spent: dict[str, float] = collections.defaultdict(float)
+
+    def timed(fn, label):
+        @functools.wraps(fn)
+        def wrapper(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[label] += time.perf_counter() - t
+        return wrapper
+
+    for name in ("_grey", "_resize", "reference_windows", "tilted_plane_hypotheses", "_sweep_kernels",
+                 "_sweep_torch", "_winners_kernels", "_winners_torch", "normals_from_depth"):
+        setattr(ps, name, timed(getattr(ps, name), name))
+    for name in ("_bands", "_usable_sources"):
+        setattr(ps.PlaneSweepEstimator, name, staticmethod(timed(getattr(ps.PlaneSweepEstimator, name), name)))
+    ps.PlaneSweepEstimator._finish = timed(ps.PlaneSweepEstimator._finish, "_finish")
+    run_tasks = kern.run_tasks
+    kern.run_tasks = lambda fn, tasks, threads: timed(run_tasks, f"  kernel {fn.__name__}")(fn, tasks, threads)
+    console = Console()
+    for size in args.sizes:
+        w, h = (int(x) for x in size.split("x"))
+        data, _, views = scene_case(Path(args.work), "objects", args.seed, args.views, (w, h), args.sources,
+                                    upsample_for((w, h), args.upsample))
+        ref = len(views) // 2
+        srcs = [data[i] for i, _ in views[ref].sources]
+        est = ps.PlaneSweepEstimator(backend=args.backend)
+        est.estimate(data[ref], srcs, views[ref].depth_range)  # warm-up
+        spent.clear()
+        load = loadavg()
+        totals = []
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            res = est.estimate(data[ref], srcs, views[ref].depth_range)
+            totals.append(time.perf_counter() - t)
+        stages = ", ".join(f"{'x'.join(map(str, st['size']))} ({st['hypotheses']} hyp.) {st['time_s']:.2f} s"
+                           for st in res.info["stages"])
+        t = Table(title=f"plane sweep per operation, {size}, {args.backend}, {len(srcs)} sources, {args.threads} "
+                        f"threads: {' / '.join(f'{x:.2f}' for x in totals)} s per view (load {load:.1f})",
+                  caption=f"stages (last run): {stages}")
+        t.add_column("operation")
+        t.add_column("s / view", justify="right")
+        t.add_column("share", justify="right")
+        mean = sum(totals) / len(totals)
+        for label, sec in sorted(spent.items(), key=lambda kv: -kv[1]):
+            t.add_row(label, f"{sec / args.repeat:.3f}", f"{sec / args.repeat / mean:.0%}")
+        console.print(t)
+    print(f"machine: {machine_line(args.threads)}")
+
+
 def _fit_logistic(X: np.ndarray, y: np.ndarray, w: np.ndarray, l2: float = 1e-3, iters: int = 50):
     """Weighted L2-regularised logistic regression by Newton's method -> (weights, bias)."""
     A = np.hstack([X, np.ones((len(X), 1))])
@@ -303,10 +375,12 @@ def main() -> None:
                          "auto: the smallest power of two that renders at most 1 MP")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--backend", default="kernels", help=argparse.SUPPRESS)
+    ap.add_argument("--backend", default="kernels", choices=["torch", "kernels"],
+                    help="the backend of --profile (the table's children get theirs from --backends)")
     ap.add_argument("--cpus", default="", help=argparse.SUPPRESS)
     ap.add_argument("--work", default="/tmp/mvsrecon_bench")
     ap.add_argument("--calibrate", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="time each step of one estimate, in process")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     Path(args.work).mkdir(parents=True, exist_ok=True)
@@ -314,6 +388,8 @@ def main() -> None:
         child(args)
     elif args.calibrate:
         calibrate(args)
+    elif args.profile:
+        profile(args)
     else:
         table(args)
 
