@@ -38,8 +38,9 @@ the coarsest at which the longer side keeps ``min_coarse_side`` pixels):
 
 Two backends compute the same thing (``backend``, up to float round-off): ``"kernels"``, the CPU
 default, runs steps 2-4 as compiled kernels (:mod:`.planesweep_kernels`: one pass per source that
-warps, correlates and merges into the best-k, and one that filters and picks the winners);
-``"torch"`` runs them as tensor operations. The tests hold the two to each other.
+warps, correlates and merges into the best-k, and one that filters and picks the winners; also the
+hypotheses of step 1 and the grey images); ``"torch"`` runs them as tensor operations. The tests
+hold the two to each other.
 
 Memory is bounded: a stage holds ``k`` x hypotheses x pixels float32 scores; the torch backend
 makes its temporaries per chunk of hypotheses (``chunk_pixels``), the kernels a few rows per

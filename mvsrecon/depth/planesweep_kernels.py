@@ -8,7 +8,10 @@ ring of the ``2r+1`` rows that the current windows span, keeps the windows' colu
 per output row takes the window sums from prefix sums of those along x; so every (pixel,
 hypothesis) costs one bilinear sample and a few adds, and nothing per hypothesis is as large as
 the image. :func:`filter_scores` and :func:`pick_winners` then do the torch path's mean of the
-best-k, box or max filter, winner-take-all and choice of plane family.
+best-k, box or max filter, winner-take-all and choice of plane family. :func:`grey_rows`,
+:func:`plane_family` and :func:`band_planes` do the work between the sweeps (grey images, the
+first stage's planes, the finer stages' bands) on the same threads, with the tensor path's values
+exactly: as single-threaded torch operations they took 40 % of a 6 MP estimate.
 
 The loops are written so that LLVM vectorises those without gathers: plain loop indices (an
 offset index gets numba's negative-index wraparound, a select per read),
