@@ -121,9 +121,6 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
     p_s = np.empty(W + 1)  # their prefix sums along the row
     p_ss = np.empty(W + 1)
     p_sr = np.empty(W + 1)
-    b_s = np.empty(W)  # the window means of s, s^2, s * ref
-    b_ss = np.empty(W)
-    b_sr = np.empty(W)
     sim = np.empty(W, np.float32)  # a row's NCC
     idx = np.empty(W, np.uint32)
     xs = np.arange(W).astype(np.float32)
@@ -161,10 +158,8 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
                 b += c_ss[x]
                 c += c_sr[x]
                 p_s[x + 1], p_ss[x + 1], p_sr[x + 1] = a, b, c
-            _window_means(p_s, b_s, r, inv_ny, inv_nx)
-            _window_means(p_ss, b_ss, r, inv_ny, inv_nx)
-            _window_means(p_sr, b_sr, r, inv_ny, inv_nx)
-            _ncc_row(b_s, b_ss, b_sr, ref_mean[y], ref_inv_std[y], ring_ok[y % R], var_min, no_evidence, sim)
+            _ncc_row(p_s, p_ss, p_sr, r, inv_ny, inv_nx, ref_mean[y], ref_inv_std[y], ring_ok[y % R], var_min,
+                     no_evidence, sim)
             okr = ring_ok[y % R]
             srow = seen[d, y]
             for x in range(W):
@@ -179,31 +174,47 @@ def sweep_source(src, M, bv, hyp, d0, d1, y0, y1, ref, ref_mean, ref_inv_std, ra
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
-def _window_means(p, out, r, inv_ny, inv_nx):
-    """out (W,): the window means along a row from its prefix sums p (W+1,): windows
-    [x - r, x + r] cut to the row, times inv_ny * inv_nx[x]."""
-    W = out.shape[0]
+def _ncc_row(p_s, p_ss, p_sr, r, inv_ny, inv_nx, mrow, irow, okr, var_min, no_evidence, sim):
+    """sim (W,) float32: a row's NCC (as :func:`.ncc.ncc`) from the prefix sums p_s, p_ss, p_sr
+    (W+1,) along the row of the windows' column sums of s, s^2, s * ref: windows [x - r, x + r]
+    cut to the row, means times inv_ny * inv_nx[x]; ``no_evidence`` where okr (W,) is 0. The
+    interior in one pass over plain indices (window sums, means and NCC together: separate passes
+    per sum were 6-9 % slower), the r pixels at either end apart."""
+    W = sim.shape[0]
     n = W - 2 * r
-    if n > 0:  # interior: plain indices (vectorises)
-        hi, lo, o, f = p[2 * r + 1:], p[:n], out[r:], inv_nx[r:]
+    ne = np.float32(no_evidence)
+    if n > 0:
+        R = 2 * r + 1
+        hs, ls, hss, lss, hsr, lsr = p_s[R:], p_s[:n], p_ss[R:], p_ss[:n], p_sr[R:], p_sr[:n]
+        f, mr, ir, ok, out = inv_nx[r:], mrow[r:], irow[r:], okr[r:], sim[r:]
         for x in range(n):
-            o[x] = (hi[x] - lo[x]) * (inv_ny * f[x])
-    for x in range(min(r, W)):
-        out[x] = (p[min(x + r, W - 1) + 1] - p[0]) * (inv_ny * inv_nx[x])
-    for x in range(max(W - r, r, 0), W):
-        out[x] = (p[W] - p[max(x - r, 0)]) * (inv_ny * inv_nx[x])
+            g = inv_ny * f[x]
+            out[x] = _ncc_px((hs[x] - ls[x]) * g, (hss[x] - lss[x]) * g, (hsr[x] - lsr[x]) * g, mr[x], ir[x], ok[x],
+                             var_min, ne)
+    for x in range(min(r, W)):  # the ends: windows cut to the row
+        _ncc_end(p_s, p_ss, p_sr, r, inv_ny, inv_nx, mrow, irow, okr, var_min, ne, sim, x)
+    for x in range(max(W - r, r), W):
+        _ncc_end(p_s, p_ss, p_sr, r, inv_ny, inv_nx, mrow, irow, okr, var_min, ne, sim, x)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
-def _ncc_row(m_s, m_ss, m_sr, mrow, irow, okr, var_min, no_evidence, sim):
-    """sim (W,) float32: NCC of windows with means m_s, m_ss, m_sr (W,) of s, s^2, s * ref."""
-    for x in range(sim.shape[0]):
-        mean_s = m_s[x]
-        var_s = m_ss[x] - mean_s * mean_s
-        cov = m_sr[x] - mean_s * mrow[x]
-        v = min(max(cov / math.sqrt(max(var_s, var_min)) * irow[x], -1.0), 1.0)
-        v = v if var_s >= var_min else 0.0  # a flat warped window carries no evidence
-        sim[x] = np.float32(v) if okr[x] else np.float32(no_evidence)
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _ncc_end(p_s, p_ss, p_sr, r, inv_ny, inv_nx, mrow, irow, okr, var_min, no_evidence, sim, x):
+    """sim[x] of :func:`_ncc_row` at a pixel within r of the row's ends."""
+    W = sim.shape[0]
+    lo, hi = max(x - r, 0), min(x + r, W - 1) + 1
+    g = inv_ny * inv_nx[x]
+    sim[x] = _ncc_px((p_s[hi] - p_s[lo]) * g, (p_ss[hi] - p_ss[lo]) * g, (p_sr[hi] - p_sr[lo]) * g, mrow[x], irow[x],
+                     okr[x], var_min, no_evidence)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _ncc_px(mean_s, mean_ss, mean_sr, mean_r, inv_std_r, ok, var_min, no_evidence):
+    """One window's NCC from its means of s, s^2, s * ref and the reference's mean and 1/std."""
+    var_s = mean_ss - mean_s * mean_s
+    cov = mean_sr - mean_s * mean_r
+    v = min(max(cov / math.sqrt(max(var_s, var_min)) * inv_std_r, -1.0), 1.0)
+    v = v if var_s >= var_min else 0.0  # a flat warped window carries no evidence
+    return np.float32(v) if ok else no_evidence
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always", fastmath=_FAST)
