@@ -50,7 +50,7 @@ def _warp_row(flat, Hs, Ws, M, bv, hrow, yy, lo, hi, check_range, rrow, s_out, s
     float32, as the torch path's sampling grid does (8 lanes instead of 4). idx (W,) uint32, fxs,
     fys (W,) float32 are scratch; xs (W,) float32 holds 0..W-1 (converting the loop index to
     float is a scalar instruction per lane, loading it is not). The sample indices are unsigned
-    (no negative-index wraparound per read), so a source has fewer than 2^32 pixels."""
+    (no negative-index wraparound per read); a source has fewer than 2^31 pixels."""
     f32 = np.float32
     xmax, ymax = f32(Ws - 1.0), f32(Hs - 1.0)
     c0 = f32(M[0, 1] * yy + M[0, 2])
