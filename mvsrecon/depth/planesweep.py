@@ -109,8 +109,11 @@ class PlaneSweepConfig:
     """Box filter over the first stage's scores before its winner is taken (0: none)."""
     shift_radius: int = 2
     """Shiftable windows at finer stages: best score within this radius (0: none)."""
-    min_std: float = 0.01
-    """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence."""
+    min_std: float = 0.005
+    """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence (0.01
+    until the real photos showed what the 5x5 windows' texture test cost: the fox's photos kept a
+    depth at 24.6 M of 51.8 M pixels and fused to 1.39 M points, with 0.005 2.11 M; the rendered
+    scenes' fused F the same or higher, bench/README.md)."""
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
     chunk_pixels: int = 1 << 18
