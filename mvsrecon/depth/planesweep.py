@@ -162,7 +162,7 @@ CONFIDENCE_MODEL = {
     "weights": [46.6324, 4.8017, 0.9171, 2.9817, -0.3498, 0.0659],
     "bias": -50.3831,
     "fitted_on": "bench/depth_planesweep.py --calibrate: objects/room/facade seeds 10-11 640x480 and "
-                 "seed 10 320x240, 10 sources, 27 views, with window_radius 3 and neighbour_radius 1",
+                 "seed 10 320x240, 10 sources, 27 views, with window_radius 3, neighbour_radius 1 and min_std 0.01",
 }
 """Logistic-regression weights of :func:`calibrated_confidence`, fitted by
 ``python bench/depth_planesweep.py --calibrate`` on rendered scenes with seeds the tests do not
