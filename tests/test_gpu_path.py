@@ -158,10 +158,11 @@ def test_stopping_mid_view_interrupts_the_estimate(scene, tmp_path):
 def test_ctrl_c_while_waiting_stops_the_threads(scene, tmp_path):
     names = [v.name for v in scene.views]
     main = threading.main_thread().ident
-    # Ctrl-C as a fresh process handles it. In the full default run (twice, not alone or with the
-    # test files before this one) SIGINT once had another handler here, and was lost: say which.
+    # Ctrl-C as an interactive process handles it. A pytest started in the background by a
+    # non-interactive shell (`cmd &`, nohup) inherits SIGINT ignored (POSIX), and the signal was
+    # lost: this test failed twice so. Python's handler for the test's run; say if it was another.
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    if previous is not signal.default_int_handler:
+    if previous not in (signal.default_int_handler, signal.SIG_IGN):
         warnings.warn(f"SIGINT was handled by {previous!r} before this test", stacklevel=1)
     timer = threading.Timer(1.0, signal.pthread_kill, (main, signal.SIGINT))
     timer.start()
