@@ -110,10 +110,9 @@ class PlaneSweepConfig:
     shift_radius: int = 2
     """Shiftable windows at finer stages: best score within this radius (0: none)."""
     min_std: float = 0.005
-    """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence (0.01
-    until the real photos showed what the 5x5 windows' texture test cost: the fox's photos kept a
-    depth at 24.6 M of 51.8 M pixels and fused to 1.39 M points, with 0.005 2.11 M; the rendered
-    scenes' fused F the same or higher, bench/README.md)."""
+    """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence (with
+    0.01 the 5x5 windows left smooth real surfaces, wallpaper and fur, without a depth:
+    bench/README.md, real photos)."""
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
     chunk_pixels: int = 1 << 18
