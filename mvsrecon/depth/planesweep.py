@@ -224,7 +224,7 @@ def _grey(image: np.ndarray, what: str, threads: int = 0) -> torch.Tensor:
 
         rgb = np.ascontiguousarray(image)  # all channels (the kernel reads the first three): one compiled layout
         out = np.empty(a.shape[:2], np.float32)
-        kern.run_tasks(kern.grey_rows, [(rgb, y0, y1, out) for y0, y1 in kern.blocks(a.shape[0], threads)], threads)
+        kern.run_blocks(kern.grey_rows, a.shape[0], threads, (rgb,), (out,))
         return torch.from_numpy(out)
     if a.dtype == np.uint8:
         scale = 1.0 / 255.0
@@ -340,8 +340,7 @@ def tilted_plane_hypotheses(K: torch.Tensor, tilt_deg: float, D: int, size: tupl
         from . import planesweep_kernels as kern
 
         out = np.empty((D, H, W), np.float32)
-        c, wn = cos_in.contiguous().numpy(), w.reshape(D).numpy()
-        kern.run_tasks(kern.plane_family, [(c, wn, d0, d1, out) for d0, d1 in kern.blocks(D, threads)], threads)
+        kern.run_blocks(kern.plane_family, D, threads, (cos_in.contiguous().numpy(), w.reshape(D).numpy()), (out,))
         return torch.from_numpy(out)
     q = cos_in.unsqueeze(0) * w  # D,H,W
     return torch.where(cos_in.unsqueeze(0) > 0, q, torch.full_like(q, -1.0)).float()
@@ -376,7 +375,8 @@ class _Stage:
     """Inverse-depth step from the winner to its nearest neighbouring hypothesis."""
     info: dict = field(default_factory=dict)
     texture: torch.Tensor | None = None
-    """(H,W) bool: the reference's window is textured (``min_std``), at this stage's size."""
+    """(H,W) bool: the reference's window is textured (``min_std``), at this stage's size (the
+    last stage's, at the reference's size, masks the depth map)."""
 
 
 class PlaneSweepEstimator:
@@ -511,12 +511,10 @@ class PlaneSweepEstimator:
             lo, hi = q_lo * (1 - 1e-4), q_hi * (1 + 1e-4)
             in_range = (lo, hi) if c.backend == "kernels" else (hyp >= lo) & (hyp <= hi)  # D,H,W
 
-        if kthreads and NO_EVIDENCE == 0.0:  # calloc: the pages are zeroed where the kernels first touch them
-            best = torch.from_numpy(np.zeros((k, D, H, W), np.float32))  # k,D,H,W
-            seen = torch.from_numpy(np.zeros((D, H, W), np.uint8))  # D,H,W sources that see each hypothesis
-        else:
-            best = torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
-            seen = torch.zeros((D, H, W), dtype=torch.uint8)  # D,H,W
+        # np.zeros (calloc): the pages are zeroed where the sweep first touches them, on its threads
+        best = torch.from_numpy(np.zeros((k, D, H, W), np.float32)) if NO_EVIDENCE == 0.0 else \
+            torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
+        seen = torch.from_numpy(np.zeros((D, H, W), np.uint8))  # D,H,W sources that see each hypothesis
         chunk = max(1, c.chunk_pixels // (H * W))
         for s in used:
             Ws0, Hs0 = s.size
@@ -565,8 +563,8 @@ class PlaneSweepEstimator:
 
             ups = torch.stack([up(q) for q in centres]).numpy()  # B,H,W
             out = np.empty((len(centres) * D, H, W), np.float32)
-            args = (ups, half.numpy(), torch.linspace(-1.0, 1.0, D).numpy(), q_lo, q_hi)
-            kern.run_tasks(kern.band_planes, [args + (y0, y1, out) for y0, y1 in kern.blocks(H, threads)], threads)
+            head = (ups, half.numpy(), torch.linspace(-1.0, 1.0, D).numpy(), q_lo, q_hi)
+            kern.run_blocks(kern.band_planes, H, threads, head, (out,))
             return torch.from_numpy(out)
         t = torch.linspace(-1.0, 1.0, D).reshape(D, 1, 1)  # D,1,1
         out = []
@@ -594,9 +592,7 @@ class PlaneSweepEstimator:
         features = torch.nan_to_num(features, nan=0.0, posinf=0.0, neginf=0.0)
         conf = calibrated_confidence(features)
 
-        texture = last.texture if last.texture is not None and tuple(last.texture.shape) == (H, W) else \
-            reference_windows(grey_ref, self.conf.window_radius, self.conf.min_std).inv_std > 0
-        valid = texture & (up(last.n_valid) >= 0.5) & (q > 0) & torch.isfinite(q)
+        valid = last.texture & (up(last.n_valid) >= 0.5) & (q > 0) & torch.isfinite(q)
         depth = torch.where(valid, 1.0 / q.clamp(min=1e-12), torch.zeros_like(q))
         valid &= torch.isfinite(depth) & torch.isfinite(conf)
         depth = torch.where(valid, depth, torch.zeros_like(depth))
@@ -673,13 +669,10 @@ def _winners_kernels(best: torch.Tensor, seen: torch.Tensor, hyp: torch.Tensor, 
     k, D, H, W = best.shape
     b = best.numpy()
     score = b[1] if k > 1 else np.empty((D, H, W), np.float32)  # D,H,W
-    per = max(1, D // (8 * threads))
-    kern.run_tasks(kern.filter_scores, [(b, d, min(D, d + per), mode, radius, score) for d in range(0, D, per)],
-                   threads)
+    kern.run_blocks(kern.filter_scores, D, threads, (b,), (mode, radius, score))
     out = [np.empty((H, W), np.float32) for _ in range(5)]  # q, score, mass, n_valid, step
-    edges = np.linspace(0, H, min(H, 8 * threads) + 1).round().astype(int)
-    kern.run_tasks(kern.pick_winners, [(score, seen.numpy(), hyp.numpy(), families, temperature, int(y0), int(y1),
-                                        *out) for y0, y1 in zip(edges[:-1], edges[1:]) if y1 > y0], threads)
+    kern.run_blocks(kern.pick_winners, H, threads, (score, seen.numpy(), hyp.numpy(), families, temperature),
+                    tuple(out))
     q, s0, mass, nv, step = (torch.from_numpy(a) for a in out)
     return _Stage(q=q, score=s0, mass=mass, n_valid=nv, step=step)
 

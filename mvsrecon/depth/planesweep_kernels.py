@@ -16,9 +16,10 @@ exactly: as single-threaded torch operations they took 40 % of a 6 MP estimate.
 The loops are written so that LLVM vectorises those without gathers: plain loop indices (an
 offset index gets numba's negative-index wraparound, a select per read),
 ``error_model="numpy"`` (Python's check for a division by zero is a branch per division), and
-no ``a[x] = max(a[x], b[x])`` (a maximum stored back where it was read becomes a store of ``b``
-only where it is larger: a masked store, microcoded on AMD, 4x slower): such updates write
-into another row (two rows taking turns).
+in the winners' kernels no ``a[x] = max(a[x], b[x])``: a maximum stored back where it was read
+becomes a store of ``b`` only where it is larger, a masked store, microcoded on AMD (4x slower
+there); those updates write into another row (two rows taking turns). The sweep's best-k merge
+keeps its in-place maximum: written out of place it measured no faster.
 
 The kernels release the GIL (``nogil``) instead of using numba's parallel loops:
 :func:`run_tasks` hands blocks to a few Python threads that each take the next block when done.
@@ -494,10 +495,11 @@ def run_tasks(fn, tasks: list[tuple], threads: int) -> None:
         raise errors[0]
 
 
-def blocks(n: int, threads: int) -> list[tuple[int, int]]:
-    """About 8 blocks per thread covering range(n): [(i0, i1), ...], none empty."""
+def run_blocks(fn, n: int, threads: int, head: tuple = (), tail: tuple = ()) -> None:
+    """``fn(*head, i0, i1, *tail)`` for about 8 blocks per thread covering range(n) (none empty),
+    on ``threads`` threads (:func:`run_tasks`)."""
     edges = np.linspace(0, n, min(n, 8 * max(1, threads)) + 1).round().astype(int)
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    run_tasks(fn, [(*head, int(a), int(b), *tail) for a, b in zip(edges[:-1], edges[1:]) if b > a], threads)
 
 
 def split_work(D: int, H: int, threads: int, radius: int) -> list[tuple[int, int, int, int]]:
