@@ -30,9 +30,10 @@ def _check(json_out: Optional[Path], **positive: Optional[float]) -> None:
     from mvsrecon.errors import InputError
     from mvsrecon.pipeline.checks import check_output_folder
 
-    for name, value in positive.items():
-        if value is not None and not value > 0:
-            raise InputError(f"--{name.replace('_', '-')} must be positive, got {value:g}")
+    from mvsrecon.utils.limits import check_float
+
+    for name, value in positive.items():  # positive, finite, and no larger than a float32 scene's size
+        check_float(f"--{name.replace('_', '-')}", value, 0, 1e12, low_open=True)
     if json_out is not None:
         if json_out.is_dir():
             raise InputError("--json is a folder", json_out, "pass a file path such as metrics.json")
@@ -121,10 +122,15 @@ def points_cmd(
                                                                "cloud came from: align its SfM frame to the GT "
                                                                "cameras first."),
     min_views: int = typer.Option(1, "--min-views", help="Completeness over the GT surface seen by at least this "
-                                                         "many GT cameras (synthetic GT; MVS needs 2 or more)."),
+                                                         "many GT cameras (synthetic GT): 1 all that any camera "
+                                                         "sees; 2 only what MVS can triangulate."),
 ) -> None:
     """Accuracy and completeness (mean, median; DTU) and precision / recall / F-score at tau (Tanks and Temples)."""
-    _check(json_out, tau=tau, max_dist=max_dist, min_views=min_views)
+    from mvsrecon.utils.limits import SEED_MAX, INT32_MAX, check_int
+
+    check_int("--seed", seed, 0, SEED_MAX)
+    check_int("--min-views", min_views, 1, INT32_MAX, fix="at most the GT cameras; 2: what MVS can triangulate")
+    _check(json_out, tau=tau, max_dist=max_dist)
 
     from mvsrecon.eval import evaluate_points
 

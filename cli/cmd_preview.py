@@ -22,7 +22,9 @@ def preview(
     import numpy as np
 
     from mvsrecon.errors import InputError
-    from mvsrecon.preview import preview_ply
+    from mvsrecon.preview import check_preview_options, preview_ply
+
+    check_preview_options(width, height, point_size)
 
     def vec(text: str, name: str):
         try:

@@ -8,6 +8,9 @@ import typer
 
 from .app import app, console, err_console
 
+MAX_VIEWS = 1000
+MAX_SIDE = 8192
+
 
 def _parse_size(text: str) -> tuple[int, int]:
     from mvsrecon.errors import InputError
@@ -15,7 +18,10 @@ def _parse_size(text: str) -> tuple[int, int]:
     m = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
     if not m:
         raise InputError(f"--size must look like WIDTHxHEIGHT, e.g. 320x240 (got '{text}')")
-    return int(m.group(1)), int(m.group(2))
+    w, h = int(m.group(1)), int(m.group(2))
+    if not (16 <= w <= MAX_SIDE and 16 <= h <= MAX_SIDE):
+        raise InputError(f"--size {w}x{h}: each side must be in 16 .. {MAX_SIDE} pixels", fix="e.g. --size 320x240")
+    return w, h
 
 
 @app.command("synthetic")
@@ -38,7 +44,14 @@ def synthetic(
 
     from .progress import ProgressView
 
+    from mvsrecon.pipeline.checks import check_output_folder
+    from mvsrecon.utils.limits import SEED_MAX, check_int
+
+    # before any work (the scene's own checks come after the renderer is set up)
+    check_int("--seed", seed, 0, SEED_MAX)
+    check_int("--views", views, 2, MAX_VIEWS, fix="the default is 10")
     w, h = _parse_size(size)
+    check_output_folder(out)
     conf = SyntheticConfig(seed=seed, views=views, width=w, height=h, kind=kind)
     with ProgressView(err_console) as view:
         s = run_synthetic(conf, out, overwrite=overwrite, progress=view)

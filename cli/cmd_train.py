@@ -43,17 +43,17 @@ def train_cmd(
 
     from rich.table import Table
 
-    from mvsrecon.errors import InputError
     from mvsrecon.pipeline.checks import check_output_folder
     from mvsrecon.pipeline.options import check_device, check_threads
     from mvsrecon.stage import read_marker
     from mvsrecon.train import TrainOptions, load_config, train
+    from mvsrecon.utils.limits import INT32_MAX, available_cpus, check_int
 
-    check_output_folder(out, "--out")
     check_device(device)
     check_threads(threads)
-    if workers < 0:
-        raise InputError(f"--workers must be at least 0, got {workers}", fix="0 loads the data in the main process")
+    check_int("--workers", workers, 0, available_cpus(), fix="0 loads the data in the main process")
+    check_int("--stop-at-step", stop_at_step, 1, INT32_MAX)
+    check_output_folder(out, "--out")
     config_spec, overrides = split_specs(list(specs or []))
     if data is not None:
         overrides.append(f"data.root={json.dumps(str(data))}")

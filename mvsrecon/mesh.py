@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .utils.limits import check_float, check_int
 
 
 @dataclass
@@ -35,6 +36,12 @@ def default_mesh_output(cloud: str | Path) -> Path:
     return Path(cloud).with_name("mesh.ply")
 
 
+def check_mesh_options(depth: int, trim: float) -> None:
+    """InputError naming the flag for a Poisson depth or trim quantile that cannot work."""
+    check_int("--depth", depth, 1, 16, fix="9 suits most scenes; 10-11 for detail")
+    check_float("--trim", trim, 0, 1, high_open=True, fix="0.05 removes the 5 % least supported vertices")
+
+
 def mesh_arrays(xyz: np.ndarray, normals: np.ndarray | None = None, rgb: np.ndarray | None = None, *,
                 depth: int = 9, trim: float = 0.05, scale: float = 1.1, threads: int = -1):
     """Screened Poisson surface of points xyz (N,3) with normals (N,3) (estimated when None), colours rgb (N,3) uint8.
@@ -44,10 +51,7 @@ def mesh_arrays(xyz: np.ndarray, normals: np.ndarray | None = None, rgb: np.ndar
     """
     from .utils.lazy import import_open3d
 
-    if not 1 <= depth <= 16:
-        raise InputError(f"--depth must be in 1..16, got {depth}", fix="9 suits most scenes; 10-11 for detail")
-    if not 0.0 <= trim < 1.0:
-        raise InputError(f"--trim must be in [0, 1), got {trim}", fix="0.05 removes the 5 % least supported vertices")
+    check_mesh_options(depth, trim)
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     if len(xyz) < 10:
         raise InputError(f"the cloud has {len(xyz)} points; Poisson meshing needs at least 10")
@@ -83,6 +87,7 @@ def poisson_mesh(cloud: str | Path, out: str | Path | None = None, *, depth: int
     """Mesh the PLY cloud ``cloud`` (screened Poisson, open3d) into the PLY mesh ``out`` (atomic)."""
     from .io.ply import read_ply, write_mesh_ply
 
+    check_mesh_options(depth, trim)
     t0 = time.perf_counter()
     cloud = Path(cloud)
     out = Path(out) if out is not None else default_mesh_output(cloud)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .utils.limits import check_int
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -82,12 +83,25 @@ def render_points(xyz: np.ndarray, rgb: np.ndarray | None, *, width: int = 800, 
     return image
 
 
+MAX_SIDE = 16384
+"""Largest preview width or height (a 16384 x 16384 image takes 0.8 GB)."""
+MAX_POINT_SIZE = 64
+
+
+def check_preview_options(width: int, height: int, point_size: int) -> None:
+    """InputError naming the flag for an image size or splat size that cannot be rendered."""
+    check_int("--width", width, 16, MAX_SIDE, fix="the default is 800")
+    check_int("--height", height, 16, MAX_SIDE, fix="the default is 600")
+    check_int("--point-size", point_size, 1, MAX_POINT_SIZE, fix="the default is 2 pixels")
+
+
 def preview_ply(ply: str | Path, out: str | Path, *, width: int = 800, height: int = 600,
                 point_size: int = 2, direction: np.ndarray | None = None, up: np.ndarray | None = None) -> Path:
     """Render the point cloud in ``ply`` to the image ``out`` (PNG/JPEG); returns ``out``."""
     from .io.images import write_image
     from .io.ply import read_ply
 
+    check_preview_options(width, height, point_size)
     data = read_ply(ply)
     img = render_points(data["xyz"], data.get("rgb"), width=width, height=height, point_size=point_size,
                         direction=direction, up=up)

@@ -293,7 +293,13 @@ def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
     views of a surface; 1 = all the surface any camera sees). Returns the metrics with the settings
     used (tau and how it was chosen, GT kind, GT sample count, seed, alignment).
     """
+    if min_views < 1:
+        raise InputError(f"--min-views must be at least 1, got {min_views}")
     truth = gt if isinstance(gt, GroundTruth) else load_ground_truth(gt)
+    if truth.cameras and min_views > len(truth.cameras):
+        raise InputError(f"--min-views {min_views}: the ground truth has {len(truth.cameras)} cameras, so no "
+                         "surface is seen by that many", truth.path,
+                         f"use --min-views {len(truth.cameras)} or less (2: what MVS can triangulate)")
     align_info: dict[str, Any] = {}
     if align is not None:
         from ..io.ply import read_ply
@@ -305,8 +311,6 @@ def evaluate_points(cloud: str | Path | np.ndarray, gt: str | Path | GroundTruth
     if tau is None:
         tau, tau_source = default_tau(truth)
     near = 2 * max(tau, max_dist or 0.0)  # exact where it decides precision / recall
-    if min_views < 1:
-        raise InputError(f"--min-views must be at least 1, got {min_views}")
     acc, comp, truth, info = point_distances(cloud, truth, bbox=bbox, seed=seed, max_samples=max_samples,
                                              exact_within=near, min_views=min_views)
     out = distance_metrics(acc, comp, tau, max_dist=max_dist)

@@ -5,8 +5,11 @@ from dataclasses import dataclass
 
 from ..errors import InputError
 from ..stage import option_name
+from ..utils.limits import MAX_SOURCES, check_float, check_int
 
 METHODS = ("dynamic", "static")
+MAX_THRESHOLD = 1e12
+"""Largest value of a threshold or size option (beyond it float32 arithmetic loses the point)."""
 
 
 @dataclass
@@ -19,7 +22,9 @@ class FusionConfig:
     conf: float = 0.5
     """Minimum confidence of a reference pixel (static also drops source pixels below it)."""
     num_src: int = 10
-    """Number of ranked source views each reference is checked against."""
+    """Best-ranked source views used per view (1 .. 1000): depth compares each view with them, fusion
+    checks its pixels against them, scene preparation lists them and lends their sparse points to a
+    view observing fewer than --min-points."""
     pix_base: float = 4.0
     """dynamic: a source agrees at level n when its reprojection error is below n / pix_base px."""
     depth_base: float = 1300.0
@@ -53,21 +58,17 @@ class FusionConfig:
         """Raise InputError, naming the flag, for values no run can use."""
         if self.method not in METHODS:
             raise InputError(f"unknown --method '{self.method}'", fix=f"use one of: {', '.join(METHODS)}")
-        if not 0.0 <= self.conf <= 1.0:
-            raise InputError(f"--conf must be in [0, 1], got {self.conf:g}", fix="confidences are in [0, 1]; try 0.5")
-        if self.num_src < 1:
-            raise InputError(f"--num-src must be at least 1, got {self.num_src}")
+        check_float("--conf", self.conf, 0, 1, fix="confidences are in [0, 1]; try 0.5")
+        check_int("--num-src", self.num_src, 1, MAX_SOURCES)
         for name in ("pix_base", "depth_base", "max_reproj", "max_depth_diff"):
-            if not getattr(self, name) > 0:
-                raise InputError(f"{option_name(name)} must be positive, got {getattr(self, name)}",
-                                 fix="it is a consistency threshold; see --help for the default")
-        if self.min_views < 1:
-            raise InputError(f"--min-views must be at least 1, got {self.min_views}")
-        if not self.max_spread >= 0:
-            raise InputError(f"--max-spread must be non-negative, got {self.max_spread}",
-                             fix="the default is 0.05")
-        if not 0.0 < self.mark_radius <= 2.0:
-            raise InputError(f"--mark-radius must be in (0, 2] pixels, got {self.mark_radius}",
-                             fix="1 marks the pixels a depth was read from; 0.5 the nearest only")
-        if self.voxel is not None and not self.voxel > 0:
-            raise InputError(f"--voxel must be positive, got {self.voxel}")
+            check_float(option_name(name), getattr(self, name), 0, MAX_THRESHOLD, low_open=True,
+                        fix="it is a consistency threshold; see --help for the default")
+        # a pixel is checked against --num-src sources, so it can never have more agreeing ones
+        check_int("--min-views", self.min_views, 1, self.num_src,
+                  fix=f"agreeing sources are counted among the --num-src {self.num_src} checked; "
+                      "1 or 2 is usual")
+        check_float("--max-spread", self.max_spread, 0, MAX_THRESHOLD, fix="the default is 0.05")
+        check_float("--mark-radius", self.mark_radius, 0, 2, low_open=True,
+                    fix="1 marks the pixels a depth was read from; 0.5 the nearest only")
+        check_float("--voxel", self.voxel, 0, MAX_THRESHOLD, low_open=True,
+                    fix="a size in world units, such as 0.005; leave --voxel out for no merging")

@@ -223,7 +223,7 @@ def fuse_pixels(idx, ref, src, maps, opt, out):
                     if level[i, j] < bar:
                         hist[int(level[i, j]) + 1] += 1
                 k = 0
-                for m in range(1, min_views):
+                for m in range(1, min(min_views, S + 1)):  # hist has S + 2 bins
                     k += hist[m]
                 for m in range(min_views, S + 1):
                     k += hist[m]

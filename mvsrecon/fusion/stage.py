@@ -55,6 +55,19 @@ def _short_lists(summary: FusionSummary, num_src: int) -> list[str]:
     return warnings
 
 
+def _empty_cloud(summary: FusionSummary, conf: FusionConfig) -> list[str]:
+    """Why the cloud has no point, when it has none."""
+    if summary.points or not summary.views:
+        return []
+    if conf.min_views > summary.num_src:
+        return [f"--min-views {conf.min_views}: no view has more than {summary.num_src} source views with a depth "
+                f"map, so no pixel can have {conf.min_views} agreeing sources and the cloud is empty; "
+                f"use --min-views {max(1, summary.num_src)} or less"]
+    return [f"the cloud is empty: no pixel of the {summary.views} views passed the checks ({summary.pixels:,} with "
+            f"depth, {summary.low_confidence:,} below --conf {conf.conf:g}, {summary.inconsistent:,} failed "
+            "consistency); lower --conf or --min-views, or check the depth maps"]
+
+
 def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None = None, *,
                overwrite: bool = False, device: str | None = "auto", chunk: int = 1 << 20,
                cache_size: int | None = None, progress: Progress | None = None,
@@ -82,7 +95,7 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
                                  progress=progress, threads=threads, backend=backend, parts_only=not conf.voxel)
     write_fused(out, points)
-    summary.warnings = _short_lists(summary, conf.num_src)
+    summary.warnings = _short_lists(summary, conf.num_src) + _empty_cloud(summary, conf)
     write_marker(out, STAGE, sconf, inputs={"workspace": workspace}, summary=summary)
     emit(progress, STAGE, "end", summary=summary)
     return summary

@@ -9,11 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..depth.config import DepthConfig
-from ..errors import InputError, WeightsError
+from ..errors import DependencyError, InputError, WeightsError
 from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
-from .options import InferOptions, RunConfig, check_device, check_threads
+from .options import InferOptions, RunConfig, check_device, check_threads, ray_host_port
 
 UNTIL = ("sfm", "infer", "fuse")
 """The stages ``run --until`` can stop after."""
@@ -71,21 +71,42 @@ def check_estimator(conf: DepthConfig, options: InferOptions) -> None:
                            "or use --estimator planesweep")
 
 
+def check_ray(options: InferOptions) -> None:
+    """For ``--executor ray``: Ray is installed (found, not imported: that takes seconds) and
+    something listens at ``--ray-address`` (``ray.init`` would retry for minutes)."""
+    import importlib.util
+    import socket
+
+    if options.executor != "ray":
+        return
+    if importlib.util.find_spec("ray") is None:
+        raise DependencyError("--executor ray needs Ray, which is not installed", fix="pip install 'mvsrecon[ray]'")
+    where = ray_host_port(options.ray_address)
+    if where is not None:
+        try:
+            socket.create_connection(where, timeout=5).close()
+        except OSError as e:
+            raise InputError(f"--ray-address {options.ray_address}: nothing answers there ({e.strerror or e})",
+                             fix="start the cluster (`ray start --head --port PORT` on the head) and check "
+                                 "HOST:PORT") from None
+
+
 def check_depth(conf: DepthConfig, prepare: PrepareConfig, options: InferOptions) -> None:
     """The options of scene preparation and the depth stage, and how it runs."""
     conf.validate()
     prepare.validate()
     options.validate()
     check_estimator(conf, options)
+    check_ray(options)
 
 
 def check_sfm(conf: SfMConfig, images: str | Path, out: str | Path, prepare: PrepareConfig | None = None) -> None:
     """``mvsrecon sfm``: the photos, the output folder, the SfM (and preparation) options."""
-    check_output_folder(out)
-    check_images_folder(images, out)
     conf.validate()
     if prepare is not None:
         prepare.validate()
+    check_output_folder(out)
+    check_images_folder(images, out)
 
 
 def check_prepare(conf: PrepareConfig, workspace: str | Path, out: str | Path) -> None:
@@ -116,7 +137,12 @@ def check_fuse(conf: FusionConfig, workspace: str | Path, out: str | Path | None
     conf.validate()
     check_device(options.device)
     check_threads(options.threads)
-    load(workspace)
+    scene = load(workspace)
+    most = max((len(v.sources) for v in scene.views), default=0)
+    if conf.min_views > most:
+        raise InputError(f"--min-views {conf.min_views}: no view of this workspace ranks more than {most} source "
+                         f"views, so no pixel could have {conf.min_views} agreeing sources", workspace,
+                         f"use --min-views {max(1, most)} or less (1 or 2 is usual)")
     if out is not None:
         check_output_file(out)
 
@@ -125,6 +151,10 @@ def check_run(conf: RunConfig, images: str | Path, out: str | Path, until: str, 
     """``mvsrecon run``: every option of every stage, whatever ``until`` says."""
     if until not in UNTIL:
         raise InputError(f"unknown --until '{until}'", fix=f"use one of: {', '.join(UNTIL)}")
-    check_sfm(conf.sfm, images, out)
     check_depth(conf.depth, conf.prepare, options)
     conf.fusion.validate()
+    if conf.prepare.min_points > conf.sfm.max_num_features:
+        raise InputError(f"--min-points {conf.prepare.min_points} is more than the --max-num-features "
+                         f"{conf.sfm.max_num_features} a view can observe, so no view would have a depth range",
+                         fix="the default --min-points is 20")
+    check_sfm(conf.sfm, images, out)

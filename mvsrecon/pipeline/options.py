@@ -13,10 +13,13 @@ from ..errors import InputError
 from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
+from ..utils import limits
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 EXECUTORS = ("local", "ray")
 DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
+RAY_MAX_THREADS = 1024
+"""Most CPUs one Ray worker may ask for (the cluster's nodes, not this machine, bound it)."""
 
 
 @dataclass
@@ -55,7 +58,8 @@ class InferOptions:
         """Raise InputError, naming the flag, for values no run can use; ``--device`` is checked
         against the GPUs torch sees."""
         check_device(self.device)
-        check_threads(self.threads)
+        # a Ray worker's CPUs are another machine's: the executor checks them against the cluster
+        check_threads(self.threads, limit=RAY_MAX_THREADS if self.executor == "ray" else None)
         parse_shard(self.shard)
         if self.weights is not None:
             path = Path(self.weights)
@@ -85,12 +89,26 @@ def check_executor(executor: str, ray_address: str | None) -> None:
         raise InputError(f"unknown --executor {executor!r}", fix="use --executor local or --executor ray")
     if executor == "local" and ray_address:
         raise InputError("--ray-address is for --executor ray", fix="add --executor ray, or drop --ray-address")
+    ray_host_port(ray_address)
 
 
-def check_threads(threads: int | None) -> None:
-    """InputError naming --threads for a count below 1 (None: all cores)."""
-    if threads is not None and threads < 1:
-        raise InputError(f"--threads must be at least 1, got {threads}", fix="leave --threads out to use all cores")
+def ray_host_port(address: str | None) -> tuple[str, int] | None:
+    """(host, port) of a ``--ray-address`` HOST:PORT or ray://HOST:PORT; None for none, auto or
+    local (``ray.init``'s own forms); an InputError naming the flag for anything else."""
+    if address in (None, "", "auto", "local"):
+        return None
+    m = re.fullmatch(r"(?:ray://)?(\[[0-9a-fA-F:.]+\]|[^\s:/\[\]]+):(\d{1,5})", address)
+    if not m or not 0 < int(m.group(2)) < 65536:
+        raise InputError(f"--ray-address must be HOST:PORT (or ray://HOST:PORT, auto), got {address!r}",
+                         fix="the head's address and port, as `ray start --head --port 6379` prints it, e.g. "
+                             "--ray-address 192.168.1.10:6379")
+    return m.group(1).strip("[]"), int(m.group(2))
+
+
+def check_threads(threads: int | None, limit: int | None = None) -> None:
+    """InputError naming --threads for a count below 1 or above ``limit`` (default: the CPUs of
+    this machine; None: all cores)."""
+    limits.check_threads(threads, limit=limit)
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:

@@ -31,11 +31,15 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, WorkspaceError
+from ..sfm.config import MAX_FEATURES
 from ..stage import option_name
+from ..utils.limits import MAX_SOURCES, check_float, check_int
 from .model import Scene
 
 MIN_SPAN_FRACTION = 0.1
 """The depth-range padding is computed from at least this fraction of the far percentile."""
+MAX_DEPTH_NUM = 100_000
+"""Most depth planes ``--depth-num`` may write into the cam files."""
 
 
 @dataclass
@@ -43,8 +47,9 @@ class PrepareConfig:
     """Options of scene preparation (hashed into the prepare stage's ``stage.json``)."""
 
     num_src: int = 10
-    """Best-ranked sources per view that the report lists and whose points give a depth range to a
-    view observing fewer than ``min_points`` (every view keeps its full ranked list)."""
+    """Best-ranked source views used per view (1 .. 1000): depth compares each view with them, fusion
+    checks its pixels against them, scene preparation lists them and lends their sparse points to a
+    view observing fewer than --min-points."""
     theta0: float = 5.0
     """View selection: the preferred triangulation angle in degrees (MVSNet: 5)."""
     sigma1: float = 1.0
@@ -62,24 +67,21 @@ class PrepareConfig:
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for option values that cannot work."""
-        if self.num_src < 1:
-            raise InputError(f"--num-src must be at least 1, got {self.num_src}",
-                             fix="each view needs source views to compare with; the default is 10")
+        check_int("--num-src", self.num_src, 1, MAX_SOURCES,
+                  fix="each view needs source views to compare with; the default is 10")
         lo, hi = self.depth_percentiles
         if not 0 <= lo < hi <= 100:
             raise InputError(f"--depth-percentiles must satisfy 0 <= low < high <= 100, got {lo:g} {hi:g}",
                              fix="the default is 1 99")
-        if self.depth_margin < 0:
-            raise InputError(f"--depth-margin must be at least 0, got {self.depth_margin}")
+        check_float("--depth-margin", self.depth_margin, 0, 10, fix="a fraction of the range's spread; the default is 0.25")
         if not 0 <= self.theta0 < 180:
             raise InputError(f"--theta0 must be an angle in [0, 180) degrees, got {self.theta0}", fix="MVSNet uses 5")
         for name in ("sigma1", "sigma2"):
-            if not getattr(self, name) > 0:
-                raise InputError(f"{option_name(name)} must be positive (degrees), got {getattr(self, name)}")
-        if self.min_points < 1:
-            raise InputError(f"--min-points must be at least 1, got {self.min_points}")
-        if self.depth_num < 2:
-            raise InputError(f"--depth-num must be at least 2, got {self.depth_num}")
+            check_float(option_name(name), getattr(self, name), 0, 180, low_open=True,
+                        fix="a Gaussian width in degrees; MVSNet uses 1 and 10")
+        check_int("--min-points", self.min_points, 1, MAX_FEATURES,
+                  fix="a view observes at most --max-num-features points; the default is 20")
+        check_int("--depth-num", self.depth_num, 2, MAX_DEPTH_NUM, fix="the default is 192")
 
 
 # ----------------------------------------------------------------------------- geometry

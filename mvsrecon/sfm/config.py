@@ -7,9 +7,12 @@ from ..config import to_dict
 from ..errors import InputError
 from ..stage import option_name
 from ..utils.lazy import import_pycolmap
+from ..utils.limits import INT32_MAX, SEED_MAX, check_int, check_threads
 
 MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
+MAX_FEATURES = 1_000_000
+"""Most SIFT features per image, and most frames a sequential match reaches, an option may ask for."""
 
 
 @dataclass
@@ -71,16 +74,14 @@ class SfMConfig:
             if len(values) != len(camera.params):
                 raise InputError(f"--camera-params needs {len(camera.params)} comma-separated numbers for "
                                  f"{self.camera_model} ({camera.params_info}), got {self.camera_params!r}")
-        for name in ("max_num_features", "sequential_overlap"):
-            if getattr(self, name) < 1:
-                raise InputError(f"{option_name(name)} must be at least 1, got {getattr(self, name)}")
+        for name, most in (("max_num_features", MAX_FEATURES), ("sequential_overlap", MAX_FEATURES)):
+            check_int(option_name(name), getattr(self, name), 1, most)
         for name in ("max_image_size", "undistort_max_image_size"):
             value = getattr(self, name)
-            if value != -1 and value < 64:
+            if value != -1 and not 64 <= value <= INT32_MAX:
                 raise InputError(f"{option_name(name)} must be -1 (full size) or at least 64, got {value}")
-        if self.threads is not None and self.threads < 1:
-            raise InputError(f"--threads must be at least 1, got {self.threads}",
-                             fix="leave --threads out to use all cores")
+        check_int("--seed", self.seed, 0, SEED_MAX, fix="any whole number from 0; the default is 0")
+        check_threads(self.threads)
 
     @property
     def pycolmap_threads(self) -> int:
