@@ -169,5 +169,5 @@ def test_a_bad_option_value_names_the_flag_not_the_field(args, flag, capsys, tmp
     monkeypatch.chdir(tmp_path)
     assert exit_code(args) == 2
     err = capsys.readouterr().err
-    assert f"{flag} must be at least 1, got 0" in err and flag[2:].replace("-", "_") not in err
+    assert f"{flag} must be in 1 .. " in err and ", got 0" in err and flag[2:].replace("-", "_") not in err
     assert not (tmp_path / "out").exists() and not (tmp_path / "OUT").exists()

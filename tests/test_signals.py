@@ -212,7 +212,8 @@ def test_a_child_stopped_by_sigterm_raises_interrupted(child_imports_tests, tmp_
 
 
 def test_a_child_that_dies_on_a_full_disk_names_the_disk(child_imports_tests, tmp_path, monkeypatch):
-    with pytest.raises(SfMError, match="stopped unexpectedly"):
+    with pytest.raises(SfMError, match="killed .SIGKILL, not sent by mvsrecon., probably because the machine "
+                                       "ran out of memory"):
         run_isolated(die, stderr_file=tmp_path / "child.log", label="pycolmap", error=SfMError)
     import shutil
     from types import SimpleNamespace
@@ -221,3 +222,26 @@ def test_a_child_that_dies_on_a_full_disk_names_the_disk(child_imports_tests, tm
     with pytest.raises(DiskFullError, match=r"pycolmap stopped \(exit code -9\); 1.0 MB left") as e:
         run_isolated(die, stderr_file=tmp_path / "child.log", label="pycolmap", error=SfMError)
     assert e.value.path == tmp_path
+
+
+def count_an_oom_kill_and_die(events: str, *, emit) -> None:
+    """A run_isolated job killed the way the kernel's OOM killer kills: the cgroup counts it, then SIGKILL."""
+    Path(events).write_text("oom 1\noom_kill 1\n")
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_a_child_the_oom_killer_stopped_is_said_to_have_run_out_of_memory(child_imports_tests, tmp_path,
+                                                                          monkeypatch):
+    """Not "rerun to resume" (which runs out of memory again): what ran out and what to lower."""
+    from mvsrecon.utils import isolated
+
+    events = tmp_path / "cgroup" / "memory.events"
+    events.parent.mkdir()
+    events.write_text("oom 0\noom_kill 0\n")
+    monkeypatch.setattr(isolated, "OOM_CGROUP_ROOT", str(events.parent))
+    assert isolated.oom_kills() == 0
+    with pytest.raises(SfMError) as e:
+        run_isolated(count_an_oom_kill_and_die, str(events), stderr_file=tmp_path / "child.log", label="pycolmap",
+                     error=SfMError)
+    assert e.value.message == "pycolmap ran out of memory: the kernel's OOM killer stopped it"
+    assert "--threads" in e.value.fix and "rerun" not in e.value.fix

@@ -12,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import json
 import queue
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -213,6 +214,37 @@ class _Cancelled(BaseException):
     """Raised inside the estimate thread to stop it between two Python steps."""
 
 
+STOP_WAIT = 1.0
+"""Seconds a stopped :class:`LocalExecutor` waits for its threads. A view stuck in one long native
+call (which no Python exception interrupts) is left to finish in its daemon thread, unwritten."""
+
+
+class _Quiet:
+    """A ``sys.unraisablehook`` or ``threading.excepthook`` that drops :class:`_Cancelled` and
+    passes everything else on.
+
+    An asynchronous exception lands wherever the thread runs Python next: in a finaliser
+    (``__del__``, a weakref callback) it is printed as "Exception ignored in ..." and swallowed;
+    after the thread's function returned, as "Exception ignored in thread started by ..." or
+    "Exception in thread ...". None of them is an error: the stop was asked for."""
+
+    def __init__(self, previous: Any):
+        self.previous = previous
+
+    def __call__(self, info: Any) -> None:
+        if not (info.exc_type is _Cancelled or isinstance(info.exc_value, _Cancelled)):
+            self.previous(info)
+
+
+def _cancel(thread: threading.Thread) -> None:
+    """Raise :class:`_Cancelled` in ``thread`` at its next Python step, silently wherever it lands."""
+    if not isinstance(sys.unraisablehook, _Quiet):
+        sys.unraisablehook = _Quiet(sys.unraisablehook)
+    if not isinstance(threading.excepthook, _Quiet):
+        threading.excepthook = _Quiet(threading.excepthook)
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread.ident), ctypes.py_object(_Cancelled))
+
+
 _END = object()
 
 
@@ -306,7 +338,10 @@ class LocalExecutor:
             except _Cancelled:
                 pass
             except BaseException as e:  # noqa: BLE001 - carried to the caller's thread
-                _put(done, _Failed(e), stop)
+                try:
+                    _put(done, _Failed(e), stop)
+                except _Cancelled:  # the stop landed while the error was being handed over
+                    pass
 
         threads = [threading.Thread(target=load, name="mvsrecon-depth-load", daemon=True),
                    threading.Thread(target=estimate, name="mvsrecon-depth-estimate", daemon=True)]
@@ -319,12 +354,15 @@ class LocalExecutor:
                 yield item
         finally:
             stop.set()
-            with guard:  # mid-view (the caller stopped, or Ctrl-C): interrupt it between two Python steps
-                if running[0]:
-                    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(threads[1].ident),
-                                                               ctypes.py_object(_Cancelled))
-            for t in threads:
-                t.join(timeout=30)
+            # mid-view (the caller stopped, or Ctrl-C): interrupt the view between two Python steps,
+            # again while it runs on (a finaliser it was in swallowed the exception), but not for long
+            deadline = time.monotonic() + STOP_WAIT
+            while threads[1].is_alive() and time.monotonic() < deadline:
+                with guard:
+                    if running[0]:
+                        _cancel(threads[1])
+                threads[1].join(timeout=0.05)
+            threads[0].join(timeout=max(0.0, deadline - time.monotonic()))
 
 
 # ----------------------------------------------------------------------------- the stage

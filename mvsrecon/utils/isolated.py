@@ -27,6 +27,8 @@ from ..errors import STOP_SIGNALS
 
 LOW_DISK_BYTES = 64 << 20
 """A child that dies while the disk of its log holds less than this free is reported as a full disk."""
+OOM_CGROUP_ROOT = "/sys/fs/cgroup"
+"""Where the cgroup file systems are mounted (the OOM-kill counters)."""
 _DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded", "database or disk is full")
 
 
@@ -41,7 +43,8 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
     fix. The child's stdout and stderr (native logs, crash dumps) go to ``stderr_file``, kept in
     the folder the child writes to; a child that dies without a result raises ``error`` naming
     ``label``, or :class:`~mvsrecon.errors.DiskFullError` when that folder's disk is (nearly)
-    full, or :class:`~mvsrecon.errors.Interrupted` when a stopping signal killed it. On any
+    full, or :class:`~mvsrecon.errors.Interrupted` when a stopping signal killed it; one killed
+    by a SIGKILL not sent from here is said to have run out of memory (:func:`oom_kills`). On any
     exception here (a signal's included) the child is killed and reaped. It is started with
     ``python -m``, so scripts need no ``__main__`` guard.
     """
@@ -57,7 +60,7 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
         os.close(write_fd)
         if log is not subprocess.DEVNULL:
             log.close()
-    buffer = b""
+    buffer, oom_before = b"", oom_kills()
     try:
         child.stdin.write(pickle.dumps((target.__module__, target.__name__, args, kwargs)))
         child.stdin.close()
@@ -70,7 +73,10 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
                 child.wait()
                 if -child.returncode in STOP_SIGNALS:  # killed by a signal meant for the run
                     raise errors.Interrupted(-child.returncode)
-                raise _disk_full(stderr_file, f"{label} stopped (exit code {child.returncode})") or error(
+                full = _disk_full(stderr_file, f"{label} stopped (exit code {child.returncode})")
+                if full is None and child.returncode == -signal.SIGKILL:  # not ours: we kill only below
+                    raise _out_of_memory(label, oom_before, stderr_file, error)
+                raise full or error(
                     f"{label} stopped unexpectedly (exit code {child.returncode})", stderr_file,
                     "rerun the same command to resume; if it fails again, this file and the "
                     "log beside it say where it stopped")
@@ -95,6 +101,42 @@ def run_isolated(target: Callable[..., Any], *args: Any, on_event: Callable[...,
         if child.poll() is None:
             child.kill()
         child.wait()
+
+
+def oom_kills() -> int | None:
+    """How many processes the kernel's OOM killer has killed in this process's memory cgroup
+    (``oom_kill`` of cgroup v2's memory.events or v1's memory.oom_control), None where no
+    counter can be read."""
+    try:
+        lines = Path("/proc/self/cgroup").read_text().splitlines()
+    except OSError:
+        lines = []
+    groups = {parts[1]: parts[2] for parts in (line.split(":", 2) for line in lines) if len(parts) == 3}
+    root = Path(OOM_CGROUP_ROOT)
+    v2, v1 = groups.get("", "/").lstrip("/"), groups.get("memory", "/").lstrip("/")
+    for path in (root / v2 / "memory.events", root / "memory.events", root / "memory" / v1 / "memory.oom_control",
+                 root / "memory" / "memory.oom_control"):
+        try:
+            for line in path.read_text().splitlines():
+                key, _, value = line.partition(" ")
+                if key == "oom_kill":
+                    return int(value)
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def _out_of_memory(label: str, before: int | None, stderr_file: str | Path | None,
+                   error: type[errors.MvsreconError]) -> errors.MvsreconError:
+    """The error for a child killed by a SIGKILL that mvsrecon did not send: the OOM killer's
+    when the cgroup's counter rose, else most likely its (a person's ``kill -9`` is the rest)."""
+    after = oom_kills()
+    if before is not None and after is not None and after > before:
+        what = f"{label} ran out of memory: the kernel's OOM killer stopped it"
+    else:
+        what = f"{label} was killed (SIGKILL, not sent by mvsrecon), probably because the machine ran out of memory"
+    return error(what, stderr_file, "free memory (close other programs) or make the job smaller: fewer --threads, "
+                 "a smaller --max-image-size or fewer photos; run as it was, it will likely stop the same way")
 
 
 def _disk_full(stderr_file: str | Path | None, detail: str, said: bool = False) -> errors.DiskFullError | None:
