@@ -3,6 +3,7 @@ import importlib.util
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -136,3 +137,37 @@ def test_cli_import_and_list(tmp_path, official_ckpt):
     r = subprocess.run([sys.executable, "-m", "cli.main", "weights", "list"], capture_output=True, text=True,
                        env={**env, "COLUMNS": "200"})
     assert r.returncode == 0 and "mvsformer-p" in r.stdout and "yes" in r.stdout
+
+
+class RunsCode:
+    """A pickle that runs a shell command when fully unpickled."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.mark.parametrize("how", ["raw pickle", "raw pickle protocol 0", "torch.save"])
+def test_a_checkpoint_that_would_run_code_is_named_unsafe_not_damaged(tmp_path, how):
+    """Refused as before, but named for what it is, without torch's pickle-protocol UserWarning."""
+    import pickle
+    import warnings
+
+    marker, ckpt = tmp_path / "ran", tmp_path / "evil.pth"
+    obj = {"state_dict": RunsCode(marker)}
+    if how == "torch.save":
+        torch.save(obj, ckpt)
+    else:
+        ckpt.write_bytes(pickle.dumps(obj, protocol=0 if how.endswith("0") else 4))
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        with pytest.raises(WeightsError) as e:
+            read_checkpoint(ckpt)
+    assert "holds Python objects (posix.system" in e.value.message or "(os.system" in e.value.message, e.value
+    assert "can run code from it, so it is refused (nothing in it was run)" in e.value.message
+    assert "damaged" not in e.value.message and not said, [str(w.message) for w in said]
+    assert not marker.exists()

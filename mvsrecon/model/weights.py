@@ -48,21 +48,56 @@ def weights_dir(home: str | Path | None = None) -> Path:
 # ----------------------------------------------------------------------------- reading
 
 
-_UNSAFE_GLOBAL = re.compile(r"Unsupported global: GLOBAL ([\w.]+)")
+_UNSAFE_GLOBAL = re.compile(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL) ([\w.]+)")
+_SAFE_MODULES = ("torch", "collections", "numpy", "builtins", "_codecs")
+"""Modules whose names a checkpoint's pickle may hold (what ``weights_only`` loading accepts)."""
+
+
+def pickle_globals(path: str | Path) -> list[str]:
+    """The ``module.name`` of every global a pickle file (or the ``data.pkl`` of a torch zip
+    checkpoint) refers to, read with ``pickletools`` (which decodes, never runs, the pickle); []
+    for a file that is no pickle."""
+    import io
+    import pickletools
+
+    try:
+        data = Path(path).read_bytes()
+        if zipfile.is_zipfile(io.BytesIO(data)):
+            with zipfile.ZipFile(io.BytesIO(data)) as zf:
+                name = next((n for n in zf.namelist() if n.endswith("data.pkl")), None)
+                data = zf.read(name) if name else b""
+        found, strings = [], []
+        for op, arg, _ in pickletools.genops(io.BytesIO(data)):
+            if op.name == "GLOBAL":
+                found.append(str(arg).replace(" ", "."))
+            elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                found.append(f"{strings[-2]}.{strings[-1]}")
+            elif isinstance(arg, str):
+                strings.append(arg)
+        return found
+    except Exception:  # noqa: BLE001 - not a pickle, or a damaged one: no globals to name
+        return []
+
+
+def _unsafe_globals(path: str | Path) -> list[str]:
+    return sorted({g for g in pickle_globals(path) if g.split(".")[0] not in _SAFE_MODULES})
 _READ_FIX = "pass an official MVSFormer best.pth (or its release .zip), or a model.pth from `mvsrecon train`"
 
 
-def describe_load_error(e: Exception) -> str:
-    """Why ``torch.load(..., weights_only=True)`` failed, in words for the user.
+def describe_load_error(e: Exception, path: str | Path | None = None) -> str:
+    """Why ``torch.load(..., weights_only=True)`` of ``path`` failed, in words for the user.
 
     torch's own message advises loading the file with ``weights_only=False``, which runs any code
-    the file holds; checkpoints are untrusted input, so that text is never passed on.
+    the file holds; checkpoints are untrusted input, so that text is never passed on. A pickle
+    that names functions or classes outside torch's (``os.system``, a class of its own) is said
+    to be unsafe, not damaged.
     """
     text = str(e)
     found = _UNSAFE_GLOBAL.search(text)
-    if found:
-        return (f"the checkpoint holds Python objects ({found.group(1)}), not only tensors and plain "
-                "containers; loading such a file can run code from it, so it is refused")
+    unsafe = [found.group(1)] if found else (_unsafe_globals(path) if path is not None else [])
+    if unsafe:
+        return (f"the checkpoint holds Python objects ({', '.join(unsafe[:3])}), not only tensors and plain "
+                "containers; loading such a file can run code from it, so it is refused (nothing in it was run)")
     if isinstance(e, pickle.UnpicklingError) or "weights_only" in text:
         return "the file is not a PyTorch checkpoint, or it is damaged"
     first = text.strip().splitlines()[0][:200] if text.strip() else ""
@@ -72,12 +107,16 @@ def describe_load_error(e: Exception) -> str:
 def _torch_load(path: Path, shown: Path) -> Any:
     """``torch.load`` of ``path`` (tensors and plain containers only); errors name ``shown``, the
     file the user gave (``path`` may be a temporary file extracted from it)."""
+    import warnings
+
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's advice about raw pickles of other protocols
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError as e:
         raise WeightsError("checkpoint file not found", shown, "check the path") from e
     except Exception as e:  # noqa: BLE001 - pickle/zip errors of every kind mean "not a checkpoint"
-        raise WeightsError(f"cannot read checkpoint: {describe_load_error(e)}", shown, _READ_FIX) from e
+        raise WeightsError(f"cannot read checkpoint: {describe_load_error(e, path)}", shown, _READ_FIX) from e
 
 
 def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:

@@ -68,7 +68,7 @@ def load_training_state(path: str | Path) -> dict[str, Any]:
     except FileNotFoundError as e:
         raise WeightsError("training checkpoint not found", path) from e
     except Exception as e:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise WeightsError(f"cannot read the training checkpoint: {describe_load_error(e)}", path,
+        raise WeightsError(f"cannot read the training checkpoint: {describe_load_error(e, path)}", path,
                            "the file is corrupt; resume from an older checkpoints/step_*.pt") from e
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise WeightsError("not an mvsrecon training checkpoint", path,
