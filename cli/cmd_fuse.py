@@ -11,7 +11,7 @@ from mvsrecon.fusion.config import FusionConfig
 from mvsrecon.pipeline.options import InferOptions
 
 from .app import app, console
-from .options import build, with_config_options
+from .options import about_unasked, build, unasked, with_config_options
 
 
 def summary_table(s, out: Path) -> Table:
@@ -64,4 +64,6 @@ def fuse_cmd(
         console.print(f"[yellow]already fused with these options[/] → {out} (pass --overwrite to redo)")
     console.print(summary_table(summary, out))
     for warning in summary.warnings:
+        if about_unasked(warning, unasked("num_src")):
+            continue
         console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)

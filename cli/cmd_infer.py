@@ -13,7 +13,7 @@ from mvsrecon.pipeline.options import InferOptions
 from mvsrecon.scene.prepare import PrepareConfig
 
 from .app import PLANESWEEP_NOTE, app, console
-from .options import build, with_config_options
+from .options import build, unasked, with_config_options
 
 
 @app.command("infer")
@@ -36,7 +36,7 @@ def infer(
 
     from .progress import ProgressView
 
-    with ProgressView(console) as view:
+    with ProgressView(console, unasked=unasked("num_src")) as view:
         summary = infer_workspace(conf, workspace, out, prepare=prepare, options=options, overwrite=overwrite,
                                   progress=view).depth
     console.print(depth_table(summary))

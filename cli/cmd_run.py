@@ -13,7 +13,7 @@ from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
 
 from .app import PLANESWEEP_NOTE, app, console, err_console
-from .options import build, with_config_options
+from .options import about_unasked, build, unasked, with_config_options
 
 
 @app.command("run")
@@ -45,20 +45,21 @@ def run_cmd(
             said.append(ev.name)
         view(ev)
 
-    with ProgressView(err_console) as view:
+    with ProgressView(err_console, unasked=unasked("num_src")) as view:
         result = run_pipeline(conf, images, out, until=until, overwrite=overwrite, options=options, progress=progress)
     table = Table(title="mvsrecon run", show_header=False)
     table.add_column("", style="bold")
     table.add_column("")
-    table.add_row("images registered", f"{result.sfm.registered} / {result.sfm.images}")
+    table.add_row("images registered", result.sfm.registered_text())
     if result.prepare is not None:
         table.add_row("scene preparation", f"{len(result.prepare.views)} views, {result.prepare.pairs_scored} scored pairs")
     if result.depth is not None:
-        table.add_row("depth maps", f"{result.depth.depth_maps} ({result.depth.estimator})")
+        reused = f", {len(result.depth.reused)} reused" if result.depth.reused else ""
+        table.add_row("depth maps", f"{result.depth.depth_maps} ({result.depth.estimator}{reused})")
     if result.fusion is not None:
         table.add_row("points", f"{result.fusion.points:,}")
     for stage, seconds in result.seconds.items():
-        table.add_row(f"time: {stage}", f"{seconds:.1f} s")
+        table.add_row(f"time: {stage}", "reused" if stage in view.skipped else f"{seconds:.1f} s")
     table.add_row("COLMAP workspace", str(result.workspace))
     if result.cloud is not None:
         table.add_row("point cloud", str(result.cloud))
@@ -66,7 +67,7 @@ def run_cmd(
     # a cap the depth stage already warned about ("--num-src 30: ...") is not said again
     flags_said = {text.split(":")[0] for text in said if text.startswith("--")}
     for warning in result.fusion.warnings if result.fusion else []:
-        if warning.split(":")[0] not in flags_said:
+        if warning.split(":")[0] not in flags_said and not about_unasked(warning, view.unasked):
             err_console.print(f"[yellow]warning:[/] {warning}", highlight=False)
     if result.depth is not None and result.depth.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)

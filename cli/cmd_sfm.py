@@ -26,7 +26,7 @@ def _table(title: str, rows: list[tuple[str, str]]) -> Table:
 def sfm_summary_table(s) -> Table:
     """A table of an :class:`mvsrecon.sfm.SfMSummary`."""
     return _table("structure from motion", [
-        ("images", f"{s.images} used of {s.files} files"), ("registered", f"{s.registered} / {s.images}"),
+        ("images", f"{s.images} used of {s.files} files"), ("registered", s.registered_text()),
         ("3D points", str(s.points)), ("mean reprojection error", f"{s.mean_reprojection_error:.3f} px"),
         ("mean track length", f"{s.mean_track_length:.2f}"), ("verified image pairs", str(s.verified_pairs)),
         *[(f"time: {step}", f"{seconds:.1f} s") for step, seconds in s.times], ("dense workspace", s.dense)])

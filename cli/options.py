@@ -95,3 +95,22 @@ def build(cls: type, values: dict[str, Any]) -> Any:
         if isinstance(v, list):  # typer gives tuples of nargs options as lists in some versions
             kwargs[k] = tuple(v)
     return cls(**kwargs)
+
+
+def unasked(*names: str) -> set[str]:
+    """The flags (``--num-src``) of the options ``names`` (``num_src``) that the running command
+    was not given, so that a note about a default's effect is left out where nobody chose it."""
+    import click
+
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return set()
+    given = {n for n in names if ctx.get_parameter_source(n) not in (None, click.core.ParameterSource.DEFAULT,
+                                                                      click.core.ParameterSource.DEFAULT_MAP)}
+    return {"--" + n.replace("_", "-") for n in names if n not in given}
+
+
+def about_unasked(text: str, flags: set[str]) -> bool:
+    """Whether the message ``text`` is a note on one of ``flags`` ("--num-src 10: ...")."""
+    return text.split(" ", 1)[0].rstrip(":") in flags
+

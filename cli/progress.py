@@ -65,8 +65,9 @@ class ProgressView:
     """
 
     def __init__(self, console: Console, *, plain: bool | None = None, min_interval: float = 10.0,
-                 max_interval: float = 30.0):
+                 max_interval: float = 30.0, unasked: set[str] = frozenset()):
         self.console = console
+        self.unasked = unasked  # flags not given: their notes ("--num-src 10: ...") are left out
         self.plain = (not console.is_terminal) if plain is None else plain
         self.min_interval, self.max_interval = min_interval, max_interval
         self.skipped: set[str] = set()
@@ -146,6 +147,8 @@ class ProgressView:
                 bar.update(task, total=ev.total, completed=ev.done or 0, opaque=ev.total is None)
 
     def _on_message(self, ev: Event) -> None:
+        if ev.name.split(" ", 1)[0].rstrip(":") in self.unasked:
+            return
         style = "yellow" if ev.status == "warning" else "dim"
         label = "warning: " if ev.status == "warning" else ""
         self.console.print(f"[{style}]{label}[/]{ev.name}" if label else f"[{style}]{ev.name}[/]", highlight=False)
@@ -153,6 +156,8 @@ class ProgressView:
     def _on_end(self, ev: Event) -> None:
         if ev.status == "skipped":
             self.skipped.add(ev.stage)
+            self.console.print(f"[dim]{ev.stage}: reused (done before with the same options)[/]",
+                               highlight=False)
         if self.plain and self._loop.get("stage") == ev.stage and 0 < self._loop["done"] != self._loop["total"]:
             self._line(self._loop_state())
         if self._loop.get("stage") == ev.stage:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..config import changed_keys, to_dict
-from ..depth.workspace import depth_stage_hash, load
+from ..depth.workspace import depth_path, depth_stage_hash, load, record_path
 from ..errors import StageConfigError
 from ..io.vis import vis_path
 from ..stage import Progress, check_stage, emit, option_name, read_marker, write_marker
@@ -68,6 +68,18 @@ def _empty_cloud(summary: FusionSummary, conf: FusionConfig) -> list[str]:
             "consistency); lower --conf or --min-views, or check the depth maps"]
 
 
+def _lost_maps(scene, workspace: Path) -> list[str]:
+    """A warning naming the views whose depth map the depth stage wrote (their record is there)
+    but that is gone now, so fusion left them out; [] when none is."""
+    lost = [v.name for v in scene.views
+            if record_path(workspace, v.name).is_file() and not depth_path(workspace, v.name).is_file()]
+    if not lost:
+        return []
+    listed = ", ".join(lost[:5]) + (" …" if len(lost) > 5 else "")
+    return [f"{len(lost)} view(s) lost their depth map since the depth stage made it and were left out: {listed}; "
+            f"`mvsrecon infer {workspace}` (or the same `mvsrecon run`) recomputes them, then fuse with --overwrite"]
+
+
 def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None = None, *,
                overwrite: bool = False, device: str | None = "auto", chunk: int = 1 << 20,
                cache_size: int | None = None, progress: Progress | None = None,
@@ -95,7 +107,7 @@ def run_fusion(conf: FusionConfig, workspace: str | Path, out: str | Path | None
     points, summary = fuse_scene(conf, scene, workspace, device=device, chunk=chunk, cache_size=cache_size,
                                  progress=progress, threads=threads, backend=backend, parts_only=not conf.voxel)
     write_fused(out, points)
-    summary.warnings = _short_lists(summary, conf.num_src) + _empty_cloud(summary, conf)
+    summary.warnings = _lost_maps(scene, workspace) + _short_lists(summary, conf.num_src) + _empty_cloud(summary, conf)
     write_marker(out, STAGE, sconf, inputs={"workspace": workspace}, summary=summary)
     emit(progress, STAGE, "end", summary=summary)
     return summary

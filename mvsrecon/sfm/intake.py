@@ -19,6 +19,11 @@ from ..io.atomic import atomic_path
 from ..io.images import IMAGE_EXTENSIONS, exif_orientation, image_size, list_images
 
 NOT_AN_IMAGE = "not an image file"
+MIN_PHOTO_SIDE = 64
+"""Photos whose longer side is below this are refused: SfM never registered such synthetic scenes
+(8 views of 32x24 .. 80x60 px, two seeds each: none; 96x72: one of two; 128x96 and up: both)."""
+SMALL_PHOTO_SIDE = 128
+"""Below this longer side a failed SfM says the photos are small, not that they must overlap."""
 
 
 @dataclass
@@ -39,6 +44,8 @@ class ImageSet:
     """Images whose EXIF orientation was applied by writing an upright copy."""
     sizes: dict[str, tuple[int, int]] = field(default_factory=dict)
     """(width, height) of every usable image (after EXIF orientation)."""
+    alpha: list[str] = field(default_factory=list)
+    """Images with an alpha channel (transparency), which every stage ignores."""
 
 
 def name_list(names: list[str], limit: int = 12) -> str:
@@ -79,6 +86,14 @@ def check_image(path: Path) -> tuple[int, int]:
     return size
 
 
+def has_alpha(path: Path) -> bool:
+    """Whether the image has an alpha channel or a transparent colour (read from its header)."""
+    from PIL import Image  # noqa: PLC0415
+
+    with Image.open(path) as img:
+        return "A" in img.getbands() or "transparency" in img.info
+
+
 def _file_digest(path: Path) -> str:
     h = hashlib.sha1()
     with open(path, "rb") as f:
@@ -117,6 +132,7 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
     duplicates: list[tuple[str, str]] = []
     sizes: dict[str, tuple[int, int]] = {}
     rotated: list[str] = []
+    alpha: list[str] = []
     seen: dict[str, str] = {}
     for p in images:
         try:
@@ -134,6 +150,8 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
                 sizes[p.name] = size
                 if orientation != 1:
                     rotated.append(p.name)
+                if has_alpha(p):
+                    alpha.append(p.name)
         if on_image is not None:
             on_image(p.name)
 
@@ -143,6 +161,12 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
         raise InputError(f"structure from motion needs at least 2 overlapping photos, found {found}"
                          + (f" (left out: {detail})" if detail else ""), folder,
                          "add more photos of the scene, taken from different positions")
+
+    largest = max(sizes.values(), key=max)
+    if max(largest) < MIN_PHOTO_SIDE:
+        raise InputError(f"the photos are too small for structure from motion (the largest is "
+                         f"{largest[0]}x{largest[1]} px): SIFT finds too few features in them", folder,
+                         f"use photos of at least {SMALL_PHOTO_SIDE} px on the longer side (full-size photos work best)")
 
     read_folder = folder
     if rotated:
@@ -159,7 +183,7 @@ def collect_images(folder: str | Path, work_dir: str | Path, *,
                 except OSError:
                     shutil.copy2(folder / name, dst)
     return ImageSet(source=folder, folder=read_folder, names=names, skipped=skipped,
-                    duplicates=duplicates, rotated=rotated, sizes=sizes)
+                    duplicates=duplicates, rotated=rotated, sizes=sizes, alpha=alpha)
 
 
 def intake_warnings(image_set: ImageSet, work_dir: Path) -> list[str]:
@@ -175,6 +199,9 @@ def intake_warnings(image_set: ImageSet, work_dir: Path) -> list[str]:
     folders = sorted(p.name for p in image_set.source.iterdir() if p.is_dir() and not p.name.startswith("."))
     if folders:
         warnings.append(f"sub-folders are not searched for photos: {name_list(folders, 6)}")
+    if image_set.alpha:
+        warnings.append(f"{len(image_set.alpha)} photo(s) have an alpha channel, which is ignored (transparent "
+                        f"pixels count with the colour stored under them): {name_list(image_set.alpha, 6)}")
     if image_set.rotated:
         warnings.append(f"{len(image_set.rotated)} photo(s) with an EXIF rotation were written upright "
                         f"into {work_dir / 'images_upright'} (COLMAP ignores EXIF orientation)")

@@ -25,7 +25,7 @@ from ..utils.isolated import run_isolated
 from ..stage import Steps
 from .colmap import IMPORT_TMP, colmap_steps
 from .config import SfMConfig, hashed_config
-from .intake import ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
+from .intake import NOT_AN_IMAGE, SMALL_PHOTO_SIDE, ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
 
 STAGE = "sfm"
 EXHAUSTIVE_WARN_IMAGES = 300
@@ -66,6 +66,16 @@ class SfMSummary:
     dense: str = ""
     """The dense workspace (the next stages' input)."""
     versions: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def photos(self) -> int:
+        """Photos given: the usable ones, the unreadable ones and the duplicates (not other files)."""
+        return self.images + sum(1 for s in self.skipped if s["reason"] != NOT_AN_IMAGE) + len(self.duplicates)
+
+    def registered_text(self) -> str:
+        """"7 / 8 photos (1 skipped)": registered of the photos given."""
+        left_out = self.photos - self.images
+        return f"{self.registered} / {self.photos}" + (f" ({left_out} skipped, see the warnings)" if left_out else "")
 
 
 def _remove(path: Path) -> None:
@@ -122,9 +132,16 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
         if conf.matcher == "exhaustive" and len(image_set.names) > EXHAUSTIVE_WARN_IMAGES:
             warn(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
                  "for video frames --matcher sequential is much faster")
-        facts = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
-                             on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
-                             stderr_file=out / "logs" / "pycolmap.stderr")
+        try:
+            facts = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
+                                 on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
+                                 stderr_file=out / "logs" / "pycolmap.stderr")
+        except SfMError as e:
+            w, h = max(image_set.sizes.values(), key=max)
+            if max(w, h) < SMALL_PHOTO_SIDE:  # too few features, whatever the overlap
+                e.fix = (f"the photos are small (the largest is {w}x{h} px): SIFT finds too few features below "
+                         f"about {SMALL_PHOTO_SIDE} px on the longer side; use larger photos")
+            raise
     features, num_cameras = facts.pop("features"), facts.pop("num_cameras")
 
     featureless = [n for n in image_set.names if features.get(n, 0) == 0]
