@@ -36,7 +36,8 @@ class _Commands(typer.core.TyperGroup):
 app = typer.Typer(
     cls=_Commands,
     name="mvsrecon",
-    help="Turn a folder of photos into a dense coloured 3D point cloud (SfM + MVSFormer + fusion).",
+    help="Turn a folder of photos into a dense coloured 3D point cloud: SfM, then depth maps (MVSFormer, or "
+         "without its weights a plane sweep), then fusion.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,

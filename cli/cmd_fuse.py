@@ -11,7 +11,7 @@ from mvsrecon.fusion.config import FusionConfig
 from mvsrecon.pipeline.options import InferOptions
 
 from .app import app, console
-from .options import about_unasked, build, unasked, with_config_options
+from .options import OVERWRITE_HELP, about_unasked, build, unasked, with_config_options
 
 
 def summary_table(s, out: Path) -> Table:
@@ -42,7 +42,7 @@ def fuse_cmd(
     workspace: Path = typer.Argument(..., metavar="WORKSPACE", help="Depth workspace (the folder the depth stage wrote)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output PLY (default WORKSPACE/fusion/fused.ply); "
                                                            "its .vis and .stage.json are written beside it."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo a fusion made with other options."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     **values,
 ) -> None:
     """Check every depth map against its source views and fuse the consistent pixels into a PLY."""

@@ -13,7 +13,7 @@ from mvsrecon.pipeline.options import InferOptions
 from mvsrecon.scene.prepare import PrepareConfig
 
 from .app import PLANESWEEP_NOTE, app, console
-from .options import build, unasked, with_config_options
+from .options import OVERWRITE_HELP, build, unasked, with_config_options
 
 
 @app.command("infer")
@@ -23,7 +23,7 @@ def infer(
                                      help="COLMAP sparse model + images, COLMAP dense workspace, MVSNet folder, "
                                           "or an `mvsrecon sfm` output."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: the workspace itself)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage even if it was made with other options."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     **values,
 ) -> None:
     """Estimate a depth map (and confidence, normals) for every view of WORKSPACE."""

@@ -8,12 +8,13 @@ from rich.table import Table
 
 from mvsrecon.depth.config import DepthConfig
 from mvsrecon.fusion.config import FusionConfig
+from mvsrecon.pipeline.checks import UNTIL
 from mvsrecon.pipeline.options import InferOptions, RunConfig
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
 
 from .app import PLANESWEEP_NOTE, app, console, err_console
-from .options import about_unasked, build, unasked, with_config_options
+from .options import OVERWRITE_HELP, about_unasked, build, metavar, unasked, with_config_options
 
 
 @app.command("run")
@@ -22,8 +23,8 @@ def run_cmd(
     images: Path = typer.Argument(..., metavar="IMAGES", help="Folder of photos."),
     out: Path = typer.Argument(..., metavar="OUT",
                                help="Output folder (stages cached inside; rerun the same command to resume)."),
-    until: str = typer.Option("fuse", "--until", help="Stop after this stage: sfm, infer or fuse."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stages whose options changed."),
+    until: str = typer.Option("fuse", "--until", metavar=metavar(UNTIL), help="Stop after this stage: sfm, infer or fuse."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     **values,
 ) -> None:
     """Structure from motion, depth maps and fusion: IMAGES → OUT/fused.ply."""

@@ -11,7 +11,7 @@ from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
 
 from .app import app, console, err_console
-from .options import build, with_config_options
+from .options import OVERWRITE_HELP, build, with_config_options
 
 
 def _table(title: str, rows: list[tuple[str, str]]) -> Table:
@@ -63,7 +63,7 @@ def sfm_command(
     out: Path = typer.Argument(..., metavar="OUT", help="Output folder: database.db, sparse/, dense/, mvsnet/."),
     prepare: bool = typer.Option(True, "--prepare/--no-prepare",
                                  help="Also compute depth ranges and source views into OUT/mvsnet."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stages whose options changed."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     **values,
 ) -> None:
     """Camera poses and sparse points from photos (pycolmap SfM), undistorted into a COLMAP dense
@@ -92,8 +92,8 @@ def prepare_command(
     workspace: Path = typer.Argument(..., metavar="WORKSPACE",
                                      help="An SfM output folder, a COLMAP workspace (images/ + sparse/), "
                                           "a dense workspace, or an MVSNet folder."),
-    out: Optional[Path] = typer.Argument(None, metavar="[OUT]", help="Output MVSNet folder (default: WORKSPACE/mvsnet)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage when its options changed."),
+    out: Optional[Path] = typer.Argument(None, help="Output MVSNet folder (default: WORKSPACE/mvsnet)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     **values,
 ) -> None:
     """Depth ranges and source views (MVSNet view selection) of a reconstruction, written in MVSNet

@@ -7,7 +7,10 @@ from pathlib import Path
 import typer
 
 from .app import app, console, err_console
+from .options import OVERWRITE_HELP, metavar
 
+KINDS = ("objects", "room", "facade")
+"""mvsrecon.synthetic.scene.KINDS, without its import (tests/test_help.py holds them equal)."""
 MAX_VIEWS = 1000
 MAX_SIDE = 8192
 
@@ -30,8 +33,9 @@ def synthetic(
     seed: int = typer.Option(0, help="Random seed: object placement, textures, camera jitter."),
     views: int = typer.Option(10, help="Number of cameras."),
     size: str = typer.Option("320x240", help="Image size WIDTHxHEIGHT in pixels."),
-    kind: str = typer.Option("objects", help="Scene layout: objects (on a ground plane), room, facade."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo a folder made with other options."),
+    kind: str = typer.Option("objects", metavar=metavar(KINDS),
+                             help="Scene layout: objects (on a ground plane), room, facade."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ) -> None:
     """Render a deterministic textured scene plus its ground truth (depth, normals, mesh, cameras).
 

@@ -6,8 +6,14 @@ from typing import List, Optional
 
 import typer
 
+from mvsrecon.pipeline.options import DEVICES
+
 from .app import app, console, err_console
+from .options import RUN_PANEL, THREADS_HELP, metavar
 from .progress import ProgressView
+
+AMP_MODES = ("bf16", "fp16")
+"""mvsrecon.train.config.AMP_MODES, without importing torch (tests/test_help.py holds them equal)."""
 
 
 def split_specs(specs: list[str]) -> tuple[str | None, list[str]]:
@@ -24,16 +30,18 @@ def split_specs(specs: list[str]) -> tuple[str | None, list[str]]:
 @app.command("train")
 def train_cmd(
     specs: Optional[List[str]] = typer.Argument(
-        None, help="A preset (dtu-mvsformer, dtu-mvsformer-p, blended-mvsformer, synthetic) or a .json/.toml "
+        None, metavar="[PRESET|CONFIG] [KEY=VALUE]...", help="A preset (dtu-mvsformer, dtu-mvsformer-p, blended-mvsformer, synthetic) or a .json/.toml "
                    "config file, then key=value options (e.g. data.root=/data/dtu optim.lr=1e-4). "
                    "With --resume and nothing here, the run's own config (RUN/stage.json) is used."),
     out: Path = typer.Option(..., "--out", help="Run folder: stage.json, log.csv, checkpoints/, model.pth."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from checkpoints/last.pt."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder (same as data.root=...)."),
-    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda or cuda:N."),
-    amp: Optional[str] = typer.Option(None, "--amp", help="bf16 or fp16 autocast (default float32)."),
+    device: str = typer.Option("auto", metavar=metavar(DEVICES), rich_help_panel=RUN_PANEL,
+                               help="auto (cuda when there is one, else cpu), cpu, cuda or cuda:N."),
+    amp: Optional[str] = typer.Option(None, "--amp", metavar=metavar(AMP_MODES),
+                                      help="bf16 or fp16 autocast (default float32)."),
     workers: int = typer.Option(0, help="Data-loading worker processes."),
-    threads: Optional[int] = typer.Option(None, help="CPU threads for torch (default: torch's)."),
+    threads: Optional[int] = typer.Option(None, rich_help_panel=RUN_PANEL, help=THREADS_HELP),
     stop_at_step: Optional[int] = typer.Option(None, "--stop-at-step",
                                                help="End this session after this step (resume later)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),

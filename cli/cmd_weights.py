@@ -9,17 +9,20 @@ from rich.progress import BarColumn, DownloadColumn, Progress, TransferSpeedColu
 from rich.table import Table
 
 from .app import app, console
+from .options import metavar
 
 weights_app = typer.Typer(help="Install and list MVSFormer network weights.", no_args_is_help=True)
 app.add_typer(weights_app, name="weights")
 
 VARIANT_HELP = "Network variant: mvsformer (Twins) or mvsformer-p (frozen DINO)."
+VARIANTS = ("mvsformer", "mvsformer-p")
+"""mvsrecon.model.variants.VARIANTS, without importing torch (tests/test_help.py holds them equal)."""
 
 
 @weights_app.command("import")
 def import_cmd(
     file: Path = typer.Argument(..., help="An official best.pth, its release .zip, or a checkpoint from `mvsrecon train`."),
-    variant: str = typer.Option(..., "--variant", help=VARIANT_HELP),
+    variant: str = typer.Option(..., "--variant", metavar=metavar(VARIANTS), help=VARIANT_HELP),
 ) -> None:
     """Verify a checkpoint against the variant's manifest and install it."""
     from mvsrecon.model.weights import import_weights, list_weights
@@ -50,7 +53,7 @@ def list_cmd() -> None:
 
 @weights_app.command("download")
 def download_cmd(
-    variant: str = typer.Option(..., "--variant", help=VARIANT_HELP),
+    variant: str = typer.Option(..., "--variant", metavar=metavar(VARIANTS), help=VARIANT_HELP),
     url: Optional[str] = typer.Option(None, "--url", help="Download from this URL (http(s):// or file://)."),
 ) -> None:
     """Download the release checkpoint (when the machine is online), verify and install it."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import sys
 import types
 import typing
 from typing import Any, Callable, Optional
@@ -26,7 +27,45 @@ def flag_of(f: dataclasses.Field) -> str:
 
 def panel_of(cls: type) -> str:
     """The help panel of a config's options: ``SfMConfig`` -> "SfM options"."""
-    return cls.__name__.removesuffix("Config").removesuffix("Options") + " options"
+    return CLASS_PANELS.get(cls.__name__, cls.__name__.removesuffix("Config").removesuffix("Options") + " options")
+
+
+RUN_PANEL = "Run options"
+PANELS = {"threads": RUN_PANEL}
+"""The help panel of a concept that several configs share (one panel wherever it appears)."""
+CLASS_PANELS = {"InferOptions": RUN_PANEL}
+"""Panels named otherwise than after their config: how the stages run (device, threads, ...)."""
+OVERWRITE_HELP = ("Replace what was made with other options instead of stopping with an error (what the same "
+                  "options made is reused).")
+"""The help of every command's --overwrite."""
+THREADS_HELP = "CPU threads, at most the CPUs this machine has (default: all of them)."
+"""The help of --threads where no config field gives it (the fields' docstrings say the same)."""
+
+
+def choices_of(cls: type, f: dataclasses.Field) -> tuple[str, ...] | None:
+    """The names a text field takes: ``metadata["choices"]``, or the tuple of strings named after
+    the field in its config's module (``matcher`` -> ``MATCHERS``), so a choice added there shows
+    in ``--help`` without more code; None for free text."""
+    found = f.metadata.get("choices", getattr(sys.modules[cls.__module__], f.name.upper() + "S", None))
+    return tuple(found) if isinstance(found, (tuple, list)) and found and all(isinstance(c, str) for c in found) else None
+
+
+def metavar(choices: tuple[str, ...] | list[str]) -> str:
+    """How ``--help`` shows a choice of names: ``[exhaustive|sequential]``."""
+    return "[" + "|".join(choices) + "]"
+
+
+def metavar_of(cls: type, f: dataclasses.Field, hint: Any) -> str | None:
+    """The type column of a field's option: its choices, or ``LOW HIGH`` for a pair (typer's own
+    ``<FLOAT FLOAT>...`` reads as a repeatable option); None: typer's (INTEGER, TEXT, ...)."""
+    if "metavar" in f.metadata:
+        return f.metadata["metavar"]
+    choices = choices_of(cls, f)
+    if choices:
+        return metavar(choices)
+    if typing.get_origin(hint) is tuple and len(typing.get_args(hint)) == 2:
+        return "LOW HIGH"
+    return None
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -50,18 +89,18 @@ def _cli_type(hint: Any) -> Any:
 def config_parameters(*configs: type, exclude: tuple[str, ...] = ()) -> list[inspect.Parameter]:
     """One keyword parameter with a ``typer.Option`` per field of ``configs`` (the first config's
     field, help and panel where names repeat)."""
-    fields: dict[str, tuple[dataclasses.Field, Any, str, str]] = {}
+    fields: dict[str, tuple[type, dataclasses.Field, Any, str, str]] = {}
     for cls in configs:
         hints, docs = typing.get_type_hints(cls), field_docs(cls)
         for f in dataclasses.fields(cls):
             if f.name not in exclude and f.init:
-                fields.setdefault(f.name, (f, hints[f.name], docs.get(f.name, ""), panel_of(cls)))
+                fields.setdefault(f.name, (cls, f, hints[f.name], docs.get(f.name, ""), panel_of(cls)))
     params = []
-    for name, (f, hint, doc, panel) in fields.items():
+    for name, (cls, f, hint, doc, panel) in fields.items():
         default, flag = _default(f), flag_of(f)
         decls = [f"--{flag}/--no-{flag}"] if hint is bool and default else [f"--{flag}"]
         option = typer.Option(default, *decls, help=doc, show_default=default not in (None, "", ...),
-                              rich_help_panel=panel)
+                              rich_help_panel=PANELS.get(name, panel), metavar=metavar_of(cls, f, hint))
         params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=_cli_type(hint)))
     return params
 

@@ -26,9 +26,9 @@ class FusionConfig:
     checks its pixels against them, scene preparation lists them and lends their sparse points to a
     view observing fewer than --min-points."""
     pix_base: float = 4.0
-    """dynamic: a source agrees at level n when its reprojection error is below n / pix_base px."""
+    """dynamic: a source agrees at level n when its reprojection error is below n / --pix-base px."""
     depth_base: float = 1300.0
-    """dynamic: ... and its relative depth difference is below n / depth_base."""
+    """dynamic: ... and its relative depth difference is below n / --depth-base."""
     max_reproj: float = 1.0
     """static: largest reprojection error (pixels) of an agreeing source."""
     max_depth_diff: float = 0.01
@@ -38,11 +38,11 @@ class FusionConfig:
     "n sources agree at level n" (1: also surface seen by the reference and one source, whose round
     trip is within level 1; 2: Yan et al.); static: sources within its thresholds (DTU setting: 2)."""
     voxel: float | None = None
-    """Merge the points inside each voxel of this size (world units); None = no merging."""
+    """Merge the points inside each voxel of this size (world units); leave it out for no merging."""
     max_spread: float = 0.05
     """Relative spread of inverse depth within which the four source pixels around a read position
     count as one surface (read bilinearly); beyond it only those that agree with the nearest pixel
-    are read (depth edges, outliers; see ``geometry.consistency.sample_depth``)."""
+    are read (depth edges, outliers)."""
     mark_fused: bool = True
     """Mark the source pixels that a point was fused from, so they are not emitted again."""
     mark_radius: float = 1.0
@@ -51,7 +51,7 @@ class FusionConfig:
     depth was interpolated from (a surface sample is emitted about once); 0.5: the nearest only
     (a denser cloud where views see the surface at different scales)."""
     average: bool = True
-    """Place a point at the mean of the reference's and the agreeing sources' 3D points (False:
+    """Place a point at the mean of the reference's and the agreeing sources' 3D points (--no-average:
     at the reference pixel's own point; colour, normal and confidence are averaged either way)."""
 
     def validate(self) -> None:

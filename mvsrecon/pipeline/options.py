@@ -18,6 +18,8 @@ from ..utils import limits
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 EXECUTORS = ("local", "ray")
 DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
+DEVICES = ("auto", "cpu", "cuda", "cuda:N")
+"""The forms ``--device`` takes (N: a GPU's index)."""
 RAY_MAX_THREADS = 1024
 """Most CPUs one Ray worker may ask for (the cluster's nodes, not this machine, bound it)."""
 
@@ -39,7 +41,7 @@ class InferOptions:
     device: str = "auto"
     """auto (cuda when there is one, else cpu), cpu, cuda or cuda:N."""
     threads: int | None = None
-    """CPU threads (at least 1; default: all cores)."""
+    """CPU threads, at most the CPUs this machine has (default: all of them)."""
     shard: str | None = None
     """i/n: process every n-th view starting at i, 0 <= i < n (n jobs sharing one output folder)."""
     weights: str | None = None

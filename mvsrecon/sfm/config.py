@@ -25,7 +25,7 @@ class SfMConfig:
     single_camera: bool = False
     """All photos come from one camera with fixed zoom: share one set of intrinsics."""
     camera_params: str = ""
-    """Known intrinsics as COLMAP's comma-separated parameter list of ``camera_model``
+    """Known intrinsics as COLMAP's comma-separated parameter list of --camera-model
     (e.g. "f,cx,cy,k" for SIMPLE_RADIAL); empty = estimate them (EXIF focal length as prior)."""
     max_image_size: int = 3200
     """SIFT runs on images downscaled to this longer side (COLMAP's default); -1 = full size."""
@@ -45,7 +45,7 @@ class SfMConfig:
     seed: int = 0
     """Random seed of RANSAC and mapping, for repeatable models."""
     threads: int | None = None
-    """CPU threads (at least 1; default: all cores). Not part of the config hash."""
+    """CPU threads, at most the CPUs this machine has (default: all of them)."""
     deterministic: bool = True
     """Map on one thread, so the same photos and options give the same model, byte for byte, run
     after run (feature extraction, matching and undistortion use every thread either way); off:
