@@ -9,37 +9,23 @@ the current one runs, and a slow view never idles the others) and gets back the 
 A worker that dies mid-view (its process or its node lost) is replaced and the view given to the
 next free worker, up to ``retries`` times; then the view fails with a message naming it, and the
 other views go on (a rerun retries it). Ctrl-C or any error kills the actors, and disconnects from
-Ray only when this executor connected. Ray is imported here only: it is an optional dependency
-(``pip install 'mvsrecon[ray]'``).
+Ray only when this executor connected. Joining the cluster and importing the optional Ray
+(``pip install 'mvsrecon[ray]'``) is :mod:`mvsrecon.utils.ray_cluster`'s, shared with SfM.
 """
 from __future__ import annotations
 
 import collections
-import logging
 import os
-import socket
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from ..errors import DependencyError, EstimationError, InputError, MvsreconError
+from ..errors import EstimationError, InputError, MvsreconError
+from ..utils.ray_cluster import check_reachable, import_ray, joined
 from .base import DepthEstimator, DepthResult, ViewData
 from .stage import ImageCache, ViewOutcome, ViewTask
-
-INSTALL = "pip install 'mvsrecon[ray]'"
-UNREACHABLE = ("start the cluster (`ray start --head` on the head), check --ray-address HEAD:PORT and, where the "
-               "cluster uses token authentication, that ~/.ray/auth_token here holds its token")
-
-
-def import_ray() -> Any:
-    """The ``ray`` module, or a DependencyError with the command that installs it."""
-    try:
-        import ray
-    except ImportError as e:
-        raise DependencyError(f"--executor ray needs Ray, which is not installed ({e})", fix=INSTALL) from e
-    return ray
 
 
 @dataclass(frozen=True)
@@ -98,17 +84,6 @@ class Worker:
         return result, None, time.perf_counter() - t0
 
 
-def _check_reachable(address: str | None) -> None:
-    """An InputError when nothing listens at a HOST:PORT ``address`` (``ray.init`` would retry for minutes)."""
-    host, _, port = (address or "").rpartition(":")
-    if "://" in (address or "") or not host or not port.isdigit():
-        return  # ray.init's own forms (none, auto, ray://...) are its to check
-    try:
-        socket.create_connection((host, int(port)), timeout=10).close()
-    except OSError as e:
-        raise InputError(f"nothing answers at the Ray address {address} ({e})", fix=UNREACHABLE) from None
-
-
 def _writable(result: DepthResult) -> DepthResult:
     """``result`` with its arrays copied out of the object store (Ray hands them back read-only)."""
     return replace(result, depth=np.array(result.depth), confidence=np.array(result.confidence),
@@ -125,30 +100,21 @@ class RayExecutor:
         import_ray()  # the missing dependency is reported before any work
         if spec.threads < 1:
             raise InputError(f"--threads must be at least 1 (got {spec.threads})")
-        _check_reachable(address)
+        check_reachable(address)
         self.spec, self.address = spec, address
         self.retries, self.in_flight, self.start_timeout = retries, max(1, in_flight), start_timeout
 
     def run(self, estimator: DepthEstimator, tasks: Sequence[ViewTask], images: ImageCache) -> Iterator[ViewOutcome]:
         if not tasks:
             return
-        ray = import_ray()
-        connected = not ray.is_initialized()
-        if connected:
+        with joined(self.address) as ray:
+            run = None
             try:
-                ray.init(address=self.address, logging_level=logging.WARNING, log_to_driver=False)
-            except ConnectionError as e:  # also a missing or wrong auth token
-                raise InputError(f"cannot reach the Ray cluster at {self.address or 'this machine'}: {e}",
-                                 fix=UNREACHABLE) from e
-        run = None
-        try:
-            run = _Run(ray, self, estimator.settings(), tasks, images)
-            yield from run.outcomes()
-        finally:
-            if run is not None:
-                run.stop()
-            if connected:
-                ray.shutdown()
+                run = _Run(ray, self, estimator.settings(), tasks, images)
+                yield from run.outcomes()
+            finally:
+                if run is not None:
+                    run.stop()
 
 
 class _Run:

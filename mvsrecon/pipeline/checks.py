@@ -13,6 +13,7 @@ from ..errors import InputError, WeightsError
 from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
+from ..utils.ray_cluster import check_cluster
 from .options import InferOptions, RunConfig, check_device, check_threads
 
 UNTIL = ("sfm", "infer", "fuse")
@@ -84,6 +85,7 @@ def check_sfm(conf: SfMConfig, images: str | Path, out: str | Path, prepare: Pre
     check_output_folder(out)
     check_images_folder(images, out)
     conf.validate()
+    check_cluster(conf.executor, conf.ray_address)
     if prepare is not None:
         prepare.validate()
 

@@ -18,8 +18,9 @@ from ..scene.prepare import PrepareConfig
 from ..scene.stage import STAGE as PREPARE, PrepareSummary, stage_config as prepare_stage_config
 from ..stage import Progress, Steps, check_stage, emit, write_marker
 from ..utils.lock import folder_lock
+from ..utils.ray_cluster import check_executor
 from .checks import check_infer
-from .options import InferOptions, check_executor, parse_shard
+from .options import InferOptions, parse_shard
 
 
 def needs_preparation(scene: Scene) -> bool:

@@ -13,9 +13,9 @@ from ..errors import InputError
 from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
+from ..utils.ray_cluster import check_executor
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-EXECUTORS = ("local", "ray")
 DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
 
 
@@ -45,8 +45,9 @@ class InferOptions:
     """MVSFormer's arithmetic: auto (fp32 on the CPU, fp16 on CUDA), fp32, bf16 or fp16 (autocast;
     depth error against fp32 in bench/README.md)."""
     executor: str = "local"
-    """local or ray: where the depth stage's views run (ray: on the workers of a Ray cluster, each on
-    --threads CPUs (default 1) or one GPU with --device cuda)."""
+    """local or ray: where the work runs (ray: on the workers of a Ray cluster; SfM sends them its
+    feature extraction and matching, one CPU per photo or pair batch, the depth stage its views, each
+    on --threads CPUs (default 1) or one GPU with --device cuda)."""
     ray_address: str | None = None
     """HEAD:PORT of the Ray cluster for --executor ray (default: join the local one or start one, as
     ray.init() does)."""
@@ -77,14 +78,6 @@ def check_device(name: str | None) -> None:
     from ..utils.device import resolve_device
 
     resolve_device(name)
-
-
-def check_executor(executor: str, ray_address: str | None) -> None:
-    """InputError naming --executor for a name other than local or ray, or --ray-address without ray."""
-    if executor not in EXECUTORS:
-        raise InputError(f"unknown --executor {executor!r}", fix="use --executor local or --executor ray")
-    if executor == "local" and ray_address:
-        raise InputError("--ray-address is for --executor ray", fix="add --executor ray, or drop --ray-address")
 
 
 def check_threads(threads: int | None) -> None:

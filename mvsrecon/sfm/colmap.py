@@ -1,4 +1,5 @@
-"""Driving pycolmap: the only module that calls pycolmap's SfM.
+"""Driving pycolmap: the only module that calls pycolmap's SfM (with :mod:`mvsrecon.sfm.cluster`,
+which runs the same extraction and matching calls on the workers of a Ray cluster).
 
 The steps, in the order :func:`colmap_steps` runs them:
 
@@ -9,7 +10,8 @@ The steps, in the order :func:`colmap_steps` runs them:
    whose EXIF names the same camera, focal length and size share one camera, others get one
    camera each (COLMAP's AUTO mode) unless ``single_camera``.
 2. :func:`match_features` - exhaustive or sequential matching plus geometric verification
-   (pairs already matched in the database are skipped too).
+   (pairs already matched in the database are skipped too). With ``--executor ray`` both steps
+   run on the cluster and give the same database (:mod:`mvsrecon.sfm.cluster`).
 3. :func:`build_model` - incremental or global mapping; the model that registers the most
    images is kept. When some images fail to register, incremental mapping is retried once with
    relaxed registration thresholds and the better model is kept.
@@ -30,6 +32,7 @@ from typing import Any, Callable, Iterator
 
 from ..errors import InputError, SfMError
 from ..utils.lazy import import_pycolmap
+from ..utils.ray_cluster import joined
 from .config import SfMConfig
 from .intake import ImageSet, name_list
 
@@ -67,7 +70,7 @@ IMPORT_TMP = ".database.import.db"
 """Where :func:`import_images` builds a new database before renaming it to ``database.db``."""
 
 
-def _reader_options(conf: SfMConfig) -> Any:
+def reader_options(conf: SfMConfig) -> Any:
     pycolmap = import_pycolmap()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = conf.camera_model
@@ -76,7 +79,7 @@ def _reader_options(conf: SfMConfig) -> Any:
     return reader
 
 
-def _camera_mode(conf: SfMConfig) -> Any:
+def camera_mode(conf: SfMConfig) -> Any:
     pycolmap = import_pycolmap()
     return pycolmap.CameraMode.SINGLE if conf.single_camera else pycolmap.CameraMode.AUTO
 
@@ -124,8 +127,8 @@ def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> No
     for path in (tmp, tmp.with_name(tmp.name + "-journal"), database, database.with_name(database.name + "-journal")):
         path.unlink(missing_ok=True)
     pycolmap.Database.open(str(tmp)).close()
-    pycolmap.import_images(tmp, images.folder, camera_mode=_camera_mode(conf), image_names=list(images.names),
-                           options=_reader_options(conf))
+    pycolmap.import_images(tmp, images.folder, camera_mode=camera_mode(conf), image_names=list(images.names),
+                           options=reader_options(conf))
     missing = sorted(set(images.names) - set(imported_names(tmp)))
     if missing:
         raise SfMError(f"COLMAP could not read {len(missing)} photo(s): {name_list(missing)}",
@@ -133,30 +136,59 @@ def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> No
     tmp.rename(database)
 
 
-def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) -> None:
-    """SIFT features of every image of ``images`` into ``database`` (:func:`import_images` first).
-
-    Resumes a partial database: images whose features are there are skipped (COLMAP's own
-    check; it writes each image's keypoints and descriptors in one transaction).
-    """
-    pycolmap = import_pycolmap()
-    import_images(database, images, conf)
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = conf.pycolmap_threads
+def extraction_options(conf: SfMConfig, threads: int | None = None) -> Any:
+    """COLMAP's extraction options of ``conf`` (on ``threads``, default ``conf``'s)."""
+    extraction = import_pycolmap().FeatureExtractionOptions()
+    extraction.num_threads = conf.pycolmap_threads if threads is None else threads
     extraction.max_image_size = conf.max_image_size
     extraction.sift.max_num_features = conf.max_num_features
+    return extraction
+
+
+def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) -> dict:
+    """SIFT features of every image of ``images`` into ``database`` (:func:`import_images` first),
+    here or, with ``--executor ray``, on the Ray cluster (:mod:`mvsrecon.sfm.cluster`).
+
+    Resumes a partial database: images whose features are there are skipped (COLMAP's own
+    check; it writes each image's keypoints and descriptors in one transaction). Returns
+    {"extracted": photos extracted by this call} (and "workers" on Ray).
+    """
+    from .cluster import extract_on_cluster, without_features
+
+    pycolmap = import_pycolmap()
+    import_images(database, images, conf)
+    if conf.executor == "ray":
+        return extract_on_cluster(database, images, conf)
+    todo = without_features(database, images.names)
     pycolmap.extract_features(Path(database), images.folder, image_names=list(images.names),
-                              camera_mode=_camera_mode(conf), reader_options=_reader_options(conf),
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
+                              camera_mode=camera_mode(conf), reader_options=reader_options(conf),
+                              extraction_options=extraction_options(conf), device=pycolmap.Device.cpu)
+    return {"extracted": len(todo)}
 
 
-def match_features(database: str | Path, conf: SfMConfig) -> None:
-    """Match the database's images (exhaustive or sequential) and verify the pairs geometrically."""
+def matching_options(conf: SfMConfig, threads: int | None = None) -> tuple[Any, Any]:
+    """COLMAP's matching and verification options of ``conf`` (on ``threads``, default ``conf``'s)."""
     pycolmap = import_pycolmap()
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = conf.pycolmap_threads
+    matching.num_threads = conf.pycolmap_threads if threads is None else threads
     verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = conf.seed
+    verification.ransac.random_seed = conf.seed  # reseeded at every estimation: per pair, not per thread
+    return matching, verification
+
+
+def match_features(database: str | Path, conf: SfMConfig) -> dict:
+    """Match the database's images (exhaustive or sequential) and verify the pairs geometrically,
+    here or, with ``--executor ray``, on the Ray cluster (:mod:`mvsrecon.sfm.cluster`). Pairs
+    already matched are skipped. Returns {"matched_pairs": pairs matched by this call} (and
+    "workers" on Ray)."""
+    from .cluster import generator_pairs, match_on_cluster, unmatched
+
+    pycolmap = import_pycolmap()
+    pairs = generator_pairs(database, conf, Path(database).parent)
+    if conf.executor == "ray":
+        return match_on_cluster(database, conf, pairs)
+    todo = unmatched(database, pairs)
+    matching, verification = matching_options(conf)
     if conf.matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = conf.sequential_overlap
@@ -166,6 +198,7 @@ def match_features(database: str | Path, conf: SfMConfig) -> None:
     else:
         pycolmap.match_exhaustive(Path(database), matching_options=matching,
                                   verification_options=verification, device=pycolmap.Device.cpu)
+    return {"matched_pairs": len(todo)}
 
 
 @dataclass
@@ -347,14 +380,20 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
     out = Path(out)
     database = out / "database.db"
     with colmap_log(out / "logs"):
-        emit("extracting features", "begin")
-        extract_features(database, images, conf)
-        emit("extracting features", "end")
-        features = read_database_report(database).num_features
+        # one connection to the cluster for both steps (each joins it only when not joined)
+        with joined(conf.ray_address) if conf.executor == "ray" else contextlib.nullcontext():
+            emit("extracting features", "begin")
+            extracted = extract_features(database, images, conf)
+            emit("extracting features", "end")
+            features = read_database_report(database).num_features
 
-        emit("matching", "begin")
-        match_features(database, conf)
-        emit("matching", "end")
+            emit("matching", "begin")
+            matched = match_features(database, conf)
+            emit("matching", "end")
+        workers: dict[str, dict] = {}
+        for done in (extracted, matched):
+            for worker, counts in done.pop("workers", {}).items():
+                workers.setdefault(worker, {}).update(counts)
 
         mapping_step = f"mapping ({conf.mapper})"
         emit(mapping_step, "begin")
@@ -374,7 +413,7 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
             "mapping_attempts": mapping.attempts, "models": mapping.num_models,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
                          "colmap_build": str(pycolmap.COLMAP_build)},
-            "features": features, "num_cameras": report.num_cameras}
+            "features": features, "num_cameras": report.num_cameras, **extracted, **matched, "workers": workers}
 
 
 def undistort_job(sparse_dir: str | Path, image_dir: str | Path, out_dir: str | Path, *,

@@ -7,6 +7,7 @@ from ..config import to_dict
 from ..errors import InputError
 from ..stage import option_name
 from ..utils.lazy import import_pycolmap
+from ..utils.ray_cluster import check_executor
 
 MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
@@ -14,8 +15,8 @@ MAPPERS = ("incremental", "global")
 
 @dataclass
 class SfMConfig:
-    """Options of the SfM stage. All but ``threads`` and ``deterministic`` (how it runs, not
-    what it makes) are hashed into ``stage.json``."""
+    """Options of the SfM stage. All but ``threads``, ``deterministic``, ``executor`` and
+    ``ray_address`` (how it runs, not what it makes) are hashed into ``stage.json``."""
 
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model fitted to each camera (SIMPLE_RADIAL, RADIAL, OPENCV, PINHOLE, ...)."""
@@ -48,6 +49,13 @@ class SfMConfig:
     after run (feature extraction, matching and undistortion use every thread either way); off:
     mapping uses every thread, faster on large scenes, but the model and cloud change slightly
     from run to run."""
+    executor: str = "local"
+    """local or ray: where the work runs (ray: on the workers of a Ray cluster; SfM sends them its
+    feature extraction and matching, one CPU per photo or pair batch, the depth stage its views, each
+    on --threads CPUs (default 1) or one GPU with --device cuda)."""
+    ray_address: str | None = None
+    """HEAD:PORT of the Ray cluster for --executor ray (default: join the local one or start one, as
+    ray.init() does)."""
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for option values that cannot work."""
@@ -78,6 +86,7 @@ class SfMConfig:
             value = getattr(self, name)
             if value != -1 and value < 64:
                 raise InputError(f"{option_name(name)} must be -1 (full size) or at least 64, got {value}")
+        check_executor(self.executor, self.ray_address)
         if self.threads is not None and self.threads < 1:
             raise InputError(f"--threads must be at least 1, got {self.threads}",
                              fix="leave --threads out to use all cores")
@@ -94,6 +103,11 @@ class SfMConfig:
         return 1 if self.deterministic else self.pycolmap_threads
 
 
+RUN_OPTIONS = ("threads", "deterministic", "executor", "ray_address")
+"""How the stage runs, not what it makes: left out of its config hash (a run resumes on a cluster
+what a local run began, and the other way round)."""
+
+
 def hashed_config(conf: SfMConfig) -> dict:
-    """The part of ``conf`` that identifies the stage's outputs: all but ``threads`` and ``deterministic``."""
-    return {k: v for k, v in to_dict(conf).items() if k not in ("threads", "deterministic")}
+    """The part of ``conf`` that identifies the stage's outputs: all but :data:`RUN_OPTIONS`."""
+    return {k: v for k, v in to_dict(conf).items() if k not in RUN_OPTIONS}

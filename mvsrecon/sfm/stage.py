@@ -22,6 +22,7 @@ from ..errors import SfMError, StageConfigError
 from ..io.images import is_image_file
 from ..stage import Progress, check_stage, emit, write_marker
 from ..utils.isolated import run_isolated
+from ..utils.ray_cluster import check_cluster
 from ..stage import Steps
 from .colmap import IMPORT_TMP, colmap_steps
 from .config import SfMConfig, hashed_config
@@ -58,6 +59,12 @@ class SfMSummary:
     mapping_attempts: list[dict] = field(default_factory=list)
     models: int = 0
     """Models the mapper produced (disconnected groups of photos give several); the largest is kept."""
+    extracted: int = 0
+    """Photos whose features this run extracted (the others' were in the database already)."""
+    matched_pairs: int = 0
+    """Image pairs this run matched and verified (the others were in the database already)."""
+    workers: dict[str, dict] = field(default_factory=dict)
+    """--executor ray: what each Ray worker (node ip:pid) did: {"photos": n, "pairs": m}."""
     times: list[tuple[str, float]] = field(default_factory=list)
     """(step, seconds) of every step, in order."""
     warnings: list[str] = field(default_factory=list)
@@ -84,6 +91,7 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
     ``overwrite``), InputError for unusable photo folders, SfMError when no model results.
     """
     conf.validate()
+    check_cluster(conf.executor, conf.ray_address)
     images, out = Path(images), Path(out)
     stage_conf = {**hashed_config(conf), "input_images": images_fingerprint(images)}  # InputError: no photos
     state = check_stage(out, STAGE, stage_conf, overwrite=overwrite)
