@@ -2,21 +2,16 @@
 started worker node, one CPU each): outputs byte-equal to a local run's, with and without a worker
 SIGKILLed mid-view; and the errors of a missing Ray or a wrong option.
 
-The cluster is started with ``ray start --block`` in process groups of its own and stopped by
-killing those groups, not with ``ray stop``, which stops every Ray process on the machine.
-Plane sweep on the CPU with one thread is deterministic, so the maps compare byte for byte.
+The cluster is :func:`ray_cluster.loopback_cluster`'s. Plane sweep on the CPU with one thread is
+deterministic, so the maps compare byte for byte.
 """
 from __future__ import annotations
 
 import importlib.util
 import os
-import secrets
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +24,7 @@ from mvsrecon.pipeline.options import InferOptions
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.stage import read_marker
 from mvsrecon.synthetic import SyntheticConfig, run_synthetic
+from ray_cluster import loopback_cluster, worker_processes
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
 
@@ -63,53 +59,9 @@ def scene_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """The address of a Ray cluster (head + one worker node, 1 CPU each), the environment that
-    reaches it (its auth token; also set in this process for in-process drivers) and the process
-    group of each node."""
-    import ray
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    address = f"127.0.0.1:{port}"
-    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(16), "RAY_USAGE_STATS_ENABLED": "0",
-           "PYTHONUNBUFFERED": "1"}
-    root = Path(tempfile.mkdtemp(prefix="ray"))  # short: Ray's socket paths live under it
-    ray_cli = [sys.executable, "-c", "from ray.scripts.scripts import main; main()", "start", "--block",
-               "--num-cpus", "1", "--object-store-memory", str(100 << 20)]
-    nodes = []
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("RAY_AUTH_TOKEN", env["RAY_AUTH_TOKEN"])
-        try:
-            for name, args in (("head", ["--head", "--port", str(port), "--include-dashboard=false"]),
-                               ("worker", ["--address", address])):
-                (root / name).mkdir()
-                nodes.append(subprocess.Popen([*ray_cli, *args, "--temp-dir", str(root / name / "tmp")],
-                                              cwd=root / name, env=env, start_new_session=True,
-                                              stdout=open(root / f"{name}.log", "w"), stderr=subprocess.STDOUT))
-            deadline = time.time() + 90
-            while True:
-                try:
-                    ray.init(address=address, logging_level="WARNING", log_to_driver=False)
-                    break
-                except (ConnectionError, RuntimeError):
-                    assert time.time() < deadline, (root / "head.log").read_text()[-3000:]
-                    time.sleep(1)
-            try:
-                while sum(n["Alive"] for n in ray.nodes()) < 2:
-                    assert time.time() < deadline, (root / "worker.log").read_text()[-3000:]
-                    time.sleep(0.5)
-            finally:
-                ray.shutdown()
-            yield address, env, [p.pid for p in nodes]
-        finally:
-            for proc in reversed(nodes):  # the worker node first, then the head
-                try:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                proc.wait()
-            shutil.rmtree(root, ignore_errors=True)
+    """The loopback two-node cluster of :func:`ray_cluster.loopback_cluster`."""
+    with loopback_cluster() as found:
+        yield found
 
 
 @pytest.fixture(scope="module")
@@ -160,17 +112,8 @@ def test_a_worker_killed_mid_view_costs_nothing(scene_dir, local_run, cluster, t
 
 
 def depth_workers(groups: list[int]) -> list[int]:
-    """PIDs of the depth-worker actors (processes titled ``ray::Worker``) of the nodes whose ``ray
-    start`` leads the process ``groups``: children of those nodes' raylets."""
-    procs = {}
-    for d in Path("/proc").iterdir():
-        try:
-            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            procs[int(d.name)] = (int(stat[1]), int(stat[2]), (d / "cmdline").read_bytes())
-        except (ValueError, OSError):
-            continue
-    node_procs = {pid for pid, (_, pgid, _) in procs.items() if pgid in groups}
-    return [pid for pid, (ppid, _, cmd) in procs.items() if ppid in node_procs and cmd.startswith(b"ray::Worker")]
+    """PIDs of the depth-worker actors (processes titled ``ray::Worker``) of the cluster's nodes."""
+    return worker_processes(groups, b"ray::Worker")
 
 
 @needs_ray
