@@ -89,17 +89,17 @@ def cluster():
         yield found
 
 
-def sfm_cli(photos, out, address, env, **popen):
-    cmd = [sys.executable, "-m", "cli.main", "sfm", str(photos), str(out), "--no-prepare", "--executor", "ray",
+def sfm_cli(photos, out, address, env, command=("sfm", "--no-prepare")):
+    cmd = [sys.executable, "-m", "cli.main", command[0], str(photos), str(out), *command[1:], "--executor", "ray",
            "--ray-address", address]
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 @needs_ray
 def test_sfm_on_the_cluster_equals_a_local_run(photos, local_run, cluster, tmp_path):
     address, env, _ = cluster
     out = tmp_path / "elsewhere" / "out"  # a folder no node is told about: only the driver writes it
-    proc = sfm_cli(photos, out, address, env)
+    proc = sfm_cli(photos, out, address, env, command=("run", "--until", "sfm"))  # run's flags reach SfM
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stdout[-3000:] + stderr[-3000:]
     assert_same_sfm(local_run, out)
@@ -108,8 +108,7 @@ def test_sfm_on_the_cluster_equals_a_local_run(photos, local_run, cluster, tmp_p
     workers = summary["workers"]
     assert sum(w.get("photos", 0) for w in workers.values()) == VIEWS
     assert sum(w.get("pairs", 0) for w in workers.values()) == PAIRS
-    assert len(workers) >= 2 and all(f"Ray worker {w}" in stdout for w in workers)
-    assert f"features of {VIEWS} photos, matches of {PAIRS} pairs" in stdout
+    assert len(workers) >= 2  # one task per CPU: a node's CPU each
 
 
 def features_in(database: Path) -> int:
@@ -184,6 +183,8 @@ def test_a_driver_killed_mid_extraction_resumes_without_extracting_again(photos,
     summary = read_marker(out)["summary"]
     assert summary["extracted"] == VIEWS - done  # the photos in the database were not sent again
     assert sum(w.get("photos", 0) for w in summary["workers"].values()) == VIEWS - done
+    assert f"features of {VIEWS - done} photos, matches of {PAIRS} pairs" in stdout
+    assert all(f"Ray worker {w}" in stdout for w in summary["workers"])
     assert_same_sfm(local_run, out)
 
 
