@@ -31,6 +31,7 @@ local run under a competing CPU load to the same database.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import sqlite3
 import tempfile
@@ -241,7 +242,11 @@ class _Driver:
 
     def __init__(self, ray: Any):
         self.ray = ray
-        self.in_flight = max(1, int(ray.cluster_resources().get("CPU", 1)) * IN_FLIGHT_PER_CPU)
+        resources = ray.cluster_resources()
+        if resources.get("CPU", 0) < 1:
+            raise InputError(f"the Ray cluster has no CPU for SfM's tasks (cluster resources: {resources})",
+                             fix="add nodes with `ray start --address HEAD:PORT`")
+        self.in_flight = int(resources["CPU"]) * IN_FLIGHT_PER_CPU
         self.pycolmap = import_pycolmap().__version__
         self.workers: dict[str, collections.Counter] = {}
 
@@ -317,13 +322,12 @@ def extract_on_cluster(database: str | Path, images: ImageSet, conf: SfMConfig) 
 
         con = _connect(database)
         try:
-            for name, result in driver.results(map(job, todo), "photos"):
-                if not result["rows"]["keypoints"][1]:
-                    raise SfMError(f"COLMAP on a Ray worker could not read photo {name}", images.folder / name,
-                                   "remove the photo or convert it to JPEG or PNG")
-                con.execute("BEGIN")
-                insert_rows(con, result["rows"], replace=False)  # COLMAP keeps a photo's existing rows
-                con.execute("COMMIT")
+            with contextlib.closing(driver.results(map(job, todo), "photos")) as results:
+                for _, result in results:
+                    # no rows: COLMAP could not use the photo (it logs why); locally it is skipped too
+                    con.execute("BEGIN")
+                    insert_rows(con, result["rows"], replace=False)  # COLMAP keeps a photo's existing rows
+                    con.execute("COMMIT")
         finally:
             con.close()
     return {"extracted": len(todo), "workers": {w: dict(c) for w, c in driver.workers.items()}}
@@ -355,17 +359,18 @@ def match_on_cluster(database: str | Path, conf: SfMConfig, pairs: Sequence[tupl
             return batch, lambda: task.remote(base, batch, conf, *map(features, names))
 
         try:
-            for batch, result in driver.results(map(job, batches), "pairs"):
-                pair_ids = [(_pair_id(ids[a], ids[b]),) for a, b in batch]
-                con.execute("BEGIN")
-                for table in MATCH_TABLES:  # as COLMAP: a pair with only one of the two is matched anew
-                    con.executemany(f"DELETE FROM {table} WHERE pair_id = ?", pair_ids)
-                insert_rows(con, result["rows"], replace=True)
-                con.execute("COMMIT")
-                for name in {n for pair in batch for n in pair}:
-                    uses[name] -= 1
-                    if uses[name] == 0:
-                        refs.pop(name, None)  # the object store frees the rows once no ref holds them
+            with contextlib.closing(driver.results(map(job, batches), "pairs")) as results:
+                for batch, result in results:
+                    pair_ids = [(_pair_id(ids[a], ids[b]),) for a, b in batch]
+                    con.execute("BEGIN")
+                    for table in MATCH_TABLES:  # as COLMAP: a pair with only one of the two is matched anew
+                        con.executemany(f"DELETE FROM {table} WHERE pair_id = ?", pair_ids)
+                    insert_rows(con, result["rows"], replace=True)
+                    con.execute("COMMIT")
+                    for name in {n for pair in batch for n in pair}:
+                        uses[name] -= 1
+                        if uses[name] == 0:
+                            refs.pop(name, None)  # the object store frees the rows once no ref holds them
         finally:
             con.close()
     return {"matched_pairs": len(todo), "workers": {w: dict(c) for w, c in driver.workers.items()}}
