@@ -4,8 +4,10 @@ A Ray head is started once on this machine (``ray start --head --num-cpus N``, o
 runs); each run is a fresh ``run_sfm`` into a new folder, the local one with ``--threads N``, the
 Ray one with one task per CPU of the cluster (one pycolmap thread each), taking turns for
 ``--repeat`` rounds. The seconds are the stage's own "extracting features" and "matching" steps
-(for Ray they include joining the cluster once and the driver's writes). Each Ray run's database
-rows (features, matches, two-view geometries) are compared with the first local run's.
+(for Ray with the driver's writes) and the whole ``run_sfm`` (for Ray with joining the cluster,
+which the SfM child does once for both steps, and with mapping and undistortion, which run on the
+driver either way). Each run's database rows (features, matches, two-view geometries) are
+compared with the first local run's.
 
     python bench/sfm_ray.py                          # 16 views, 640x480, 2 CPUs, 2 rounds
     python bench/sfm_ray.py --views 24 --cpus 2 --repeat 3 --json sfm_ray.json
@@ -92,12 +94,14 @@ def main() -> None:
                     conf = SfMConfig(threads=args.cpus) if mode == "local" else \
                         SfMConfig(threads=args.cpus, executor="ray", ray_address=address)
                     load = os.getloadavg()[0]
+                    t0 = time.perf_counter()
                     s = run_sfm(conf, photos, out)
+                    wall = time.perf_counter() - t0
                     times = dict(s.times)
                     db = database_rows(out / "database.db")
                     ref = ref or db
                     row = {"mode": mode, "round": r, "load": load, "extract_s": times["extracting features"],
-                           "match_s": times["matching"], "pairs": s.matched_pairs, "registered": s.registered,
+                           "match_s": times["matching"], "sfm_s": wall, "pairs": s.matched_pairs, "registered": s.registered,
                            "same_database": db == ref, "workers": len(s.workers)}
                     rows.append(row)
                     print(json.dumps(row), flush=True)
@@ -110,8 +114,8 @@ def main() -> None:
 
     print(f"\n{args.views} views of {args.size}, {args.views * (args.views - 1) // 2} pairs (exhaustive), "
           f"{args.cpus} CPUs; median of {args.repeat} (each run)\n")
-    print("| executor | extraction s | matching s | extraction + matching s | same database as local |")
-    print("|---|---|---|---|---|")
+    print("| executor | extraction s | matching s | extraction + matching s | whole SfM s | same database as local |")
+    print("|---|---|---|---|---|---|")
     for mode in ("local", "ray"):
         mine = [r for r in rows if r["mode"] == mode]
         ex, ma = [r["extract_s"] for r in mine], [r["match_s"] for r in mine]
@@ -121,7 +125,8 @@ def main() -> None:
             return f"{statistics.median(v):.2f} ({' '.join(f'{x:.2f}' for x in v)})"
 
         label = f"local, --threads {args.cpus}" if mode == "local" else f"ray, {args.cpus} CPUs (1 node)"
-        print(f"| {label} | {fmt(ex)} | {fmt(ma)} | {fmt(both)} | {all(r['same_database'] for r in mine)} |")
+        print(f"| {label} | {fmt(ex)} | {fmt(ma)} | {fmt(both)} | {fmt([r['sfm_s'] for r in mine])} "
+              f"| {all(r['same_database'] for r in mine)} |")
     print("\n" + machine_line())
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

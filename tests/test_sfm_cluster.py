@@ -215,3 +215,17 @@ class socket_free_port:
 
     def __exit__(self, *_) -> None:
         self.sock.close()
+
+
+@needs_ray
+@pytest.mark.parametrize("command", ["sfm", "run"])
+def test_an_unreachable_cluster_is_refused_before_sfm_starts(photos, tmp_path, capsys, command):
+    import ray  # noqa: F401 - imported before the clock starts, as a rerun finds it
+
+    from test_validation import in_process
+
+    with socket_free_port() as port:
+        code, err, seconds = in_process(capsys, command, photos, tmp_path / "out", "--executor", "ray",
+                                        "--ray-address", f"127.0.0.1:{port}")
+    assert code == 2 and "nothing answers at the Ray address" in err and seconds < 1.0, (code, err, seconds)
+    assert not (tmp_path / "out").exists()

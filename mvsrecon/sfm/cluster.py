@@ -8,8 +8,8 @@ matches, so image and camera ids are the driver's) plus what the task needs.
   writes them into a temporary folder and runs ``pycolmap.extract_features`` on that one photo
   with the local run's options (one thread), and returns the rows COLMAP wrote (keypoints,
   descriptors);
-* matching, one task per batch of up to :data:`PAIRS_PER_BATCH` pairs: the driver puts each
-  photo's feature rows into the object store once, a task gets those of its batch's photos, runs
+* matching, one task per batch of pairs between two blocks of :data:`BLOCK` photos: the driver puts
+  each photo's feature rows into the object store once, a task gets those of its batch's photos, runs
   ``pycolmap.match_image_pairs`` on the batch's pairs with the local run's matching and
   verification options (one thread, the same RANSAC seed) and returns the rows of the matches
   and two-view geometries.
@@ -22,10 +22,10 @@ them locally. A task whose worker dies (its process or node) is run again by Ray
 :data:`TASK_RETRIES` times: a worker killed mid-photo costs that photo.
 
 Why per-pair results do not depend on where or in which order pairs run: COLMAP reseeds its
-RANSAC at every estimation with ``random_seed`` (``optim/ransac.h``, ``loransac.h``: since
-COLMAP 3.12, per estimation call, and with the verification's RANSAC on one thread, not per
-thread), its CPU SIFT matcher builds each photo's descriptor index single-threaded with a fixed
-k-means seed, and extraction works on one photo at a time. ``tests/test_sfm_cluster.py`` holds a
+RANSAC with ``random_seed`` at every estimation (``optim/ransac.h``, ``loransac.h``, since COLMAP
+3.13; the thread offset it adds is that of RANSAC's own threads, and the matcher runs the
+verification's RANSAC on one), its CPU SIFT matcher builds each photo's descriptor index on one
+thread with a fixed k-means seed, and extraction works on one photo at a time. ``tests/test_sfm_cluster.py`` holds a
 local run under a competing CPU load to the same database.
 """
 from __future__ import annotations
@@ -46,9 +46,12 @@ from .intake import ImageSet
 
 FEATURE_TABLES = ("keypoints", "descriptors")
 MATCH_TABLES = ("matches", "two_view_geometries")
-PAIRS_PER_BATCH = 32
-"""Image pairs per matching task: each task builds the descriptor index of each of its photos
-again, so a batch shares photos (consecutive pairs of the pair list mostly share the first)."""
+BLOCK = 8
+"""Photos per block of the image order: a matching task gets the pairs between two blocks (at most
+``BLOCK**2`` pairs of at most ``2 * BLOCK`` photos). A task builds the descriptor index of each of
+its photos again (a local run builds each once), so a batch should share its photos: for 100
+photos matched exhaustively, batches of 32 pairs in the pair list's order build 4,879 indices,
+blocks of 8 build 1,300 (0.26 per pair; a local run 100)."""
 TASK_RETRIES = 3
 """Times Ray runs a task again whose worker died (the task then fails the stage, naming its items)."""
 IN_FLIGHT_PER_CPU = 2
@@ -333,14 +336,25 @@ def extract_on_cluster(database: str | Path, images: ImageSet, conf: SfMConfig) 
     return {"extracted": len(todo), "workers": {w: dict(c) for w, c in driver.workers.items()}}
 
 
+def pair_batches(pairs: Sequence[tuple[str, str]], ids: dict[str, int], block: int = BLOCK) -> list[list[tuple[str, str]]]:
+    """``pairs`` grouped by the blocks of ``block`` consecutive image ids their photos lie in (pairs
+    of the same two blocks together, in their order), each group cut into batches of ``block**2``."""
+    groups: dict[tuple[int, int], list[tuple[str, str]]] = {}
+    for a, b in pairs:
+        key = tuple(sorted(((ids[a] - 1) // block, (ids[b] - 1) // block)))
+        groups.setdefault(key, []).append((a, b))
+    size = block * block
+    return [group[k:k + size] for _, group in sorted(groups.items()) for k in range(0, len(group), size)]
+
+
 def match_on_cluster(database: str | Path, conf: SfMConfig, pairs: Sequence[tuple[str, str]]) -> dict:
     """Match and verify the ``pairs`` that ``database`` has not matched, on the Ray cluster of
     ``conf.ray_address``; returns {"matched_pairs": pairs, "workers": {id: counts}}."""
     todo = unmatched(database, pairs)
     if not todo:
         return {"matched_pairs": 0, "workers": {}}
-    batches = [todo[k:k + PAIRS_PER_BATCH] for k in range(0, len(todo), PAIRS_PER_BATCH)]
     ids = image_ids(database)
+    batches = pair_batches(todo, ids)
     uses = collections.Counter(n for batch in batches for n in {n for pair in batch for n in pair})
     with joined(conf.ray_address) as ray:
         driver = _Driver(ray)
