@@ -9,11 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..depth.config import DepthConfig
-from ..errors import DependencyError, InputError, WeightsError
+from ..errors import InputError, WeightsError
 from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
-from .options import InferOptions, RunConfig, check_device, check_threads, ray_host_port
+from ..utils.ray_cluster import check_cluster
+from .options import InferOptions, RunConfig, check_device, check_threads
 
 UNTIL = ("sfm", "infer", "fuse")
 """The stages ``run --until`` can stop after."""
@@ -72,23 +73,8 @@ def check_estimator(conf: DepthConfig, options: InferOptions) -> None:
 
 
 def check_ray(options: InferOptions) -> None:
-    """For ``--executor ray``: Ray is installed (found, not imported: that takes seconds) and
-    something listens at ``--ray-address`` (``ray.init`` would retry for minutes)."""
-    import importlib.util
-    import socket
-
-    if options.executor != "ray":
-        return
-    if importlib.util.find_spec("ray") is None:
-        raise DependencyError("--executor ray needs Ray, which is not installed", fix="pip install 'mvsrecon[ray]'")
-    where = ray_host_port(options.ray_address)
-    if where is not None:
-        try:
-            socket.create_connection(where, timeout=5).close()
-        except OSError as e:
-            raise InputError(f"--ray-address {options.ray_address}: nothing answers there ({e.strerror or e})",
-                             fix="start the cluster (`ray start --head --port PORT` on the head) and check "
-                                 "HOST:PORT") from None
+    """For ``--executor ray``: Ray is installed and something listens at ``--ray-address``."""
+    check_cluster(options.executor, options.ray_address)
 
 
 def check_depth(conf: DepthConfig, prepare: PrepareConfig, options: InferOptions) -> None:
@@ -103,6 +89,7 @@ def check_depth(conf: DepthConfig, prepare: PrepareConfig, options: InferOptions
 def check_sfm(conf: SfMConfig, images: str | Path, out: str | Path, prepare: PrepareConfig | None = None) -> None:
     """``mvsrecon sfm``: the photos, the output folder, the SfM (and preparation) options."""
     conf.validate()
+    check_cluster(conf.executor, conf.ray_address)
     if prepare is not None:
         prepare.validate()
     check_output_folder(out)

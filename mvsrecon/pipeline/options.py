@@ -14,9 +14,9 @@ from ..fusion.config import FusionConfig
 from ..scene.prepare import PrepareConfig
 from ..sfm.config import SfMConfig
 from ..utils import limits
+from ..utils.ray_cluster import EXECUTORS, check_executor  # noqa: F401 - EXECUTORS: the --executor choices (help)
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-EXECUTORS = ("local", "ray")
 DEVICE_FIX = "use auto, cpu, cuda or cuda:N"
 DEVICES = ("auto", "cpu", "cuda", "cuda:N")
 """The forms ``--device`` takes (N: a GPU's index)."""
@@ -50,8 +50,9 @@ class InferOptions:
     """MVSFormer's arithmetic: auto (fp32 on the CPU, fp16 on CUDA), fp32, bf16 or fp16 (autocast;
     depth error against fp32 in bench/README.md)."""
     executor: str = "local"
-    """local or ray: where the depth stage's views run (ray: on the workers of a Ray cluster, each on
-    --threads CPUs (default 1) or one GPU with --device cuda)."""
+    """local or ray: where the work runs (ray: on the workers of a Ray cluster; SfM sends them its
+    feature extraction and matching, one CPU per photo or pair batch, the depth stage its views, each
+    on --threads CPUs (default 1) or one GPU with --device cuda)."""
     ray_address: str | None = None
     """HEAD:PORT of the Ray cluster for --executor ray (default: join the local one or start one, as
     ray.init() does)."""
@@ -83,28 +84,6 @@ def check_device(name: str | None) -> None:
     from ..utils.device import resolve_device
 
     resolve_device(name)
-
-
-def check_executor(executor: str, ray_address: str | None) -> None:
-    """InputError naming --executor for a name other than local or ray, or --ray-address without ray."""
-    if executor not in EXECUTORS:
-        raise InputError(f"unknown --executor {executor!r}", fix="use --executor local or --executor ray")
-    if executor == "local" and ray_address:
-        raise InputError("--ray-address is for --executor ray", fix="add --executor ray, or drop --ray-address")
-    ray_host_port(ray_address)
-
-
-def ray_host_port(address: str | None) -> tuple[str, int] | None:
-    """(host, port) of a ``--ray-address`` HOST:PORT or ray://HOST:PORT; None for none, auto or
-    local (``ray.init``'s own forms); an InputError naming the flag for anything else."""
-    if address in (None, "", "auto", "local"):
-        return None
-    m = re.fullmatch(r"(?:ray://)?(\[[0-9a-fA-F:.]+\]|[^\s:/\[\]]+):(\d{1,5})", address)
-    if not m or not 0 < int(m.group(2)) < 65536:
-        raise InputError(f"--ray-address must be HOST:PORT (or ray://HOST:PORT, auto), got {address!r}",
-                         fix="the head's address and port, as `ray start --head --port 6379` prints it, e.g. "
-                             "--ray-address 192.168.1.10:6379")
-    return m.group(1).strip("[]"), int(m.group(2))
 
 
 def check_threads(threads: int | None, limit: int | None = None) -> None:
