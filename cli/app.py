@@ -22,7 +22,7 @@ from rich.markup import escape
 from mvsrecon import __version__
 from mvsrecon.errors import DISK_FULL_ERRNOS, STOP_SIGNALS, DiskFullError, InputError, Interrupted, MvsreconError
 
-COMMAND_ORDER = ("run", "sfm", "prepare", "infer", "fuse", "mesh", "eval", "preview", "weights", "train", "synthetic")
+COMMAND_ORDER = ("run", "sfm", "prepare", "infer", "fuse", "mesh", "eval", "preview", "view", "weights", "train", "synthetic")
 
 
 class _Commands(typer.core.TyperGroup):
@@ -52,7 +52,7 @@ PLANESWEEP_NOTE = ("[dim]depth maps came from the weights-free plane-sweep estim
 _CLICK_ERRORS = typer.BadParameter.__mro__[2]
 _UNWRITABLE = {errno.EROFS, errno.EACCES, errno.EPERM}
 _INTERRUPTED = {128 + signum for signum in STOP_SIGNALS}
-_RESUME = {"train": "continue with `mvsrecon train --out RUN --resume`"}
+_RESUME = {"train": "continue with `mvsrecon train --out RUN --resume`", "view": "the viewer stopped"}
 """How to resume an interrupted command, where it is not "rerun the same command"."""
 
 

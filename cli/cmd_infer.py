@@ -11,13 +11,15 @@ from rich.table import Table
 from mvsrecon.depth.config import DepthConfig
 from mvsrecon.pipeline.options import InferOptions
 from mvsrecon.scene.prepare import PrepareConfig
+from viewer.config import ViewerOptions
 
 from .app import PLANESWEEP_NOTE, app, console
+from .cmd_view import live_view
 from .options import build, with_config_options
 
 
 @app.command("infer")
-@with_config_options(DepthConfig, PrepareConfig, InferOptions)
+@with_config_options(DepthConfig, PrepareConfig, InferOptions, ViewerOptions)
 def infer(
     workspace: Path = typer.Argument(..., metavar="WORKSPACE",
                                      help="COLMAP sparse model + images, COLMAP dense workspace, MVSNet folder, "
@@ -31,17 +33,19 @@ def infer(
 
     conf, prepare, options = build(DepthConfig, values), build(PrepareConfig, values), build(InferOptions, values)
     check_infer(conf, workspace, out, prepare, options)  # before the stage (and torch) loads: fails at once
+    live = live_view(values, out or workspace, also=(workspace,))  # --view: the viewer, fed by the stage's events
 
     from mvsrecon.pipeline.infer import infer_workspace
 
     from .progress import ProgressView
 
-    with ProgressView(console) as view:
+    with ProgressView(console) as view, live:
         summary = infer_workspace(conf, workspace, out, prepare=prepare, options=options, overwrite=overwrite,
-                                  progress=view).depth
+                                  progress=live.feed(view)).depth
     console.print(depth_table(summary))
     if summary.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)
+    live.serve_until_stopped()
 
 
 def depth_table(s) -> Table:

@@ -11,13 +11,15 @@ from mvsrecon.fusion.config import FusionConfig
 from mvsrecon.pipeline.options import InferOptions, RunConfig
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
+from viewer.config import ViewerOptions
 
 from .app import PLANESWEEP_NOTE, app, console, err_console
+from .cmd_view import live_view
 from .options import build, with_config_options
 
 
 @app.command("run")
-@with_config_options(SfMConfig, PrepareConfig, DepthConfig, FusionConfig, InferOptions)
+@with_config_options(SfMConfig, PrepareConfig, DepthConfig, FusionConfig, InferOptions, ViewerOptions)
 def run_cmd(
     images: Path = typer.Argument(..., metavar="IMAGES", help="Folder of photos."),
     out: Path = typer.Argument(..., metavar="OUT",
@@ -33,6 +35,7 @@ def run_cmd(
                      depth=build(DepthConfig, values), fusion=build(FusionConfig, values))
     options = build(InferOptions, values)
     check_run(conf, images, out, until, options)  # before the stages (and torch) load: fails at once
+    live = live_view(values, out)  # --view: the viewer, fed by the run's events
 
     from mvsrecon.pipeline.run import run_pipeline
 
@@ -45,8 +48,9 @@ def run_cmd(
             said.append(ev.name)
         view(ev)
 
-    with ProgressView(err_console) as view:
-        result = run_pipeline(conf, images, out, until=until, overwrite=overwrite, options=options, progress=progress)
+    with ProgressView(err_console) as view, live:
+        result = run_pipeline(conf, images, out, until=until, overwrite=overwrite, options=options,
+                              progress=live.feed(progress))
     table = Table(title="mvsrecon run", show_header=False)
     table.add_column("", style="bold")
     table.add_column("")
@@ -70,3 +74,4 @@ def run_cmd(
             err_console.print(f"[yellow]warning:[/] {warning}", highlight=False)
     if result.depth is not None and result.depth.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)
+    live.serve_until_stopped()

@@ -19,6 +19,7 @@ from . import cmd_fuse  # noqa: F401,E402
 from . import cmd_mesh  # noqa: F401,E402
 from . import cmd_eval  # noqa: F401,E402
 from . import cmd_preview  # noqa: F401,E402
+from . import cmd_view  # noqa: F401,E402
 from . import cmd_weights  # noqa: F401,E402
 from . import cmd_train  # noqa: F401,E402
 from . import cmd_synthetic  # noqa: F401,E402

@@ -1,4 +1,7 @@
-"""The package's import graph points downward only, and only cli/ draws (rich, typer)."""
+"""The package's import graph points downward only, and only cli/ and viewer/ draw (rich, typer, viser).
+
+viewer/ is a layer above mvsrecon/, beside cli/: it may import everything of mvsrecon, mvsrecon
+never imports it, and it never imports cli/ (cli/ imports it for `view` and `--view`)."""
 from __future__ import annotations
 
 import ast
@@ -7,6 +10,8 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "mvsrecon"
+VIEWER = PKG.parent / "viewer"
+DRAWING = ("rich", "typer", "cli", "viewer", "viser")
 
 # each layer may import itself and the layers before it in this list
 LAYERS = [
@@ -43,7 +48,7 @@ def _imports(path: Path) -> list[tuple[str, int]]:
             continue
         for name in names:
             parts = name.split(".")
-            if parts[0] in ("rich", "typer", "cli"):
+            if parts[0] in DRAWING:
                 found.append((parts[0], node.lineno))
             elif parts[0] == "mvsrecon" and len(parts) > 1:
                 found.append((parts[1], node.lineno))
@@ -60,8 +65,8 @@ def test_no_upward_imports_and_no_drawing(path):
     own = _layer_of(path)
     bad = []
     for target, line in _imports(path):
-        if target in ("rich", "typer", "cli"):
-            bad.append(f"line {line}: imports {target} (only cli/ draws)")
+        if target in DRAWING:
+            bad.append(f"line {line}: imports {target} (only cli/ and viewer/ draw)")
         elif target in RANK and RANK[target] > RANK[own]:
             bad.append(f"line {line}: {own} imports the higher layer {target}")
     assert not bad, "\n".join(bad)
@@ -70,3 +75,9 @@ def test_no_upward_imports_and_no_drawing(path):
 def test_every_module_has_a_layer():
     tops = {_layer_of(p) for p in PKG.rglob("*.py")}
     assert tops <= set(RANK), f"modules without a layer in LAYERS: {sorted(tops - set(RANK))}"
+
+
+@pytest.mark.parametrize("path", sorted(VIEWER.rglob("*.py")), ids=lambda p: str(p.relative_to(VIEWER.parent)))
+def test_the_viewer_imports_no_command_line(path):
+    bad = [f"line {line}: imports {target}" for target, line in _imports(path) if target in ("cli", "typer")]
+    assert not bad, "\n".join(bad)
