@@ -59,6 +59,7 @@ class Browser:
             self.close()
             raise
         self._id = 0
+        self._seen: set[str] = set()
         self.send("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
 
     def _devtools_port(self, timeout: float = 30.0) -> int:
@@ -96,7 +97,7 @@ class Browser:
         raise RuntimeError("chromium opened no page")
 
     def send(self, method: str, **params) -> dict:
-        """Call DevTools ``method``; its result (events that arrive before it are dropped)."""
+        """Call DevTools ``method``; its result (the events that arrive meanwhile are kept by name)."""
         self._id += 1
         self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
         while True:
@@ -105,10 +106,28 @@ class Browser:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")
                 return msg.get("result", {})
+            if "method" in msg:
+                self._seen.add(msg["method"])
 
-    def open(self, url: str) -> None:
+    def _wait_event(self, name: str, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while name not in self._seen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no {name} within {timeout:.0f} s")
+            try:
+                msg = json.loads(self._ws.recv(timeout=left))
+            except TimeoutError:
+                continue
+            if "method" in msg:
+                self._seen.add(msg["method"])
+
+    def open(self, url: str, timeout: float = 60.0) -> None:
+        """Load ``url`` and wait for its load event."""
         self.send("Page.enable")
+        self._seen.discard("Page.loadEventFired")
         self.send("Page.navigate", url=url)
+        self._wait_event("Page.loadEventFired", timeout)
 
     def evaluate(self, expression: str):
         """The value of a JavaScript expression in the page."""

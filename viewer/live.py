@@ -68,7 +68,7 @@ class LiveFeed:
     def _handle(self, ev: Event) -> None:
         self._note(ev)
         if ev.kind == "end" and ev.stage == "sfm":
-            self._show(find_content(self.folder, strict=False))
+            self._show(find_content(self.folder, strict=False), cameras_only=True)
         elif ev.stage == "depth" and ev.kind == "start":
             self._show(find_content(self.folder, strict=False), cameras_only=True)
         elif ev.stage == "depth" and ev.kind == "item" and ev.status in ("done", "reused"):
