@@ -13,13 +13,15 @@ from mvsrecon.fusion.config import FusionConfig
 from mvsrecon.pipeline.options import InferOptions
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
+from viewer.config import ViewerConfig, ViewerOptions
 
 COMMANDS = {
-    "run": (SfMConfig, PrepareConfig, DepthConfig, FusionConfig, InferOptions),
+    "run": (SfMConfig, PrepareConfig, DepthConfig, FusionConfig, InferOptions, ViewerOptions),
     "sfm": (SfMConfig, PrepareConfig),
     "prepare": (PrepareConfig,),
-    "infer": (DepthConfig, PrepareConfig, InferOptions),
+    "infer": (DepthConfig, PrepareConfig, InferOptions, ViewerOptions),
     "fuse": (FusionConfig, InferOptions),
+    "view": (ViewerConfig,),
 }
 NOT_OPTIONS = {"fuse": {"shard", "weights", "precision", "executor", "ray_address"}}
 
@@ -67,4 +69,4 @@ def test_flags_take_no_value_and_usage_names_the_arguments():
     ctx = run.make_context("run", ["IMG", "OUT"])
     assert run.collect_usage_pieces(ctx) == ["[OPTIONS]", "IMAGES", "OUT"]
     assert list(group.list_commands(ctx)) == ["run", "sfm", "prepare", "infer", "fuse", "mesh", "eval", "preview",
-                                             "weights", "train", "synthetic"]
+                                             "view", "weights", "train", "synthetic"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -257,8 +258,36 @@ def test_bad_options_and_a_missing_viser_are_errors_that_say_the_fix(runs, monke
         with pytest.raises(SystemExit) as e:
             main(["view", str(runs["plain"]), *args])
         assert e.value.code == 2 and text in capsys.readouterr().err
+    out = runs["plain"].parent / "refused"
+    with pytest.raises(SystemExit) as e:  # checked with the run's own options, before any work
+        main(["run", str(runs["plain"].parent / "scene" / "images"), str(out), "--view", "--port", "-1"])
+    assert e.value.code == 2 and "--port" in capsys.readouterr().err and not out.exists()
     monkeypatch.setitem(sys.modules, "viser", None)  # import viser raises ImportError
     with pytest.raises(SystemExit) as e:
         main(["view", str(runs["plain"])])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "pip install 'mvsrecon[view]'" in err
+
+
+def test_the_viewer_shows_a_mesh_beside_the_cloud_and_filters_by_confidence(runs, tmp_path):
+    from mvsrecon.io.ply import write_mesh_ply
+
+    out = tmp_path / "run"
+    shutil.copytree(runs["plain"], out, symlinks=True)
+    write_mesh_ply(out / "mesh.ply", np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32), np.array([[0, 1, 2]]))
+    content = find_content(out)
+    assert content.mesh == out / "mesh.ply" and find_content(out / "mesh.ply").kind == "mesh"
+    viewer = Viewer(ViewerConfig(port=0, max_points=2000))
+    try:
+        viewer.show(content)
+        cloud = viewer.cloud
+        assert cloud.stride > 1 and len(cloud.xyz) <= 2000 and viewer._mesh_handle is not None
+        assert len(viewer._cloud_handle.points) == len(cloud.xyz)
+        viewer._min_conf.value = 0.9
+        viewer._draw_cloud()
+        assert len(viewer._cloud_handle.points) == int((cloud.confidence >= 0.9).sum()) < len(cloud.xyz)
+        viewer.select("0002.png")
+        assert "fused points it contributed: " + f"{int(cloud.per_view[2]):,}" in viewer._view_text.content
+        assert viewer._photo.visible and viewer._depth.visible and viewer._confidence.visible
+    finally:
+        viewer.close()

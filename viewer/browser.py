@@ -180,6 +180,16 @@ def differs_from_background(picture: np.ndarray, background: tuple[int, int, int
     return float((np.abs(picture.astype(int) - background).sum(-1) > 30).mean()) > share
 
 
+def drawn_in(picture: np.ndarray, box: tuple[float, float, float, float] = (0.1, 0.2, 0.6, 0.8),
+             share: float = 0.2, background: tuple[int, int, int] = (255, 255, 255)) -> bool:
+    """True when more than ``share`` of the pixels in ``box`` (left, top, right, bottom, as fractions
+    of the picture; the default keeps clear of the control panel at the top right) differ from
+    ``background``: the scene, not only the panel, is drawn."""
+    h, w = picture.shape[:2]
+    l, t, r, b = box
+    return differs_from_background(picture[int(t * h): int(b * h), int(l * w): int(r * w)], background, share)
+
+
 def main(argv: list[str] | None = None) -> None:
     """``python -m viewer.browser URL OUT.png [WIDTH HEIGHT]``: the README's picture of a viewer."""
     import sys

@@ -182,13 +182,13 @@ def _run_content(out: Path) -> Content:
         model = _model_dir(dense) or _model_dir(out)
         content = _model_content(out, model) if model is not None else Content(out, "run")
         if model is not None and model.parent == out:  # distorted SfM model: photos where the run read them
-            images = Path((read_marker(out) or {}).get("inputs", {}).get("images", "")) or None
+            folder = (read_marker(out) or {}).get("inputs", {}).get("images")
             for cam in content.cameras:
-                cam.image = images / cam.name if images and (images / cam.name).is_file() else None
+                photo = Path(folder) / cam.name if folder else None
+                cam.image = photo if photo is not None and photo.is_file() else None
     content.kind = "run"
     content.cloud = _cloud_in(out)
-    if content.cloud is not None and (content.cloud.with_name("mesh.ply")).is_file():
-        content.mesh = content.cloud.with_name("mesh.ply")
+    content.mesh = next((p for p in (out / "mesh.ply", out / "fusion" / "mesh.ply") if p.is_file()), None)
     return content
 
 
@@ -357,7 +357,7 @@ def home_view(cameras: list[Camera], points: np.ndarray | None) -> tuple[np.ndar
         look_at = centres.mean(0) if len(centres) else np.zeros(3)
     if not len(centres):
         extent = float(np.ptp(points, axis=0).max()) if has_points else 1.0
-        return look_at + np.array([0.0, 0.0, -2.0 * extent]), look_at, np.array([0.0, -1.0, 0.0])
+        return look_at + np.array([0.0, 0.0, -1.2 * extent]), look_at, np.array([0.0, -1.0, 0.0])
     up = np.mean([-c.T[1, :3] for c in cameras], axis=0)  # -y of each camera in the world
     up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-9 else np.array([0.0, -1.0, 0.0])
     radius = float(np.median(np.linalg.norm(centres - look_at, axis=1))) or 1.0

@@ -71,10 +71,10 @@ class Viewer:
                                         hint="relative to the cloud's point spacing")
             self._min_conf = gui.add_slider("min confidence", min=0.0, max=1.0, step=0.05, initial_value=0.0,
                                             visible=False, hint="hide fused points below this confidence (--conf)")
-            self._show_cams = gui.add_checkbox("cameras", True)
-            self._show_sparse = gui.add_checkbox("SfM points", False)
+            self._show_cams = gui.add_checkbox("cameras", True, visible=False)
+            self._show_sparse = gui.add_checkbox("SfM points", False, visible=False)
             self._show_mesh = gui.add_checkbox("mesh", True, visible=False)
-        with gui.add_folder("View"):
+        with gui.add_folder("View", visible=False) as self._view_folder:
             self._views = gui.add_dropdown("view", [NONE], hint="or click a camera")
             self._view_text = gui.add_markdown("")
             blank = np.full((1, 1, 3), 255, np.uint8)
@@ -167,6 +167,7 @@ class Viewer:
                 handle.on_click(lambda _event, name=cam.name: self._clicked(name))
                 self._frustums[cam.name] = handle
             self._views.options = [NONE] + [c.name for c in cameras]
+            self._show_cams.visible = self._view_folder.visible = bool(cameras)
         self._home()
         self._describe()
 
@@ -179,6 +180,7 @@ class Viewer:
                 point_shape="circle", precision="float32", point_shading="flat",
                 visible=self._show_sparse.value or self.cloud is None)
             self._show_sparse.value = self._sparse_handle.visible
+            self._show_sparse.visible = True
         self._home()
         self._describe()
 
