@@ -12,13 +12,15 @@ from mvsrecon.pipeline.checks import UNTIL
 from mvsrecon.pipeline.options import InferOptions, RunConfig
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.sfm.config import SfMConfig
+from viewer.config import ViewerOptions
 
 from .app import PLANESWEEP_NOTE, app, console, err_console
+from .cmd_view import live_view
 from .options import OVERWRITE_HELP, about_unasked, build, metavar, unasked, with_config_options
 
 
 @app.command("run")
-@with_config_options(SfMConfig, PrepareConfig, DepthConfig, FusionConfig, InferOptions)
+@with_config_options(SfMConfig, PrepareConfig, DepthConfig, FusionConfig, InferOptions, ViewerOptions)
 def run_cmd(
     images: Path = typer.Argument(..., metavar="IMAGES", help="Folder of photos."),
     out: Path = typer.Argument(..., metavar="OUT",
@@ -34,6 +36,7 @@ def run_cmd(
                      depth=build(DepthConfig, values), fusion=build(FusionConfig, values))
     options = build(InferOptions, values)
     check_run(conf, images, out, until, options)  # before the stages (and torch) load: fails at once
+    live = live_view(values, out)  # --view: the viewer, fed by the run's events
 
     from mvsrecon.pipeline.run import run_pipeline
 
@@ -46,8 +49,9 @@ def run_cmd(
             said.append(ev.name)
         view(ev)
 
-    with ProgressView(err_console, unasked=unasked("num_src")) as view:
-        result = run_pipeline(conf, images, out, until=until, overwrite=overwrite, options=options, progress=progress)
+    with ProgressView(err_console, unasked=unasked("num_src")) as view, live:
+        result = run_pipeline(conf, images, out, until=until, overwrite=overwrite, options=options,
+                              progress=live.feed(progress))
     table = Table(title="mvsrecon run", show_header=False)
     table.add_column("", style="bold")
     table.add_column("")
@@ -72,3 +76,4 @@ def run_cmd(
             err_console.print(f"[yellow]warning:[/] {warning}", highlight=False)
     if result.depth is not None and result.depth.estimator == "planesweep":
         console.print(PLANESWEEP_NOTE)
+    live.serve_until_stopped()
