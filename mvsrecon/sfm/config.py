@@ -8,7 +8,7 @@ from ..errors import InputError
 from ..stage import option_name
 from ..utils.lazy import import_pycolmap
 from ..utils.limits import INT32_MAX, SEED_MAX, check_int, check_threads
-from ..utils.ray_cluster import check_executor
+from ..utils.ray_cluster import EXECUTORS, check_executor  # noqa: F401 - EXECUTORS: the --executor choices (help)
 
 MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
