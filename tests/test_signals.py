@@ -92,9 +92,13 @@ def test_sigterm_mid_depth_stage_then_rerun_equals_an_uninterrupted_run(scene, t
     main(infer_args(scene, ref))  # uninterrupted, in this process (also compiles the kernels, once)
     proc = start(infer_args(scene, out), tmp_path / "stderr.txt")
     wait_for(proc, lambda: records(out), "finished view")
+    t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 143
+    stopped = time.monotonic() - t0  # the view in progress is dropped, not waited for (issue 26: 25 s once)
     assert_clean_stop((tmp_path / "stderr.txt").read_text())
+    assert "Exception ignored" not in (tmp_path / "stderr.txt").read_text()
+    assert stopped < 5, stopped
     assert read_marker(out) is None and 0 < len(records(out)) < 6  # stopped mid-stage
     assert not list(out.rglob(".tmp-*"))  # the view it was writing left no temp file
     main(infer_args(scene, out))

@@ -1,8 +1,10 @@
 """Every option of a command checked before its first stage starts: each config's own
 ``validate()``, the paths, and the run options; the first bad one is an InputError that names
-its flag. Nothing here writes, and torch is loaded only to check a ``--device`` other than auto
-or cpu or an MVSFormer ``--estimator``, so the command line can call these before it loads the
-stages: a bad option fails in a fraction of a second.
+its flag. Nothing here writes, torch is loaded only to check a ``--device`` other than auto
+or cpu or an MVSFormer ``--estimator``, and the network is touched only to see that something
+answers at ``--ray-address``, so the command line can call these before it loads the stages: a
+bad option fails in a fraction of a second. Options come before paths: what is checked first
+never depends on the folders given.
 """
 from __future__ import annotations
 
