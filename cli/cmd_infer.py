@@ -32,6 +32,7 @@ def infer(
     from mvsrecon.pipeline.checks import check_infer
 
     conf, prepare, options = build(DepthConfig, values), build(PrepareConfig, values), build(InferOptions, values)
+    build(ViewerOptions, values).validate()  # --port, --max-points: refused before any input check
     check_infer(conf, workspace, out, prepare, options)  # before the stage (and torch) loads: fails at once
     live = live_view(values, out or workspace, also=(workspace,))  # --view: the viewer, fed by the stage's events
 

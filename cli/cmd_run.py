@@ -35,6 +35,7 @@ def run_cmd(
     conf = RunConfig(sfm=build(SfMConfig, values), prepare=build(PrepareConfig, values),
                      depth=build(DepthConfig, values), fusion=build(FusionConfig, values))
     options = build(InferOptions, values)
+    build(ViewerOptions, values).validate()  # --port, --max-points: refused before any input check
     check_run(conf, images, out, until, options)  # before the stages (and torch) load: fails at once
     live = live_view(values, out)  # --view: the viewer, fed by the run's events
 

@@ -36,6 +36,9 @@ ACCEPTED = {
     ("train", "--stop-at-step"): {999_999_999},  # a session ends at the recipe's last step anyway
     # checked against the ground truth's cameras once it is loaded, before any distance is computed
     ("eval points", "--min-views"): {999_999_999, 2**40},
+    # the viewer: port 0 asks the system for a free port; a point budget above the cloud sends it whole
+    **{(c, "--port"): {0} for c in ("view", "run", "infer")},
+    **{(c, "--max-points"): {999_999_999, 2**40} for c in ("view", "run", "infer")},
 }
 
 
@@ -76,12 +79,12 @@ def inputs(tmp_path_factory) -> dict[str, list[str]]:
     return {"run": [str(empty), str(root / "out")], "sfm": [str(empty), str(root / "out")],
             "prepare": [str(empty)], "infer": [str(empty)], "fuse": [str(empty)], "mesh": [missing],
             "eval points": [missing, str(root / "missing-gt")], "preview": [missing, str(root / "p.png")],
-            "train": ["--out", str(afile / "run")], "synthetic": [str(afile)]}
+            "train": ["--out", str(afile / "run")], "synthetic": [str(afile)], "view": [missing]}
 
 
 def test_the_walk_covers_every_command_with_numbers():
     assert {c for c, _, _ in CASES} == {"run", "sfm", "prepare", "infer", "fuse", "mesh", "eval points", "preview",
-                                        "train", "synthetic"}
+                                        "train", "synthetic", "view"}
     assert len(CASES) > 300
 
 
