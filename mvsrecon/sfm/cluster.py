@@ -88,8 +88,7 @@ def generator_pairs(database: str | Path, conf: SfMConfig, work_dir: str | Path 
 
 
 def _connect(database: str | Path) -> sqlite3.Connection:
-    con = sqlite3.connect(database, timeout=60, isolation_level=None)  # transactions opened explicitly
-    return con
+    return sqlite3.connect(database, timeout=60, isolation_level=None)  # transactions opened explicitly
 
 
 def image_ids(database: str | Path) -> dict[str, int]:
