@@ -8,7 +8,8 @@
       stage.json         the marker: config, its hash, inputs, versions, summary (written last)
 
 Resume: ``stage.json`` is written with ``complete: false`` before any work, so a rerun with
-the same config resumes (COLMAP skips images and pairs already in the database) and a rerun
+the same config resumes (COLMAP skips images and pairs already in the database, and so does
+``--executor ray``, :mod:`mvsrecon.sfm.cluster`) and a rerun
 with another config is refused until ``--overwrite``. ``sparse/`` and ``dense/`` appear by
 renaming finished temporary folders, and a rerun of an unfinished stage deletes any left over.
 """
