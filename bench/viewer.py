@@ -8,7 +8,8 @@
 2. ``mvsrecon view BIG.ply`` on a synthetic cloud of ``--points`` points: seconds until the URL is
    printed (PLY read, budget, scene ready) and until headless Chromium (SwiftShader, on this
    machine's cores) shows it (5 % of the middle of the picture, away from the panel, drawn), at
-   the default budget and with every point sent; a fresh Chromium each time, so both include its start.
+   the default budget, at a few others and with every point sent; a fresh Chromium each time, so
+   the time includes its start.
 
     python bench/viewer.py                     # 2 turns, 5,000,000 points
     python bench/viewer.py --turns 3 --points 2000000
@@ -156,8 +157,11 @@ def open_time(points: int, work: Path) -> None:
     print(f"\n{points:,}-point PLY: {path.stat().st_size / 1e6:.0f} MB, written in {time.perf_counter() - t:.1f} s")
     print("\n| `mvsrecon view` of the cloud | points sent | URL printed (s) | drawn in Chromium (s) |")
     print("|---|---|---|---|")
-    for budget in (None, points):
-        args = ["view", str(path), "--port", "0"] + ([] if budget is None else ["--max-points", str(budget)])
+    from viewer.config import ViewerConfig
+
+    default = ViewerConfig().max_points
+    for budget in sorted({1000, default, 1_000_000, points}):  # 1,000 points: Chromium's start and the page alone
+        args = ["view", str(path), "--port", "0", "--max-points", str(budget)]
         p = Proc(args)
         try:
             t_url, m = p.seen(r"\): (http://\S+)", 300)
@@ -170,7 +174,7 @@ def open_time(points: int, work: Path) -> None:
                     drawn = time.perf_counter() - p.t0
         finally:
             p.stop()
-        print(f"| {'default --max-points' if budget is None else f'--max-points {budget:,}'} | {kept.group(1).strip()} "
+        print(f"| --max-points {budget:,}{' (default)' if budget == default else ''} | {kept.group(1).strip()} "
               f"| {t_url:.1f} | {drawn:.1f} |", flush=True)
 
 

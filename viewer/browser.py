@@ -191,7 +191,7 @@ def drawn_in(picture: np.ndarray, box: tuple[float, float, float, float] = (0.1,
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m viewer.browser URL OUT.png [WIDTH HEIGHT]``: the README's picture of a viewer."""
+    """``python -m viewer.browser URL OUT.(png|jpg) [WIDTH HEIGHT]``: the README's picture of a viewer."""
     import sys
 
     args = sys.argv[1:] if argv is None else argv
@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
         time.sleep(3.0)  # thumbnails and the rest of the scene
         from PIL import Image
 
-        Image.fromarray(browser.screenshot()).save(out)
+        Image.fromarray(browser.screenshot()).save(out, quality=85)  # quality: for a .jpg
     print(f"wrote {out}")
 
 

@@ -16,9 +16,9 @@ class ViewerConfig:
     every network interface."""
     port: int = 8080
     """Port to serve on (the next free one when it is taken; 0: any free port)."""
-    max_points: int = 1_000_000
-    """Most cloud points sent to the browser (a WebGL budget that draws smoothly); a larger cloud is
-    subsampled evenly, every k-th point, and the viewer says what it kept."""
+    max_points: int = 500_000
+    """Most cloud points sent to the browser (a budget it draws smoothly and receives in a second over
+    SSH); a larger cloud is subsampled evenly, every k-th point, and the viewer says what it kept."""
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for values no viewer can use."""
