@@ -291,3 +291,16 @@ def test_the_viewer_shows_a_mesh_beside_the_cloud_and_filters_by_confidence(runs
         assert viewer._photo.visible and viewer._depth.visible and viewer._confidence.visible
     finally:
         viewer.close()
+
+
+def test_infer_view_serves_the_workspace_while_the_depth_stage_works(runs, tmp_path):
+    scene = runs["plain"].parent / "scene"  # true cameras: sparse/ + images/
+    cmd = Command("infer", scene, "--out", tmp_path / "ws", *RUN_ARGS, "--view", "--port", "0")
+    try:
+        url = cmd.wait_for(r"viewer: (http://\S+)", 120).group(1)
+        assert answers(url)
+        cmd.wait_for("stays open", 300)
+        assert answers(url) and (tmp_path / "ws" / "depth" / "0005.png.pfm").is_file()
+        assert cmd.stop(signal.SIGINT) == 130
+    finally:
+        cmd.kill()
