@@ -73,6 +73,12 @@ def _root(
     _state["debug"] = debug
 
 
+def say_on_stop(note: str) -> None:
+    """What the "interrupted" line says when a signal stops the command from now on, instead of
+    the resume advice: a finished run whose viewer stays open has nothing to resume."""
+    _state["stop_note"] = note
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: run the app, map its end to an exit code (README, *Exit codes*).
 
@@ -82,6 +88,7 @@ def main(argv: list[str] | None = None) -> None:
     """
     args = sys.argv[1:] if argv is None else argv
     _state["debug"] = "--debug" in args
+    _state["stop_note"] = None
     stop = _StopSignals()
     try:
         stop.install()
@@ -100,7 +107,8 @@ def main(argv: list[str] | None = None) -> None:
         code = 128 + stop.signum
     if code in _INTERRUPTED:
         name = next((a for a in args if not a.startswith("-")), "")  # global options take no values
-        _print(err_console, f"[red]interrupted[/] ({_RESUME.get(name, 'rerun the same command to resume')})")
+        note = _state.get("stop_note") or _RESUME.get(name, "rerun the same command to resume")
+        _print(err_console, f"[red]interrupted[/] ({note})")
     if code:
         sys.exit(code)
 

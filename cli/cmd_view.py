@@ -9,7 +9,7 @@ import typer
 
 from viewer.config import ViewerConfig, ViewerOptions
 
-from .app import app, console, err_console
+from .app import app, console, err_console, say_on_stop
 from .options import build, with_config_options
 
 SSH = "from another machine: ssh -L {port}:localhost:{port} USER@HOST, then open http://localhost:{port}"
@@ -99,6 +99,7 @@ class _LiveView(_NoView):
         """After the command: keep serving its result until Ctrl-C."""
         try:
             self.live.close()
+            say_on_stop("the command had finished; the viewer stopped")
             err_console.print(f"finished; the viewer stays open at [bold]{self.viewer.url}[/] until Ctrl-C",
                               highlight=False, soft_wrap=True)
             while True:

@@ -116,6 +116,8 @@ def test_run_view_serves_while_the_run_works_and_writes_the_same_bytes(runs):
     assert all(ok for ok, _ in during[1:]), during  # and kept answering
     assert runs["after"], "the viewer must stay open after the run"
     assert runs["code"] == 130, runs["output"][-2000:]
+    stopped = runs["output"].split("stays open")[-1]  # a finished run has nothing to resume
+    assert "the command had finished; the viewer stopped" in stopped and "resume" not in stopped, stopped
     a, b = digests(runs["plain"]), digests(runs["viewed"])
     assert a == b
     assert {"fused.ply", "fusion/fused.ply", "sparse/images.bin", "dense/depth/0005.png.pfm"} <= set(a)
