@@ -21,6 +21,10 @@ from typing import Iterator
 
 import pytest
 
+TOKEN = secrets.token_hex(16)
+"""The auth token of every cluster this test process starts: Ray reads a driver's token once per
+process and keeps it, so a second cluster with a token of its own would refuse this process."""
+
 
 @contextlib.contextmanager
 def loopback_cluster() -> Iterator[tuple[str, dict, list[int]]]:
@@ -32,7 +36,7 @@ def loopback_cluster() -> Iterator[tuple[str, dict, list[int]]]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     address = f"127.0.0.1:{port}"
-    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(16), "RAY_USAGE_STATS_ENABLED": "0",
+    env = {**os.environ, "RAY_AUTH_TOKEN": TOKEN, "RAY_USAGE_STATS_ENABLED": "0",
            "PYTHONUNBUFFERED": "1"}
     root = Path(tempfile.mkdtemp(prefix="ray"))  # short: Ray's socket paths live under it
     ray_cli = [sys.executable, "-c", "from ray.scripts.scripts import main; main()", "start", "--block",

@@ -115,7 +115,7 @@ def test_run_checks_ray_and_min_points_before_sfm(photos, tmp_path, capsys, monk
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    for args, said in ((["--executor", "ray", "--ray-address", f"127.0.0.1:{port}"], "nothing answers there"),
+    for args, said in ((["--executor", "ray", "--ray-address", f"127.0.0.1:{port}"], "nothing answers at the Ray address"),
                        (["--executor", "ray", "--ray-address", "not-an-address"], "--ray-address must be HOST:PORT"),
                        (["--min-points", 9000], "--min-points 9000 is more than the --max-num-features 8192")):
         t0 = time.perf_counter()

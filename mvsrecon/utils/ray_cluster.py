@@ -61,7 +61,7 @@ def check_reachable(address: str | None) -> None:
     try:
         socket.create_connection(where, timeout=5).close()
     except OSError as e:
-        raise InputError(f"--ray-address {address}: nothing answers there ({e.strerror or e})",
+        raise InputError(f"nothing answers at the Ray address {address} ({e.strerror or e})",
                          fix=UNREACHABLE) from None
 
 
