@@ -24,7 +24,7 @@ def synthetic(
     seed: int = typer.Option(0, help="Random seed: object placement, textures, camera jitter."),
     views: int = typer.Option(10, help="Number of cameras."),
     size: str = typer.Option("320x240", help="Image size WIDTHxHEIGHT in pixels."),
-    kind: str = typer.Option("objects", help="Scene layout: objects (on a ground plane), room, facade."),
+    kind: str = typer.Option("objects", help="Scene layout: objects (on a ground plane), room, facade, street (a long street that grows with --views, 1 m between cameras)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo a folder made with other options."),
 ) -> None:
     """Render a deterministic textured scene plus its ground truth (depth, normals, mesh, cameras).

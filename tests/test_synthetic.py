@@ -19,7 +19,7 @@ from mvsrecon.io.pfm import read_pfm
 from mvsrecon.io.ply import read_ply
 from mvsrecon.synthetic import SyntheticConfig, build_scene, run_synthetic
 from mvsrecon.synthetic.primitives import Box, Cylinder, Quad, Sphere
-from mvsrecon.synthetic.render import cast_pixels, render_view
+from mvsrecon.synthetic.render import cast_pixels, ray_dirs, render_view
 
 SIZE = (200, 150)
 VIEWS = 6
@@ -388,7 +388,7 @@ def test_sift_locks_on_and_matches_are_geometrically_right(gt):
     assert np.sum(err < 2.0) > 30 and np.mean(err < 2.0) > 0.5, np.quantile(err, [0.25, 0.5, 0.75])
 
 
-@pytest.mark.parametrize("kind", ["room", "facade"])
+@pytest.mark.parametrize("kind", ["room", "facade", "street"])
 def test_other_kinds_render(kind):
     scene = build_scene(1, 3, (80, 60), kind)
     for v in scene.views:
@@ -397,6 +397,26 @@ def test_other_kinds_render(kind):
         assert (depth > 0).mean() > (0.999 if kind == "room" else 0.6)  # a closed room has no sky
         assert np.allclose(np.linalg.norm(normal[depth > 0], axis=1), 1, atol=1e-5)
         assert depth[depth > 0].min() > 0.3  # the camera is not inside or against an object
+
+
+def test_street_grows_with_views_and_photos_overlap_only_neighbours(tmp_path):
+    from mvsrecon.synthetic.scene import STREET_STEP
+    from mvsrecon.synthetic.sparse import visible_in
+
+    short, long = build_scene(0, 10, (80, 60), "street"), build_scene(0, 60, (80, 60), "street")
+    walk = lambda sc: np.linalg.norm(sc.views[-1].center - sc.views[0].center)  # noqa: E731
+    assert walk(short) == pytest.approx(9 * STREET_STEP, abs=0.2) and walk(long) == pytest.approx(59 * STREET_STEP, abs=0.2)
+    assert long.aabb()[1][0] - long.aabb()[0][0] > walk(long) + 10  # buildings beyond both ends of the walk
+    first = long.views[0]
+    xs, ys = (g.ravel() for g in np.meshgrid(np.arange(0, 80, 4.0), np.arange(0, 60, 4.0)))
+    hits = cast_pixels(long, first, xs, ys)
+    pts = first.center + hits.t[:, None] * ray_dirs(first, xs, ys)  # the surfaces photo 0 sees
+    ok = np.isfinite(hits.t)
+    seen = [visible_in(long, v, pts[ok], hits.normal[ok])[0].mean() for v in long.views]
+    assert seen[1] > 0.7 and seen[3] > 0.4  # the next photos see most of the first one's surfaces
+    assert max(seen[20:]) == 0.0  # photos 20 m down the street see none of them
+    s = run_synthetic(SyntheticConfig(views=4, width=64, height=48, kind="street"), tmp_path / "street")
+    assert s.views == 4 and s.points > 100 and s.faces > 100
 
 
 # --------------------------------------------------------------------------- stage behaviour

@@ -1,6 +1,6 @@
 """Procedural scene descriptions: primitives, materials, light and cameras, from a seed.
 
-World frame: z up, metres-ish units. Three kinds:
+World frame: z up, metres-ish units. Four kinds:
 
 * ``"objects"`` — boxes, spheres and cylinders (upright and lying) on a ground square,
   inside a low walled courtyard; cameras on an arc around them, looking down at them.
@@ -9,6 +9,10 @@ World frame: z up, metres-ish units. Three kinds:
 * ``"facade"`` — a street façade with relief (plinth, pilasters, bands, sills, lintels,
   window panes, balconies, a cornice, columns) over a street; cameras on a line along the
   street looking at it.
+* ``"street"`` — a long street of buildings (each its own width, height, setback, wall
+  texture, window grid), the cameras walking along it 1 m apart and looking sideways at the
+  façades; the street grows with ``views``, so each photo overlaps only its neighbours (about
+  ±8 photos): the scene for SfM at scale (retrieval matching, drift of a long walk).
 
 Everything is a pure function of ``(seed, views, size, kind)``.
 """
@@ -24,7 +28,7 @@ from ..scene.model import View
 from .primitives import Box, Cylinder, Primitive, Quad, Sphere
 from .textures import Material, SolidTexture, random_material
 
-KINDS = ("objects", "room", "facade")
+KINDS = ("objects", "room", "facade", "street")
 
 X, Y, Z = np.eye(3)
 
@@ -314,6 +318,68 @@ def _facade(rng, n_views: int, K, size):
     return prims, mats, _views(centers, targets, K, size)
 
 
+STREET_STEP = 1.0
+"""Distance between consecutive cameras of the ``street`` kind (world units, metres)."""
+STREET_DISTANCE = 8.0
+"""Distance of the ``street`` cameras from the building line."""
+
+
+def _street(rng, n_views: int, K, size):
+    """A straight street along x: buildings on the line y = 0 (façades facing -y), cameras
+    walking along y = -STREET_DISTANCE looking at them, STREET_STEP apart, with jitter."""
+    length = STREET_STEP * (n_views - 1)
+    x_lo, x_hi = -length / 2 - 1.3 * STREET_DISTANCE - 2, length / 2 + 1.3 * STREET_DISTANCE + 2
+    mats = [random_material(rng, 0.5), random_material(rng, 0.3), random_material(rng, 0.25)]  # street, stone, glass
+    mats[2].dark, mats[2].light = (0.05, 0.07, 0.1), (0.35, 0.42, 0.5)
+    walls = [random_material(rng, rng.uniform(0.35, 0.55)) for _ in range(6)]  # one per building, cycled
+    first_wall = len(mats)
+    mats += walls
+    prims: list[Primitive] = [Quad(center=[(x_lo + x_hi) / 2, -STREET_DISTANCE - 4, 0], u=X, v=Y,
+                                   half=[(x_hi - x_lo) / 2, STREET_DISTANCE + 6], material=0, name="street")]
+
+    def box(c, half, m, name, hide_bottom=False):
+        prims.append(Box(center=c, half=half, material=m, name=name, hide_bottom=hide_bottom))
+
+    x, b, prev = x_lo, 0, None
+    while x < x_hi:
+        w = rng.uniform(7.0, 14.0)
+        floors = int(rng.integers(2, 5))
+        fh = rng.uniform(2.8, 3.4)
+        H = floors * fh + 0.6
+        y0 = -rng.uniform(0.0, 0.8)  # setback of the façade
+        wall = first_wall + int(rng.integers(0, len(walls)))
+        xc = x + w / 2
+        prims.append(Quad(center=[xc, y0, H / 2], u=X, v=Z, half=[w / 2, H / 2], material=wall, name=f"wall{b}"))
+        if prev is not None and abs(prev[0] - y0) > 1e-3:  # the side wall between two setbacks
+            (fy, fH, fm) = prev if prev[0] < y0 else (y0, H, wall)  # it belongs to the front building
+            prims.append(Quad(center=[x, (fy + max(prev[0], y0)) / 2, fH / 2], u=Y, v=Z,
+                              half=[abs(prev[0] - y0) / 2, fH / 2], material=fm, name=f"side{b}"))
+        prev = (y0, H, wall)
+        box([xc, y0 - 0.15, H - 0.15], [w / 2, 0.15 + rng.uniform(0, 0.3), 0.15], 1, f"cornice{b}")
+        box([xc, y0 - 0.1, 0.25], [w / 2, 0.1 + rng.uniform(0, 0.15), 0.25], 1, f"plinth{b}", hide_bottom=True)
+        n_bays = max(2, int(w / rng.uniform(2.0, 3.0)))
+        bay = w / n_bays
+        ww, wh = bay * rng.uniform(0.2, 0.32), fh * rng.uniform(0.22, 0.32)
+        depth = rng.uniform(0.03, 0.12)
+        for f in range(floors):
+            zc = 0.5 + f * fh + fh * 0.5
+            for i in range(n_bays):
+                bx = x + (i + 0.5) * bay
+                if f == 0 and i == n_bays // 2:
+                    box([bx, y0 - 0.02, 0.5 + 1.05], [ww * 1.1, 0.02, 1.05], 2, f"door{b}")
+                    continue
+                box([bx, y0 - 0.015, zc], [ww, 0.015, wh], 2, f"pane{b}_{f}_{i}")
+                box([bx, y0 - depth, zc - wh - 0.05], [ww + 0.08, depth, 0.05], 1, f"sill{b}_{f}_{i}")
+        x += w
+        b += 1
+    centers, targets = [], []
+    for i in range(n_views):
+        cx = -length / 2 + STREET_STEP * i + rng.uniform(-0.05, 0.05)
+        centers.append(np.array([cx, -STREET_DISTANCE + rng.uniform(-0.1, 0.1), 1.6 + rng.uniform(-0.08, 0.08)]))
+        targets.append(np.array([cx + rng.uniform(-0.6, 0.6), 0.0, 2.4 + rng.uniform(-0.3, 0.3)]))
+    return prims, mats, _views(centers, targets, K, size)
+
+
 def build_scene(seed: int = 0, views: int = 10, size: tuple[int, int] = (320, 240),
                 kind: str = "objects") -> SyntheticScene:
     """The deterministic scene of ``(seed, views, size, kind)``; nothing is rendered yet."""
@@ -325,11 +391,12 @@ def build_scene(seed: int = 0, views: int = 10, size: tuple[int, int] = (320, 24
     if w < 16 or h < 16:
         raise InputError(f"image size {w}x{h} is too small", fix="pass --size WxH with both sides >= 16")
     rng = np.random.default_rng([int(seed), KINDS.index(kind)])
-    hfov = {"objects": 60.0, "room": 70.0, "facade": 62.0}[kind] * rng.uniform(0.95, 1.05)
+    hfov = {"objects": 60.0, "room": 70.0, "facade": 62.0, "street": 62.0}[kind] * rng.uniform(0.95, 1.05)
     K = intrinsics(w, h, hfov)
-    prims, mats, cams = {"objects": _objects, "room": _room, "facade": _facade}[kind](rng, views, K, (w, h))
+    prims, mats, cams = {"objects": _objects, "room": _room, "facade": _facade,
+                         "street": _street}[kind](rng, views, K, (w, h))
     az = rng.uniform(0, 2 * np.pi)
-    light = np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.85]) if kind != "facade" \
+    light = np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.85]) if kind not in ("facade", "street") \
         else np.array([0.35 * np.cos(az), -0.6, 0.7])
     light /= np.linalg.norm(light)
     texture = SolidTexture(mats, len(prims), [p.material for p in prims], seed=int(seed))

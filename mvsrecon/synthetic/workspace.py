@@ -59,7 +59,7 @@ class SyntheticConfig:
     width: int = 320
     height: int = 240
     kind: str = "objects"
-    """Scene layout: objects | room | facade."""
+    """Scene layout: objects | room | facade | street (grows with views: 1 m between cameras)."""
     supersample: int = 2
     """Colour supersamples per pixel side at silhouettes and creases."""
     points_per_view: int = 400
