@@ -287,8 +287,8 @@ def test_bad_inputs_are_clear_errors(tmp_path, synthetic):
         run_sfm(SfMConfig(camera_model="FISHY"), one, tmp_path / "o3")
     with pytest.raises(InputError, match="f, cx, cy, k"):
         SfMConfig(camera_params="1,2").validate()
-    with pytest.raises(InputError, match="sequential"):
-        SfMConfig(matcher="vocabtree").validate()
+    with pytest.raises(InputError, match="vocabtree"):
+        SfMConfig(matcher="bagofwords").validate()
 
 
 def test_single_camera_needs_one_image_size(synthetic, tmp_path):

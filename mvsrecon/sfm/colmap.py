@@ -8,8 +8,10 @@ The steps, in the order :func:`colmap_steps` runs them:
    resumes where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
    whose EXIF names the same camera, focal length and size share one camera, others get one
    camera each (COLMAP's AUTO mode) unless ``single_camera``.
-2. :func:`match_features` - exhaustive or sequential matching plus geometric verification
-   (pairs already matched in the database are skipped too).
+2. :func:`.pairs.plan_pairs` decides which pairs to match (exhaustive, vocabulary-tree
+   retrieval, sequential, spatial; auto by the number of photos), then :func:`match_features`
+   matches exactly those and verifies them geometrically (pairs already matched in the
+   database are skipped too).
 3. :func:`build_model` - incremental or global mapping; the model that registers the most
    images is kept. When some images fail to register, incremental mapping is retried once with
    relaxed registration thresholds and the better model is kept.
@@ -32,6 +34,7 @@ from ..errors import InputError, SfMError
 from ..utils.lazy import import_pycolmap
 from .config import SfMConfig
 from .intake import ImageSet, name_list
+from .pairs import plan_pairs, require_gps, resolve_matcher, write_pairs
 
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 """Camera models without lens distortion; every other model is undistorted before MVS."""
@@ -63,6 +66,8 @@ def colmap_log(log_dir: str | Path) -> Iterator[Path]:
 # ----------------------------------------------------------------------------- features
 
 
+PAIRS_FILE = ".pairs.txt"
+"""The match list :func:`match_features` hands to COLMAP (the planned pairs)."""
 IMPORT_TMP = ".database.import.db"
 """Where :func:`import_images` builds a new database before renaming it to ``database.db``."""
 
@@ -150,22 +155,22 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
                               extraction_options=extraction, device=pycolmap.Device.cpu)
 
 
-def match_features(database: str | Path, conf: SfMConfig) -> None:
-    """Match the database's images (exhaustive or sequential) and verify the pairs geometrically."""
+def match_features(database: str | Path, conf: SfMConfig, pairs: list[tuple[str, str]] | None = None) -> None:
+    """Match the image-name ``pairs`` (default: :func:`.pairs.plan_pairs` for ``conf.matcher``) and
+    verify them geometrically. The pairs go to COLMAP as a match list (``.pairs.txt`` beside the
+    database); pairs already matched in the database are skipped (resume)."""
     pycolmap = import_pycolmap()
+    database = Path(database)
+    if pairs is None:
+        pairs = plan_pairs(database, conf, database.parent)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = conf.pycolmap_threads
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf.seed
-    if conf.matcher == "sequential":
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = conf.sequential_overlap
-        pairing.num_threads = conf.pycolmap_threads
-        pycolmap.match_sequential(Path(database), matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-    else:
-        pycolmap.match_exhaustive(Path(database), matching_options=matching,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(write_pairs(pairs, database.parent / PAIRS_FILE))
+    pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                               verification_options=verification, device=pycolmap.Device.cpu)
 
 
 @dataclass
@@ -347,13 +352,21 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
     out = Path(out)
     database = out / "database.db"
     with colmap_log(out / "logs"):
+        matcher = resolve_matcher(conf, len(images.names))
+        if matcher == "spatial":  # fail before the long extraction when no photo has GPS
+            import_images(database, images, conf)
+            require_gps(database)
         emit("extracting features", "begin")
         extract_features(database, images, conf)
         emit("extracting features", "end")
         features = read_database_report(database).num_features
 
+        emit(f"planning pairs ({matcher})", "begin")
+        pairs = plan_pairs(database, conf, out)
+        emit(f"planning pairs ({matcher})", "end")
+
         emit("matching", "begin")
-        match_features(database, conf)
+        match_features(database, conf, pairs)
         emit("matching", "end")
 
         mapping_step = f"mapping ({conf.mapper})"
@@ -370,7 +383,7 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
         emit("undistorting", "end")
         report = read_database_report(database)
     pycolmap = import_pycolmap()
-    return {**stats, "verified_pairs": len(report.verified_pairs), "cameras_with_exif_focal": report.cameras_with_prior,
+    return {**stats, "matcher": matcher, "matched_pairs": len(pairs), "verified_pairs": len(report.verified_pairs), "cameras_with_exif_focal": report.cameras_with_prior,
             "mapping_attempts": mapping.attempts, "models": mapping.num_models,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
                          "colmap_build": str(pycolmap.COLMAP_build)},

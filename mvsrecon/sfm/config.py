@@ -2,13 +2,19 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..config import to_dict
 from ..errors import InputError
 from ..stage import option_name
+from ..utils.files import sha256_file
 from ..utils.lazy import import_pycolmap
 
-MATCHERS = ("exhaustive", "sequential")
+MATCHERS = ("auto", "exhaustive", "vocabtree", "sequential", "spatial")
+AUTO_EXHAUSTIVE_MAX_IMAGES = 100
+"""``--matcher auto`` matches every pair up to this many photos and by retrieval (vocabtree) above:
+the crossover measured on rendered streets (bench/sfm_scale.py, bench/README.md)."""
+MAX_NUM_NEIGHBORS = 1000
 MAPPERS = ("incremental", "global")
 
 
@@ -28,8 +34,16 @@ class SfMConfig:
     """SIFT runs on images downscaled to this longer side (COLMAP's default); -1 = full size."""
     max_num_features: int = 8192
     """Most SIFT features kept per image."""
-    matcher: str = "exhaustive"
-    """exhaustive (every pair; up to a few hundred photos) or sequential (video frames in name order)."""
+    matcher: str = "auto"
+    """auto (exhaustive up to 100 photos, vocabtree above: the measured crossover), exhaustive (every
+    pair, n(n-1)/2), vocabtree (each photo with its --num-neighbors most similar by retrieval: pairs
+    grow linearly), sequential (video frames in name order), spatial (nearest by EXIF GPS)."""
+    num_neighbors: int = 20
+    """vocabtree / spatial: each photo is matched with this many nearest photos (retrieval or GPS);
+    sequential with --vocab-tree: loop-closure candidates per frame."""
+    vocab_tree: str = ""
+    """A COLMAP vocabulary tree file for vocabtree (and loop closure of sequential); empty = build
+    one from the photos' own SIFT descriptors, cached as OUT/vocab_tree.bin."""
     sequential_overlap: int = 10
     """Sequential matching: each frame is matched with this many following frames."""
     mapper: str = "incremental"
@@ -71,6 +85,11 @@ class SfMConfig:
             if len(values) != len(camera.params):
                 raise InputError(f"--camera-params needs {len(camera.params)} comma-separated numbers for "
                                  f"{self.camera_model} ({camera.params_info}), got {self.camera_params!r}")
+        if not 1 <= self.num_neighbors <= MAX_NUM_NEIGHBORS:
+            raise InputError(f"--num-neighbors must be between 1 and {MAX_NUM_NEIGHBORS}, got {self.num_neighbors}")
+        if self.vocab_tree and not Path(self.vocab_tree).is_file():
+            raise InputError("--vocab-tree: no such file", self.vocab_tree,
+                             "give a COLMAP vocabulary tree file, or leave --vocab-tree out to build one from the photos")
         for name in ("max_num_features", "sequential_overlap"):
             if getattr(self, name) < 1:
                 raise InputError(f"{option_name(name)} must be at least 1, got {getattr(self, name)}")
@@ -95,5 +114,9 @@ class SfMConfig:
 
 
 def hashed_config(conf: SfMConfig) -> dict:
-    """The part of ``conf`` that identifies the stage's outputs: all but ``threads`` and ``deterministic``."""
-    return {k: v for k, v in to_dict(conf).items() if k not in ("threads", "deterministic")}
+    """The part of ``conf`` that identifies the stage's outputs: all but ``threads`` and
+    ``deterministic``, with a given ``vocab_tree`` named by its content (sha256) rather than its path."""
+    out = {k: v for k, v in to_dict(conf).items() if k not in ("threads", "deterministic")}
+    if conf.vocab_tree:
+        out["vocab_tree"] = "sha256:" + sha256_file(conf.vocab_tree)[:16]
+    return out

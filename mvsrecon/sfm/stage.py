@@ -23,14 +23,15 @@ from ..io.images import is_image_file
 from ..stage import Progress, check_stage, emit, write_marker
 from ..utils.isolated import run_isolated
 from ..stage import Steps
-from .colmap import IMPORT_TMP, colmap_steps
+from .colmap import IMPORT_TMP, PAIRS_FILE, colmap_steps
+from .pairs import AUTO_EXHAUSTIVE_MAX_IMAGES, VOCAB_TREE
 from .config import SfMConfig, hashed_config
 from .intake import ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
 
 STAGE = "sfm"
 EXHAUSTIVE_WARN_IMAGES = 300
 """Above this many images exhaustive matching gets slow (n²/2 pairs): the stage warns."""
-_OUTPUTS = ("database.db", IMPORT_TMP, "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp",
+_OUTPUTS = ("database.db", IMPORT_TMP, PAIRS_FILE, VOCAB_TREE, "vocab_tree.json", "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp",
             ".dense.tmp")
 
 
@@ -53,6 +54,10 @@ class SfMSummary:
     duplicates: list[dict] = field(default_factory=list)
     rotated: list[str] = field(default_factory=list)
     """Photos written upright (EXIF rotation)."""
+    matcher: str = ""
+    """The matcher that ran (``auto`` resolved)."""
+    matched_pairs: int = 0
+    """Image pairs matched (the planned pairs); ``verified_pairs`` of them passed geometric verification."""
     verified_pairs: int = 0
     cameras_with_exif_focal: int = 0
     mapping_attempts: list[dict] = field(default_factory=list)
@@ -121,7 +126,8 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
             warn(text)
         if conf.matcher == "exhaustive" and len(image_set.names) > EXHAUSTIVE_WARN_IMAGES:
             warn(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
-                 "for video frames --matcher sequential is much faster")
+                 f"--matcher vocabtree (the default, auto, above {AUTO_EXHAUSTIVE_MAX_IMAGES} photos) "
+                 "matches each with its nearest photos, and sequential suits video frames")
         facts = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
                              on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
                              stderr_file=out / "logs" / "pycolmap.stderr")
