@@ -100,7 +100,8 @@ def child(args) -> None:
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
-    conf = SfMConfig(matcher=args.matcher, num_neighbors=args.num_neighbors)
+    conf = SfMConfig(matcher=args.matcher, num_neighbors=args.num_neighbors, single_camera=args.single_camera,
+                     mapper=args.mapper)
     start = time.perf_counter()
     s = run_sfm(conf, scene / "images", out)
     total = time.perf_counter() - start
@@ -139,6 +140,8 @@ def main() -> None:
     p.add_argument("--num-neighbors", type=int, default=20)
     p.add_argument("--out", default="/tmp/sfm_scale")
     p.add_argument("--exhaustive-limit-s", type=float, default=1800.0)
+    p.add_argument("--single-camera", action="store_true", help="SfM with --single-camera (one set of intrinsics)")
+    p.add_argument("--mapper", default="incremental")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--scene", help=argparse.SUPPRESS)
     p.add_argument("--sfm-out", help=argparse.SUPPRESS)
@@ -160,13 +163,16 @@ def main() -> None:
                 print(f"# skip exhaustive at {n} views: ~{per_pair * n * (n - 1) / 2:.0f} s of matching predicted",
                       flush=True)
                 continue
-            r = run_child([__file__, "--child", "--scene", str(scene), "--sfm-out", str(out / f"sfm_{m}_{n}"),
-                           "--matcher", m, "--num-neighbors", str(args.num_neighbors)])
+            extra = (["--single-camera"] if args.single_camera else []) + ["--mapper", args.mapper]
+            tag = ("_single" if args.single_camera else "") + ("" if args.mapper == "incremental" else f"_{args.mapper}")
+            r = run_child([__file__, "--child", "--scene", str(scene), "--sfm-out", str(out / f"sfm_{m}_{n}{tag}"),
+                           "--matcher", m, "--num-neighbors", str(args.num_neighbors), *extra])
             if "error" in r:
                 print(f"# {m} {n}: {r['error']}\n{r.get('stderr', '')}", flush=True)
                 continue
             if m == "exhaustive":
                 per_pair = _step(r, "matching") / max(r["pairs"], 1)
+            r["matcher"] += tag.replace("_", " ")
             results.append(r)
             print(json.dumps(r), flush=True)
             print(row(r), f"(load {os.getloadavg()[0]:.2f})", flush=True)

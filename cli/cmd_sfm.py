@@ -28,7 +28,8 @@ def sfm_summary_table(s) -> Table:
     return _table("structure from motion", [
         ("images", f"{s.images} used of {s.files} files"), ("registered", f"{s.registered} / {s.images}"),
         ("3D points", str(s.points)), ("mean reprojection error", f"{s.mean_reprojection_error:.3f} px"),
-        ("mean track length", f"{s.mean_track_length:.2f}"), ("verified image pairs", str(s.verified_pairs)),
+        ("mean track length", f"{s.mean_track_length:.2f}"),
+        ("matched image pairs", f"{s.matched_pairs} ({s.matcher})"), ("verified image pairs", str(s.verified_pairs)),
         *[(f"time: {step}", f"{seconds:.1f} s") for step, seconds in s.times], ("dense workspace", s.dense)])
 
 

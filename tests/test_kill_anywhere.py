@@ -19,7 +19,8 @@ from test_reproducible import data_digests, database_rows
 pytestmark = pytest.mark.slow
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 ARGS = ("--num-src", "4")  # every core: the threaded paths run as a user's run would
-SFM_STEPS = ("checking images", "extracting features", "matching", "mapping (incremental)", "undistorting")
+SFM_STEPS = ("checking images", "extracting features", "planning pairs (exhaustive)", "matching",
+             "mapping (incremental)", "undistorting")
 MOMENTS = [("sfm: checking images", 0.5), ("sfm: extracting features", 0.5), ("sfm: matching", 0.5),
            ("sfm: mapping (incremental)", 0.5), ("sfm: undistorting", 0.5), ("depth", 0.25), ("depth", 0.75),
            ("fusion", 0.5)]

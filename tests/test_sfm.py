@@ -78,8 +78,10 @@ def test_layout_marker_and_summary(sfm_out):
     summary = marker["summary"]
     assert summary["registered"] == summary["images"] == 10 and summary["unregistered_names"] == []
     assert summary["points"] > 500 and 0 < summary["mean_reprojection_error"] < 1.0
-    assert [s for s, _ in summary["times"]] == ["checking images", "extracting features", "matching",
+    assert [s for s, _ in summary["times"]] == ["checking images", "extracting features",
+                                                "planning pairs (exhaustive)", "matching",
                                                 "mapping (incremental)", "undistorting"]
+    assert summary["matcher"] == "exhaustive" and summary["matched_pairs"] == 45  # auto: 10 photos
     assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
     assert summary["versions"]["pycolmap"] and "COLMAP" in summary["versions"]["colmap"]
 

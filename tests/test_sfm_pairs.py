@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from mvsrecon.config import field_docs
 from mvsrecon.errors import InputError
 from mvsrecon.sfm import SfMConfig, run_sfm
 from mvsrecon.sfm.config import AUTO_EXHAUSTIVE_MAX_IMAGES, hashed_config
@@ -97,6 +98,7 @@ def test_auto_is_exhaustive_up_to_the_crossover_and_retrieval_above():
     assert resolve_matcher(SfMConfig(), AUTO_EXHAUSTIVE_MAX_IMAGES + 1) == "vocabtree"
     assert resolve_matcher(SfMConfig(matcher="exhaustive"), 10_000) == "exhaustive"
     assert SfMConfig().matcher == "auto"
+    assert f"exhaustive up to {AUTO_EXHAUSTIVE_MAX_IMAGES} photos" in field_docs(SfMConfig)["matcher"]  # in --help
 
 
 def test_spatial_without_gps_fails_before_extraction(street, tmp_path):
@@ -104,6 +106,39 @@ def test_spatial_without_gps_fails_before_extraction(street, tmp_path):
     with pytest.raises(InputError, match="GPS"):
         run_sfm(SfMConfig(matcher="spatial", **OPTIONS), street / "images", tmp_path / "out")
     assert time.perf_counter() - start < 10  # no SIFT of 40 photos first
+
+
+def _dms(value: float) -> tuple[float, float, float]:
+    d = int(value)
+    m = int((value - d) * 60)
+    return float(d), float(m), round(((value - d) * 60 - m) * 60, 5)
+
+
+def test_spatial_matches_the_nearest_photos_by_exif_gps(street, tmp_path):
+    import json
+
+    from PIL import Image
+
+    from mvsrecon.sfm.colmap import import_images
+    from mvsrecon.sfm.intake import collect_images
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cams = json.loads((street / "gt" / "scene.json").read_text())["cameras"][:12]
+    for c in cams:  # the walk runs along x (metres): longitude at 48 deg N, 1 m = 1.343e-5 deg
+        exif = Image.Exif()
+        exif.get_ifd(0x8825).update({1: "N", 2: _dms(48.0), 3: "E", 4: _dms(11.0 + c["center"][0] * 1.343e-5),
+                                     5: 0, 6: 520.0})
+        Image.open(street / c["image"]).convert("RGB").save(photos / c["name"].replace(".png", ".jpg"), exif=exif)
+    out = tmp_path / "out"
+    out.mkdir()
+    conf = SfMConfig(matcher="spatial", num_neighbors=3, **OPTIONS)
+    import_images(out / "database.db", collect_images(photos, out), conf)  # COLMAP reads the GPS here
+    pairs = plan_pairs(out / "database.db", conf, out)
+    index = {c["name"].replace(".png", ".jpg"): i for i, c in enumerate(cams)}
+    gaps = {(index[a], index[b]) for a, b in pairs}
+    assert all(0 < j - i <= 3 for i, j in gaps), sorted(gaps)  # only the nearest photos by position ...
+    assert all((i, i + 1) in gaps for i in range(len(cams) - 1))  # ... and every photo with the next
 
 
 def test_a_given_vocabulary_is_hashed_by_content(tmp_path):

@@ -383,7 +383,8 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
         emit("undistorting", "end")
         report = read_database_report(database)
     pycolmap = import_pycolmap()
-    return {**stats, "matcher": matcher, "matched_pairs": len(pairs), "verified_pairs": len(report.verified_pairs), "cameras_with_exif_focal": report.cameras_with_prior,
+    return {**stats, "matcher": matcher, "matched_pairs": len(pairs), "verified_pairs": len(report.verified_pairs),
+            "cameras_with_exif_focal": report.cameras_with_prior,
             "mapping_attempts": mapping.attempts, "models": mapping.num_models,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
                          "colmap_build": str(pycolmap.COLMAP_build)},

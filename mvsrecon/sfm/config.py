@@ -11,9 +11,11 @@ from ..utils.files import sha256_file
 from ..utils.lazy import import_pycolmap
 
 MATCHERS = ("auto", "exhaustive", "vocabtree", "sequential", "spatial")
-AUTO_EXHAUSTIVE_MAX_IMAGES = 100
+AUTO_EXHAUSTIVE_MAX_IMAGES = 64
 """``--matcher auto`` matches every pair up to this many photos and by retrieval (vocabtree) above:
-the crossover measured on rendered streets (bench/sfm_scale.py, bench/README.md)."""
+where the seconds of planning + matching cross on rendered 640x480 streets (bench/sfm_scale.py:
+50 photos 35 s exhaustive vs 48 s vocabtree incl. its 21 s vocabulary, 100 photos 129 s vs 78 s;
+the same poses within 0.01 deg)."""
 MAX_NUM_NEIGHBORS = 1000
 MAPPERS = ("incremental", "global")
 
@@ -35,7 +37,7 @@ class SfMConfig:
     max_num_features: int = 8192
     """Most SIFT features kept per image."""
     matcher: str = "auto"
-    """auto (exhaustive up to 100 photos, vocabtree above: the measured crossover), exhaustive (every
+    """auto (exhaustive up to 64 photos, vocabtree above: the measured crossover), exhaustive (every
     pair, n(n-1)/2), vocabtree (each photo with its --num-neighbors most similar by retrieval: pairs
     grow linearly), sequential (video frames in name order), spatial (nearest by EXIF GPS)."""
     num_neighbors: int = 20
@@ -89,7 +91,8 @@ class SfMConfig:
             raise InputError(f"--num-neighbors must be between 1 and {MAX_NUM_NEIGHBORS}, got {self.num_neighbors}")
         if self.vocab_tree and not Path(self.vocab_tree).is_file():
             raise InputError("--vocab-tree: no such file", self.vocab_tree,
-                             "give a COLMAP vocabulary tree file, or leave --vocab-tree out to build one from the photos")
+                             "give a COLMAP vocabulary tree file, or leave --vocab-tree out to build one "
+                             "from the photos")
         for name in ("max_num_features", "sequential_overlap"):
             if getattr(self, name) < 1:
                 raise InputError(f"{option_name(name)} must be at least 1, got {getattr(self, name)}")

@@ -31,8 +31,9 @@ from ..utils.lazy import import_pycolmap
 from .config import AUTO_EXHAUSTIVE_MAX_IMAGES, SfMConfig
 
 VOCAB_TREE = "vocab_tree.bin"
-"""The vocabulary built from the photos, in the SfM output folder; ``vocab_tree.json`` beside it
-holds what it was built from (its cache key)."""
+"""The vocabulary built from the photos, in the SfM output folder."""
+VOCAB_TREE_KEY = "vocab_tree.json"
+"""Beside it: what it was built from (its cache key), written after the tree."""
 VOCAB_MAX_DESCRIPTORS = 200_000
 """Descriptors the vocabulary is clustered from (the same share of every photo's, seeded)."""
 VOCAB_MAX_WORDS = 4096
@@ -151,7 +152,7 @@ def build_vocab_tree(db: Any, conf: SfMConfig, work_dir: str | Path) -> Path:
     reused while ``vocab_tree.json`` says it came from the same features and settings."""
     pycolmap = import_pycolmap()
     work_dir = Path(work_dir)
-    tree, meta = work_dir / VOCAB_TREE, work_dir / "vocab_tree.json"
+    tree, meta = work_dir / VOCAB_TREE, work_dir / VOCAB_TREE_KEY
     names = _names_by_id(db)
     key = _tree_key(db, conf, names)
     if tree.is_file() and meta.is_file():

@@ -24,15 +24,15 @@ from ..stage import Progress, check_stage, emit, write_marker
 from ..utils.isolated import run_isolated
 from ..stage import Steps
 from .colmap import IMPORT_TMP, PAIRS_FILE, colmap_steps
-from .pairs import AUTO_EXHAUSTIVE_MAX_IMAGES, VOCAB_TREE
-from .config import SfMConfig, hashed_config
+from .config import AUTO_EXHAUSTIVE_MAX_IMAGES, SfMConfig, hashed_config
+from .pairs import VOCAB_TREE, VOCAB_TREE_KEY
 from .intake import ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
 
 STAGE = "sfm"
 EXHAUSTIVE_WARN_IMAGES = 300
 """Above this many images exhaustive matching gets slow (n²/2 pairs): the stage warns."""
-_OUTPUTS = ("database.db", IMPORT_TMP, PAIRS_FILE, VOCAB_TREE, "vocab_tree.json", "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp",
-            ".dense.tmp")
+_OUTPUTS = ("database.db", IMPORT_TMP, PAIRS_FILE, VOCAB_TREE, VOCAB_TREE_KEY, "sparse", "dense", "logs",
+            "images_upright", ".mapping", ".sparse.tmp", ".dense.tmp")
 
 
 @dataclass
