@@ -159,7 +159,10 @@ def _camera_hints(conf: SfMConfig, image_set: ImageSet, num_cameras: int, with_p
     one_size = len(set(image_set.sizes.values())) == 1
     if not conf.single_camera and num_cameras > 1 and with_prior == 0 and one_size:
         hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
-                     "camera with a fixed zoom took them, --single-camera gives more accurate poses")
+                     "camera with a fixed zoom took them, --single-camera gives more accurate poses"
+                     + (" (on a rendered 100-photo walk it cut the largest relative rotation error from 0.63 deg "
+                        "to 0.10 deg: one focal length per photo lets a long walk bend)"
+                        if len(image_set.names) >= 50 else ""))
         if conf.mapper == "global":
             hints.append("global mapping with one unknown focal length per photo can fail silently: "
                          "prefer --single-camera or --mapper incremental")
