@@ -34,7 +34,7 @@ def synthetic(
     views: int = typer.Option(10, help="Number of cameras."),
     size: str = typer.Option("320x240", help="Image size WIDTHxHEIGHT in pixels."),
     kind: str = typer.Option("objects", metavar=metavar(KINDS),
-                             help="Scene layout: objects (on a ground plane), room, facade."),
+                             help="Scene layout: objects (on a ground plane), room, facade, street (a long street that grows with --views, 1 m between cameras)."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ) -> None:
     """Render a deterministic textured scene plus its ground truth (depth, normals, mesh, cameras).

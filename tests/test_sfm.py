@@ -78,8 +78,10 @@ def test_layout_marker_and_summary(sfm_out):
     summary = marker["summary"]
     assert summary["registered"] == summary["images"] == 10 and summary["unregistered_names"] == []
     assert summary["points"] > 500 and 0 < summary["mean_reprojection_error"] < 1.0
-    assert [s for s, _ in summary["times"]] == ["checking images", "extracting features", "matching",
+    assert [s for s, _ in summary["times"]] == ["checking images", "extracting features",
+                                                "planning pairs (exhaustive)", "matching",
                                                 "mapping (incremental)", "undistorting"]
+    assert summary["matcher"] == "exhaustive" and summary["planned_pairs"] == 45  # auto: 10 photos
     assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
     assert summary["versions"]["pycolmap"] and "COLMAP" in summary["versions"]["colmap"]
 
@@ -287,8 +289,8 @@ def test_bad_inputs_are_clear_errors(tmp_path, synthetic):
         run_sfm(SfMConfig(camera_model="FISHY"), one, tmp_path / "o3")
     with pytest.raises(InputError, match="f, cx, cy, k"):
         SfMConfig(camera_params="1,2").validate()
-    with pytest.raises(InputError, match="sequential"):
-        SfMConfig(matcher="vocabtree").validate()
+    with pytest.raises(InputError, match="vocabtree"):
+        SfMConfig(matcher="bagofwords").validate()
 
 
 def test_single_camera_needs_one_image_size(synthetic, tmp_path):

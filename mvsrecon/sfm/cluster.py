@@ -61,29 +61,6 @@ Rows = dict[str, tuple[list[str], list[tuple]]]
 """table -> (column names, rows): rows of a COLMAP database, as its own code wrote them."""
 
 
-# ----------------------------------------------------------------------------- the pairs
-
-
-def generator_pairs(database: str | Path, conf: SfMConfig, work_dir: str | Path | None = None) -> list[tuple[str, str]]:
-    """The image pairs (names) the local matcher of ``conf.matcher`` visits, in its order, from
-    pycolmap's own pair generators with the options of :func:`~mvsrecon.sfm.colmap.match_features`.
-    (``work_dir`` is unused; the signature is that of a pair planner that may cache there.)"""
-    pycolmap = import_pycolmap()
-    db = pycolmap.Database.open(str(database))
-    try:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        if conf.matcher == "sequential":
-            options = pycolmap.SequentialPairingOptions()
-            options.overlap = conf.sequential_overlap
-            generator = pycolmap.SequentialPairGenerator(options, db)
-        else:
-            generator = pycolmap.ExhaustivePairGenerator(pycolmap.ExhaustivePairingOptions(), db)
-        pairs = generator.all_pairs()
-    finally:
-        db.close()
-    return [(names[a], names[b]) for a, b in pairs]
-
-
 # ----------------------------------------------------------------------------- the database
 
 

@@ -9,8 +9,10 @@ The steps, in the order :func:`colmap_steps` runs them:
    resumes where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
    whose EXIF names the same camera, focal length and size share one camera, others get one
    camera each (COLMAP's AUTO mode) unless ``single_camera``.
-2. :func:`match_features` - exhaustive or sequential matching plus geometric verification
-   (pairs already matched in the database are skipped too). With ``--executor ray`` both steps
+2. :func:`.pairs.plan_pairs` decides which pairs to match (exhaustive, vocabulary-tree
+   retrieval, sequential, spatial; auto by the number of photos), then :func:`match_features`
+   matches exactly those and verifies them geometrically (pairs already matched in the
+   database are skipped too). With ``--executor ray`` extraction and matching
    run on the cluster and give the same database (:mod:`mvsrecon.sfm.cluster`).
 3. :func:`build_model` - incremental or global mapping; the model that registers the most
    images is kept. When some images fail to register, incremental mapping is retried once with
@@ -35,6 +37,7 @@ from ..utils.lazy import import_pycolmap
 from ..utils.ray_cluster import joined
 from .config import SfMConfig
 from .intake import ImageSet, name_list
+from .pairs import plan_pairs, require_gps, resolve_matcher, write_pairs
 
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 """Camera models without lens distortion; every other model is undistorted before MVS."""
@@ -66,6 +69,8 @@ def colmap_log(log_dir: str | Path) -> Iterator[Path]:
 # ----------------------------------------------------------------------------- features
 
 
+PAIRS_FILE = ".pairs.txt"
+"""The match list :func:`match_features` hands to COLMAP (the planned pairs)."""
 IMPORT_TMP = ".database.import.db"
 """Where :func:`import_images` builds a new database before renaming it to ``database.db``."""
 
@@ -176,28 +181,26 @@ def matching_options(conf: SfMConfig, threads: int | None = None) -> tuple[Any, 
     return matching, verification
 
 
-def match_features(database: str | Path, conf: SfMConfig) -> dict:
-    """Match the database's images (exhaustive or sequential) and verify the pairs geometrically,
-    here or, with ``--executor ray``, on the Ray cluster (:mod:`mvsrecon.sfm.cluster`). Pairs
-    already matched are skipped. Returns {"matched_pairs": pairs matched by this call} (and
-    "workers" on Ray)."""
-    from .cluster import generator_pairs, match_on_cluster, unmatched
+def match_features(database: str | Path, conf: SfMConfig, pairs: list[tuple[str, str]] | None = None) -> dict:
+    """Match the image-name ``pairs`` (default: :func:`.pairs.plan_pairs` for ``conf.matcher``) and
+    verify them geometrically, here or, with ``--executor ray``, on the Ray cluster
+    (:mod:`mvsrecon.sfm.cluster`). Locally the pairs go to COLMAP as a match list (``.pairs.txt``
+    beside the database). Pairs already matched in the database are skipped (resume). Returns
+    {"matched_pairs": pairs matched by this call} (and "workers" on Ray)."""
+    from .cluster import match_on_cluster, unmatched
 
     pycolmap = import_pycolmap()
-    pairs = generator_pairs(database, conf, Path(database).parent)
+    database = Path(database)
+    if pairs is None:
+        pairs = plan_pairs(database, conf, database.parent)
     if conf.executor == "ray":
         return match_on_cluster(database, conf, pairs)
     todo = unmatched(database, pairs)
     matching, verification = matching_options(conf)
-    if conf.matcher == "sequential":
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = conf.sequential_overlap
-        pairing.num_threads = conf.pycolmap_threads
-        pycolmap.match_sequential(Path(database), matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-    else:
-        pycolmap.match_exhaustive(Path(database), matching_options=matching,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(write_pairs(pairs, database.parent / PAIRS_FILE))
+    pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                               verification_options=verification, device=pycolmap.Device.cpu)
     return {"matched_pairs": len(todo)}
 
 
@@ -380,6 +383,10 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
     out = Path(out)
     database = out / "database.db"
     with colmap_log(out / "logs"):
+        matcher = resolve_matcher(conf, len(images.names))
+        if matcher == "spatial":  # fail before the long extraction when no photo has GPS
+            import_images(database, images, conf)
+            require_gps(database)
         # one connection to the cluster for both steps (each joins it only when not joined)
         with joined(conf.ray_address) if conf.executor == "ray" else contextlib.nullcontext():
             emit("extracting features", "begin")
@@ -387,8 +394,12 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
             emit("extracting features", "end")
             features = read_database_report(database).num_features
 
+            emit(f"planning pairs ({matcher})", "begin")
+            pairs = plan_pairs(database, conf, out)
+            emit(f"planning pairs ({matcher})", "end")
+
             emit("matching", "begin")
-            matched = match_features(database, conf)
+            matched = match_features(database, conf, pairs)
             emit("matching", "end")
         workers: dict[str, dict] = {}
         for done in (extracted, matched):
@@ -409,7 +420,8 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
         emit("undistorting", "end")
         report = read_database_report(database)
     pycolmap = import_pycolmap()
-    return {**stats, "verified_pairs": len(report.verified_pairs), "cameras_with_exif_focal": report.cameras_with_prior,
+    return {**stats, "matcher": matcher, "planned_pairs": len(pairs), "verified_pairs": len(report.verified_pairs),
+            "cameras_with_exif_focal": report.cameras_with_prior,
             "mapping_attempts": mapping.attempts, "models": mapping.num_models,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
                          "colmap_build": str(pycolmap.COLMAP_build)},

@@ -2,15 +2,23 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..config import to_dict
 from ..errors import InputError
 from ..stage import option_name
+from ..utils.files import sha256_file
 from ..utils.lazy import import_pycolmap
 from ..utils.limits import INT32_MAX, SEED_MAX, check_int, check_threads
 from ..utils.ray_cluster import EXECUTORS, check_executor  # noqa: F401 - EXECUTORS: the --executor choices (help)
 
-MATCHERS = ("exhaustive", "sequential")
+MATCHERS = ("auto", "exhaustive", "vocabtree", "sequential", "spatial")
+AUTO_EXHAUSTIVE_MAX_IMAGES = 64
+"""``--matcher auto`` matches every pair up to this many photos and by retrieval (vocabtree) above:
+where the seconds of planning + matching cross on rendered 640x480 streets (bench/sfm_scale.py:
+50 photos 35 s exhaustive vs 48 s vocabtree incl. its 21 s vocabulary, 100 photos 129 s vs 78 s;
+the same poses within 0.01 deg)."""
+MAX_NUM_NEIGHBORS = 1000
 MAPPERS = ("incremental", "global")
 MAX_FEATURES = 1_000_000
 """Most SIFT features per image, and most frames a sequential match reaches, an option may ask for."""
@@ -32,8 +40,16 @@ class SfMConfig:
     """SIFT runs on images downscaled to this longer side (COLMAP's default); -1 = full size."""
     max_num_features: int = 8192
     """Most SIFT features kept per image."""
-    matcher: str = "exhaustive"
-    """exhaustive (every pair; up to a few hundred photos) or sequential (video frames in name order)."""
+    matcher: str = "auto"
+    """auto (exhaustive up to 64 photos, vocabtree above: the measured crossover), exhaustive (every
+    pair, n(n-1)/2), vocabtree (each photo with its --num-neighbors most similar by retrieval: pairs
+    grow linearly), sequential (video frames in name order), spatial (nearest by EXIF GPS)."""
+    num_neighbors: int = 20
+    """vocabtree / spatial: each photo is matched with this many nearest photos (retrieval or GPS);
+    sequential with --vocab-tree: loop-closure candidates per frame."""
+    vocab_tree: str = ""
+    """A COLMAP vocabulary tree file for vocabtree (and loop closure of sequential); empty = build
+    one from the photos' own SIFT descriptors, cached as OUT/vocab_tree.bin."""
     sequential_overlap: int = 10
     """Sequential matching: each frame is matched with this many following frames."""
     mapper: str = "incremental"
@@ -82,6 +98,11 @@ class SfMConfig:
             if len(values) != len(camera.params):
                 raise InputError(f"--camera-params needs {len(camera.params)} comma-separated numbers for "
                                  f"{self.camera_model} ({camera.params_info}), got {self.camera_params!r}")
+        check_int("--num-neighbors", self.num_neighbors, 1, MAX_NUM_NEIGHBORS)
+        if self.vocab_tree and not Path(self.vocab_tree).is_file():
+            raise InputError("--vocab-tree: no such file", self.vocab_tree,
+                             "give a COLMAP vocabulary tree file, or leave --vocab-tree out to build one "
+                             "from the photos")
         for name, most in (("max_num_features", MAX_FEATURES), ("sequential_overlap", MAX_FEATURES)):
             check_int(option_name(name), getattr(self, name), 1, most)
         for name in ("max_image_size", "undistort_max_image_size"):
@@ -110,5 +131,9 @@ what a local run began, and the other way round)."""
 
 
 def hashed_config(conf: SfMConfig) -> dict:
-    """The part of ``conf`` that identifies the stage's outputs: all but :data:`RUN_OPTIONS`."""
-    return {k: v for k, v in to_dict(conf).items() if k not in RUN_OPTIONS}
+    """The part of ``conf`` that identifies the stage's outputs: all but :data:`RUN_OPTIONS`, with a
+    given ``vocab_tree`` named by its content (sha256) rather than its path."""
+    out = {k: v for k, v in to_dict(conf).items() if k not in RUN_OPTIONS}
+    if conf.vocab_tree:
+        out["vocab_tree"] = "sha256:" + sha256_file(conf.vocab_tree)[:16]
+    return out

@@ -25,15 +25,16 @@ from ..stage import Progress, check_stage, emit, write_marker
 from ..utils.isolated import run_isolated
 from ..utils.ray_cluster import check_cluster
 from ..stage import Steps
-from .colmap import IMPORT_TMP, colmap_steps
-from .config import SfMConfig, hashed_config
+from .colmap import IMPORT_TMP, PAIRS_FILE, colmap_steps
+from .config import AUTO_EXHAUSTIVE_MAX_IMAGES, SfMConfig, hashed_config
 from .intake import NOT_AN_IMAGE, SMALL_PHOTO_SIDE, ImageSet, collect_images, images_fingerprint, intake_warnings, name_list
+from .pairs import VOCAB_TREE, VOCAB_TREE_KEY
 
 STAGE = "sfm"
 EXHAUSTIVE_WARN_IMAGES = 300
 """Above this many images exhaustive matching gets slow (n²/2 pairs): the stage warns."""
-_OUTPUTS = ("database.db", IMPORT_TMP, "sparse", "dense", "logs", "images_upright", ".mapping", ".sparse.tmp",
-            ".dense.tmp")
+_OUTPUTS = ("database.db", IMPORT_TMP, PAIRS_FILE, VOCAB_TREE, VOCAB_TREE_KEY, "sparse", "dense", "logs",
+            "images_upright", ".mapping", ".sparse.tmp", ".dense.tmp")
 
 
 @dataclass
@@ -55,6 +56,10 @@ class SfMSummary:
     duplicates: list[dict] = field(default_factory=list)
     rotated: list[str] = field(default_factory=list)
     """Photos written upright (EXIF rotation)."""
+    matcher: str = ""
+    """The matcher that ran (``auto`` resolved)."""
+    planned_pairs: int = 0
+    """Image pairs the matcher chose to match; ``verified_pairs`` of them passed geometric verification."""
     verified_pairs: int = 0
     cameras_with_exif_focal: int = 0
     mapping_attempts: list[dict] = field(default_factory=list)
@@ -140,7 +145,8 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
             warn(text)
         if conf.matcher == "exhaustive" and len(image_set.names) > EXHAUSTIVE_WARN_IMAGES:
             warn(f"exhaustive matching of {len(image_set.names)} photos compares every pair; "
-                 "for video frames --matcher sequential is much faster")
+                 f"--matcher vocabtree (the default, auto, above {AUTO_EXHAUSTIVE_MAX_IMAGES} photos) "
+                 "matches each with its nearest photos, and sequential suits video frames")
         try:
             facts = run_isolated(colmap_steps, out, image_set, conf, label="pycolmap", error=SfMError,
                                  on_event=lambda name, status: steps.begin(name) if status == "begin" else steps.end(),
@@ -179,7 +185,10 @@ def _camera_hints(conf: SfMConfig, image_set: ImageSet, num_cameras: int, with_p
     one_size = len(set(image_set.sizes.values())) == 1
     if not conf.single_camera and num_cameras > 1 and with_prior == 0 and one_size:
         hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
-                     "camera with a fixed zoom took them, --single-camera gives more accurate poses")
+                     "camera with a fixed zoom took them, --single-camera gives more accurate poses"
+                     + (" (on a rendered 100-photo walk it cut the largest relative rotation error from 0.63 deg "
+                        "to 0.10 deg: one focal length per photo lets a long walk bend)"
+                        if len(image_set.names) >= 50 else ""))
         if conf.mapper == "global":
             hints.append("global mapping with one unknown focal length per photo can fail silently: "
                          "prefer --single-camera or --mapper incremental")
