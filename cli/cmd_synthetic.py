@@ -9,7 +9,7 @@ import typer
 from .app import app, console, err_console
 from .options import OVERWRITE_HELP, metavar
 
-KINDS = ("objects", "room", "facade")
+KINDS = ("objects", "room", "facade", "street")
 """mvsrecon.synthetic.scene.KINDS, without its import (tests/test_help.py holds them equal)."""
 MAX_VIEWS = 1000
 MAX_SIDE = 8192
