@@ -31,6 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, machine_line, run_child, status_mb  # noqa: E402
+from sfm import model_poses  # noqa: E402 - the registered poses of a model, as bench/sfm.py reads them
 
 
 def _rot_angle(R: np.ndarray) -> np.ndarray:
@@ -64,19 +65,6 @@ def pose_errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict:
     return {"compared": len(names), "rot_median_deg": float(np.median(rot)), "rot_max_deg": float(rot.max()),
             "pair_rot_max_deg": float(pair.max()), "centre_median_pct": float(np.median(centre) / walk * 100),
             "centre_max_pct": float(centre.max() / walk * 100)}
-
-
-def model_poses(sparse: Path) -> dict[str, np.ndarray]:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(sparse))
-    poses = {}
-    for i in rec.reg_image_ids():
-        im = rec.image(i)
-        T = np.eye(4)
-        T[:3, :4] = im.cam_from_world().matrix()
-        poses[im.name] = T
-    return poses
 
 
 def true_poses(scene: Path) -> dict[str, np.ndarray]:
