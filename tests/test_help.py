@@ -64,7 +64,9 @@ def test_fixed_choices_show_as_the_type():
                 assert p.metavar == metavar(want[p.name]), (name, p.name, p.metavar)
                 seen.add(p.name)
     assert seen == set(want)
-    assert "[exhaustive|sequential" in help_text("sfm")  # the tuple in sfm/config.py, whatever it holds
+    from mvsrecon.sfm.config import MATCHERS
+
+    assert "[" + "|".join(MATCHERS[:2]) in help_text("sfm")  # the tuple in sfm/config.py, whatever it holds
 
 
 def test_the_copies_of_choices_the_cli_keeps_to_start_fast_are_the_real_ones():

@@ -183,7 +183,7 @@ def test_a_driver_killed_mid_extraction_resumes_without_extracting_again(photos,
     summary = read_marker(out)["summary"]
     assert summary["extracted"] == VIEWS - done  # the photos in the database were not sent again
     assert sum(w.get("photos", 0) for w in summary["workers"].values()) == VIEWS - done
-    assert f"features of {VIEWS - done} photos, matches of {PAIRS} pairs" in stdout
+    assert f"features of {VIEWS - done} photos, matches of {PAIRS} pairs" in " ".join(stdout.replace("│", " ").split()), stdout  # the table may wrap it
     assert all(f"Ray worker {w}" in stdout for w in summary["workers"])
     assert_same_sfm(local_run, out)
 

@@ -49,7 +49,7 @@ class SfMConfig:
     sequential with --vocab-tree: loop-closure candidates per frame."""
     vocab_tree: str = ""
     """A COLMAP vocabulary tree file for vocabtree (and loop closure of sequential); empty = build
-    one from the photos' own SIFT descriptors, cached as OUT/vocab_tree.bin."""
+    one from the photos' own SIFT descriptors, cached in the output folder."""
     sequential_overlap: int = 10
     """Sequential matching: each frame is matched with this many following frames."""
     mapper: str = "incremental"
