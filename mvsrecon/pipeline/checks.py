@@ -74,18 +74,13 @@ def check_estimator(conf: DepthConfig, options: InferOptions) -> None:
                            "or use --estimator planesweep")
 
 
-def check_ray(options: InferOptions) -> None:
-    """For ``--executor ray``: Ray is installed and something listens at ``--ray-address``."""
-    check_cluster(options.executor, options.ray_address)
-
-
 def check_depth(conf: DepthConfig, prepare: PrepareConfig, options: InferOptions) -> None:
     """The options of scene preparation and the depth stage, and how it runs."""
     conf.validate()
     prepare.validate()
     options.validate()
     check_estimator(conf, options)
-    check_ray(options)
+    check_cluster(options.executor, options.ray_address)
 
 
 def check_sfm(conf: SfMConfig, images: str | Path, out: str | Path, prepare: PrepareConfig | None = None) -> None:

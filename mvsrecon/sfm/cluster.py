@@ -77,15 +77,21 @@ def image_ids(database: str | Path) -> dict[str, int]:
         con.close()
 
 
-def without_features(database: str | Path, names: Sequence[str]) -> list[str]:
-    """The ``names`` whose keypoints or descriptors are missing: what COLMAP's extractor would
-    extract (it skips an image that has both)."""
+def _ids_and_done(database: str | Path, column: str, tables: Sequence[str]) -> tuple[dict[str, int], set[int]]:
+    """Image name -> id, and the ``column`` values (image or pair ids) that every one of ``tables`` holds."""
     con = _connect(database)
     try:
         ids = dict(con.execute("SELECT name, image_id FROM images"))
-        done = set.intersection(*({i for (i,) in con.execute(f"SELECT image_id FROM {t}")} for t in FEATURE_TABLES))
+        done = set.intersection(*({v for (v,) in con.execute(f"SELECT {column} FROM {t}")} for t in tables))
     finally:
         con.close()
+    return ids, done
+
+
+def without_features(database: str | Path, names: Sequence[str]) -> list[str]:
+    """The ``names`` whose keypoints or descriptors are missing: what COLMAP's extractor would
+    extract (it skips an image that has both)."""
+    ids, done = _ids_and_done(database, "image_id", FEATURE_TABLES)
     return [n for n in names if ids.get(n) not in done]
 
 
@@ -96,12 +102,7 @@ def _pair_id(id1: int, id2: int) -> int:
 def unmatched(database: str | Path, pairs: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
     """The ``pairs`` (first of each repeated pair kept) without both matches and a two-view
     geometry in the database: what COLMAP's matcher would match (it skips a pair that has both)."""
-    con = _connect(database)
-    try:
-        ids = dict(con.execute("SELECT name, image_id FROM images"))
-        done = set.intersection(*({p for (p,) in con.execute(f"SELECT pair_id FROM {t}")} for t in MATCH_TABLES))
-    finally:
-        con.close()
+    ids, done = _ids_and_done(database, "pair_id", MATCH_TABLES)
     todo, seen = [], set()
     for a, b in pairs:
         pair = _pair_id(ids[a], ids[b])
