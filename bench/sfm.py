@@ -162,7 +162,8 @@ def main() -> None:
     parser.add_argument("--axe-max-image-size", type=int, default=1600,
                         help="SIFT image size for socketed_axe (5184 x 3456 photos)")
     parser.add_argument("--mapper", default="incremental")
-    parser.add_argument("--single-camera", action="store_true", help="one shared camera per scene")
+    parser.add_argument("--cameras", default="auto", help="SfM --cameras: auto (the default), single or per-photo")
+    parser.add_argument("--no-refine-principal-point", action="store_true", help="SfM --no-refine-principal-point")
     parser.add_argument("--modes", default="deterministic",
                         help="comma-separated: deterministic (one mapping thread, the default) and/or fast")
     parser.add_argument("--repeat", type=int, default=1, help="rounds; the modes take turns within each")
@@ -180,8 +181,9 @@ def main() -> None:
         size = args.axe_max_image_size if name == "socketed_axe" else args.max_image_size
         for r in range(args.repeat):
             for mode in modes:
-                conf = SfMConfig(max_image_size=size, mapper=args.mapper, single_camera=args.single_camera,
-                                 threads=args.threads, deterministic=mode == "deterministic")
+                conf = SfMConfig(max_image_size=size, mapper=args.mapper, cameras=args.cameras,
+                                 refine_principal_point=not args.no_refine_principal_point, threads=args.threads,
+                                 deterministic=mode == "deterministic")
                 console.print(f"[bold]{name}[/] round {r + 1} {mode} (max_image_size {size}, mapper {args.mapper})")
                 rows.append(run_scene(name, root / name / f"{mode}{r}", conf))
 

@@ -88,8 +88,8 @@ def child(args) -> None:
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
-    conf = SfMConfig(matcher=args.matcher, num_neighbors=args.num_neighbors, single_camera=args.single_camera,
-                     mapper=args.mapper)
+    conf = SfMConfig(matcher=args.matcher, num_neighbors=args.num_neighbors, cameras=args.cameras,
+                     refine_principal_point=not args.no_refine_principal_point, mapper=args.mapper)
     start = time.perf_counter()
     s = run_sfm(conf, scene / "images", out)
     total = time.perf_counter() - start
@@ -128,7 +128,8 @@ def main() -> None:
     p.add_argument("--num-neighbors", type=int, default=20)
     p.add_argument("--out", default="/tmp/sfm_scale")
     p.add_argument("--exhaustive-limit-s", type=float, default=1800.0)
-    p.add_argument("--single-camera", action="store_true", help="SfM with --single-camera (one set of intrinsics)")
+    p.add_argument("--cameras", default="auto", help="SfM --cameras: auto (the default), single or per-photo")
+    p.add_argument("--no-refine-principal-point", action="store_true", help="SfM --no-refine-principal-point")
     p.add_argument("--mapper", default="incremental")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--scene", help=argparse.SUPPRESS)
@@ -151,8 +152,10 @@ def main() -> None:
                 print(f"# skip exhaustive at {n} views: ~{per_pair * n * (n - 1) / 2:.0f} s of matching predicted",
                       flush=True)
                 continue
-            extra = (["--single-camera"] if args.single_camera else []) + ["--mapper", args.mapper]
-            tag = ("_single" if args.single_camera else "") + ("" if args.mapper == "incremental" else f"_{args.mapper}")
+            held = args.no_refine_principal_point
+            extra = ["--cameras", args.cameras, "--mapper", args.mapper] + (["--no-refine-principal-point"] if held else [])
+            tag = ("" if args.cameras == "auto" else f"_{args.cameras}") + ("_pp-held" if held else "") + \
+                ("" if args.mapper == "incremental" else f"_{args.mapper}")
             r = run_child([__file__, "--child", "--scene", str(scene), "--sfm-out", str(out / f"sfm_{m}_{n}{tag}"),
                            "--matcher", m, "--num-neighbors", str(args.num_neighbors), *extra])
             if "error" in r:

@@ -70,6 +70,8 @@ def run_cmd(
     if result.cloud is not None:
         table.add_row("point cloud", str(result.cloud))
     console.print(table)
+    for hint in result.sfm.hints:
+        err_console.print(f"[cyan]hint:[/] {hint}", highlight=False)
     # a cap the depth stage already warned about ("--num-src 30: ...") is not said again
     flags_said = {text.split(":")[0] for text in said if text.startswith("--")}
     for warning in result.fusion.warnings if result.fusion else []:

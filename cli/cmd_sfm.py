@@ -29,6 +29,8 @@ def sfm_summary_table(s) -> Table:
         ("images", f"{s.images} used of {s.files} files"), ("registered", s.registered_text()),
         ("3D points", str(s.points)), ("mean reprojection error", f"{s.mean_reprojection_error:.3f} px"),
         ("mean track length", f"{s.mean_track_length:.2f}"),
+        ("cameras", str(s.cameras) + (f" (principal point refined: {s.refined_principal_points})"
+                                      if s.refined_principal_points else "")),
         ("matched image pairs", f"{s.planned_pairs} ({s.matcher})"), ("verified image pairs", str(s.verified_pairs)),
         ("computed by this run", f"features of {s.extracted} photos, matches of {s.matched_pairs} pairs"),
         *[(f"Ray worker {w}", ", ".join(f"{n} {k}" for k, n in sorted(c.items()))) for w, c in sorted(s.workers.items())],

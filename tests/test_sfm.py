@@ -15,8 +15,8 @@ from mvsrecon.geometry.align import umeyama
 from mvsrecon.scene.prepare import PrepareConfig
 from mvsrecon.scene.stage import run_prepare
 from mvsrecon.sfm import SfMConfig, run_sfm
-from mvsrecon.sfm.colmap import (build_model, extract_features, match_features, read_database_report, undistort,
-                                 write_model)
+from mvsrecon.sfm.colmap import (build_model, extract_features, import_images, match_features, read_database_report,
+                                 undistort, write_model)
 from mvsrecon.sfm.intake import ImageSet, collect_images
 from mvsrecon.stage import read_marker
 
@@ -82,6 +82,9 @@ def test_layout_marker_and_summary(sfm_out):
                                                 "planning pairs (exhaustive)", "matching",
                                                 "mapping (incremental)", "undistorting"]
     assert summary["matcher"] == "exhaustive" and summary["planned_pairs"] == 45  # auto: 10 photos
+    # --cameras auto: ten renders of one size without EXIF share one camera, and the summary says so
+    assert summary["cameras"] == 1 and summary["refined_principal_points"] == 1
+    assert any("share one camera (--cameras auto)" in h for h in summary["hints"])
     assert not list(sfm_out.glob(".*tmp*")) and not (sfm_out / ".mapping").exists()
     assert summary["versions"]["pycolmap"] and "COLMAP" in summary["versions"]["colmap"]
 
@@ -301,7 +304,7 @@ def test_single_camera_needs_one_image_size(synthetic, tmp_path):
     shutil.copy(synthetic / "images" / "0000.png", folder)
     Image.open(synthetic / "images" / "0001.png").resize((160, 120)).save(folder / "small.png")
     with pytest.raises(InputError, match="one size"):
-        run_sfm(SfMConfig(single_camera=True, threads=THREADS), folder, tmp_path / "out")
+        run_sfm(SfMConfig(cameras="single", threads=THREADS), folder, tmp_path / "out")
 
 
 def test_photos_that_do_not_overlap(tmp_path):
@@ -401,6 +404,27 @@ def test_exif_focal_length_becomes_the_prior(synthetic, tmp_path):
     assert focal == pytest.approx(28 / np.hypot(36, 24) * np.hypot(320, 240), rel=1e-3)  # diagonal FOV
 
 
+def test_cameras_per_photo_and_exif_keep_cameras_apart(synthetic, tmp_path):
+    from PIL import Image
+
+    found = collect_images(synthetic / "images", tmp_path)
+    for cameras, expected in (("per-photo", 10), ("single", 1), ("auto", 1)):
+        db = tmp_path / f"{cameras}.db"
+        import_images(db, found, SfMConfig(cameras=cameras))
+        assert read_database_report(db).num_cameras == expected, cameras
+    folder = tmp_path / "zoom"  # EXIF tells them apart: two focal lengths, two cameras
+    folder.mkdir()
+    for name, focal in (("0000.png", 28), ("0001.png", 28), ("0002.png", 50)):
+        exif = Image.Exif()
+        exif[0x010F], exif[0x0110] = "Canon", "Canon EOS 600D"
+        exif.get_ifd(0x8769)[0xA405] = focal
+        Image.open(synthetic / "images" / name).convert("RGB").save(
+            folder / name.replace(".png", ".jpg"), exif=exif.tobytes(), quality=95)
+    db = tmp_path / "zoom.db"
+    import_images(db, collect_images(folder, tmp_path / "z"), SfMConfig())
+    assert read_database_report(db).num_cameras == 2
+
+
 def test_sequential_matcher_matches_only_nearby_frames(sfm_out, tmp_path):
     import pycolmap
 
@@ -449,3 +473,32 @@ def test_a_run_that_failed_on_too_few_photos_reruns_once_photos_are_added(synthe
         shutil.copy(synthetic / "images" / n, folder)
     summary = run_sfm(SfMConfig(threads=THREADS), folder, out)  # no --overwrite needed
     assert summary.registered == len(names) and read_marker(out)["complete"]
+
+
+def test_the_principal_point_of_a_shared_camera_is_refined(tmp_path):
+    """Photos cropped off-centre (the true principal point 12 px left of the image centre): the
+    final bundle adjustment finds it, and the poses are closer to the truth than with it held."""
+    import pycolmap
+    from PIL import Image
+
+    from mvsrecon.scene.importer import import_workspace
+    from mvsrecon.synthetic import SyntheticConfig, run_synthetic
+
+    scene = tmp_path / "scene"
+    run_synthetic(SyntheticConfig(seed=1, views=12, width=344, height=240), scene)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for p in sorted((scene / "images").iterdir()):
+        Image.open(p).crop((24, 0, 344, 240)).save(photos / p.name)
+    gt = import_workspace(scene).views
+    errors = {}
+    for refine in (True, False):
+        out = tmp_path / f"sfm_{refine}"
+        summary = run_sfm(SfMConfig(refine_principal_point=refine, threads=THREADS), photos, out)
+        assert summary.registered == 12 and summary.cameras == 1
+        assert summary.refined_principal_points == (1 if refine else 0)
+        (camera,) = pycolmap.Reconstruction(str(out / "sparse")).cameras.values()
+        errors[refine] = pose_errors(import_workspace(out).views, gt)[1], camera.principal_point_x
+    (rot, cx), (rot_held, cx_held) = errors[True], errors[False]
+    assert cx_held == 160 and abs(cx - 148) < 2, cx  # COLMAP's convention: pixel corners at integers
+    assert np.median(rot) < 0.5 * np.median(rot_held), (rot, rot_held)

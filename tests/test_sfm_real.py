@@ -31,7 +31,7 @@ def test_temple_poses_match_the_ground_truth(shared_dir, tmp_path):
     folder = _scene(shared_dir, "temple_sparse_ring")
     bench = _bench()
     out = tmp_path / "out"
-    assert run_sfm(SfMConfig(single_camera=True, threads=2), folder / "images", out).registered == 16
+    assert run_sfm(SfMConfig(cameras="single", threads=2), folder / "images", out).registered == 16
     agreement = bench.pose_agreement(bench.model_poses(out / "sparse"), bench.temple_poses(folder))
     assert agreement["compared"] == 16
     # COLMAP keeps the principal point at the image centre; the true one is 18 px off (~0.7 deg)

@@ -169,7 +169,7 @@ def extract_photo(skeleton_db: bytes, name: str, photo: bytes, conf: SfMConfig) 
         database.write_bytes(skeleton_db)
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
         (folder / name).write_bytes(photo)
-        pycolmap.extract_features(database, folder, image_names=[name], camera_mode=camera_mode(conf),
+        pycolmap.extract_features(database, folder, image_names=[name], camera_mode=camera_mode(conf, database),
                                   reader_options=reader_options(conf), extraction_options=extraction_options(conf, 1),
                                   device=pycolmap.Device.cpu)
         con = sqlite3.connect(database)

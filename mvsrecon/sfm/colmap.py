@@ -8,7 +8,9 @@ The steps, in the order :func:`colmap_steps` runs them:
    whose keypoints and descriptors are already in the database, so an interrupted extraction
    resumes where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
    whose EXIF names the same camera, focal length and size share one camera, others get one
-   camera each (COLMAP's AUTO mode) unless ``single_camera``.
+   camera each (COLMAP's AUTO mode), except that with ``cameras="auto"`` photos of one size
+   without any EXIF focal length share one camera (:func:`shares_one_camera`); ``single``: all
+   photos one camera, ``per-photo``: one each.
 2. :func:`.pairs.plan_pairs` decides which pairs to match (exhaustive, vocabulary-tree
    retrieval, sequential, spatial; auto by the number of photos), then :func:`match_features`
    matches exactly those and verifies them geometrically (pairs already matched in the
@@ -35,7 +37,7 @@ from typing import Any, Callable, Iterator
 from ..errors import InputError, SfMError
 from ..utils.lazy import import_pycolmap
 from ..utils.ray_cluster import joined
-from .config import SfMConfig
+from .config import PP_MIN_PHOTOS, SfMConfig
 from .intake import ImageSet, name_list
 from .pairs import plan_pairs, require_gps, resolve_matcher, write_pairs
 
@@ -84,9 +86,38 @@ def reader_options(conf: SfMConfig) -> Any:
     return reader
 
 
-def camera_mode(conf: SfMConfig) -> Any:
+def camera_mode(conf: SfMConfig, database: str | Path | None = None) -> Any:
+    """COLMAP's camera mode for ``conf.cameras``; given the imported ``database``, SINGLE when its
+    photos share one camera (``--cameras auto`` decided so at import, :func:`shares_one_camera`)."""
     pycolmap = import_pycolmap()
-    return pycolmap.CameraMode.SINGLE if conf.single_camera else pycolmap.CameraMode.AUTO
+    if conf.cameras == "single" or (database is not None and _num_cameras(database) == 1):
+        return pycolmap.CameraMode.SINGLE
+    return pycolmap.CameraMode.PER_IMAGE if conf.cameras == "per-photo" else pycolmap.CameraMode.AUTO
+
+
+def _num_cameras(database: str | Path) -> int:
+    import sqlite3  # noqa: PLC0415
+
+    con = sqlite3.connect(database)
+    try:
+        return int(con.execute("SELECT COUNT(*) FROM cameras").fetchone()[0])
+    finally:
+        con.close()
+
+
+def shares_one_camera(database: str | Path, images: ImageSet) -> bool:
+    """``--cameras auto``'s evidence for one shared camera, read from a database that COLMAP's AUTO
+    mode imported: more than one photo, all of one size, no camera with an EXIF focal length
+    (renders, video frames, stripped metadata), so nothing tells the photos apart. A focal length
+    per such photo lets a long walk bend (the 400-view street: largest pairwise rotation error 2.0
+    deg, 0.33 deg with one camera; bench/README "SfM at scale")."""
+    if len(images.names) < 2 or len(set(images.sizes.values())) != 1:
+        return False
+    db = import_pycolmap().Database.open(str(database))
+    try:
+        return not any(c.has_prior_focal_length for c in db.read_all_cameras())
+    finally:
+        db.close()
 
 
 def imported_names(database: str | Path) -> list[str]:
@@ -121,19 +152,24 @@ def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> No
     database = Path(database)
     if imported_names(database) == list(images.names):
         return
-    if conf.single_camera and len(set(images.sizes.values())) > 1:
+    if conf.cameras == "single" and len(set(images.sizes.values())) > 1:
         by_size: dict[tuple[int, int], list[str]] = {}
         for name, size in images.sizes.items():
             by_size.setdefault(size, []).append(name)
         listing = "; ".join(f"{w}x{h}: {len(n)} (e.g. {n[0]})" for (w, h), n in by_size.items())
-        raise InputError(f"--single-camera needs photos of one size, found {listing}", images.source,
-                         "drop --single-camera, or remove the photos of the other sizes")
+        raise InputError(f"--cameras single needs photos of one size, found {listing}", images.source,
+                         "use --cameras auto, or remove the photos of the other sizes")
     tmp = database.with_name(IMPORT_TMP)
     for path in (tmp, tmp.with_name(tmp.name + "-journal"), database, database.with_name(database.name + "-journal")):
         path.unlink(missing_ok=True)
     pycolmap.Database.open(str(tmp)).close()
     pycolmap.import_images(tmp, images.folder, camera_mode=camera_mode(conf), image_names=list(images.names),
                            options=reader_options(conf))
+    if conf.cameras == "auto" and _num_cameras(tmp) > 1 and shares_one_camera(tmp, images):
+        tmp.unlink()
+        pycolmap.Database.open(str(tmp)).close()
+        pycolmap.import_images(tmp, images.folder, camera_mode=pycolmap.CameraMode.SINGLE,
+                               image_names=list(images.names), options=reader_options(conf))
     missing = sorted(set(images.names) - set(imported_names(tmp)))
     if missing:
         raise SfMError(f"COLMAP could not read {len(missing)} photo(s): {name_list(missing)}",
@@ -166,7 +202,7 @@ def extract_features(database: str | Path, images: ImageSet, conf: SfMConfig) ->
         return extract_on_cluster(database, images, conf)
     todo = without_features(database, images.names)
     pycolmap.extract_features(Path(database), images.folder, image_names=list(images.names),
-                              camera_mode=camera_mode(conf), reader_options=reader_options(conf),
+                              camera_mode=camera_mode(conf, database), reader_options=reader_options(conf),
                               extraction_options=extraction_options(conf), device=pycolmap.Device.cpu)
     return {"extracted": len(todo)}
 
@@ -260,6 +296,8 @@ class MappingResult:
     """How many models the mapper produced (disconnected groups of photos give several)."""
     attempts: list[dict] = field(default_factory=list)
     """One entry per mapping run: options used, registered images of its largest model."""
+    refined_principal_points: int = 0
+    """Cameras whose principal point the final bundle adjustment refined (:func:`refine_principal_points`)."""
 
 
 def _size(rec: Any) -> tuple[int, int]:
@@ -303,7 +341,54 @@ def build_model(database: str | Path, image_dir: str | Path, work_dir: str | Pat
             run(pycolmap.incremental_mapping, relaxed, "incremental_relaxed", "incremental (relaxed)")
     if best is None or best.num_reg_images() < 2:
         raise no_model_error(read_database_report(database), num_images, Path(database).parent)
-    return MappingResult(best, num_models, attempts)
+    refined = 0
+    if conf.refine_principal_point and not conf.camera_params:
+        best, refined = refine_principal_points(best, conf)
+    return MappingResult(best, num_models, attempts, refined)
+
+
+PP_MAX_SHIFT = 0.1
+"""A refined principal point further than this fraction of the image's longer side from where it
+started is not believed (a degenerate capture: forward motion, one plane) and is put back."""
+
+
+def refine_principal_points(rec: Any, conf: SfMConfig) -> tuple[Any, int]:
+    """A final bundle adjustment of a copy of ``rec`` that also refines the principal point of every
+    camera at least :data:`~.config.PP_MIN_PHOTOS` registered photos share (the other cameras'
+    intrinsics held). Returns (the refined copy, how many cameras it refined), or (``rec``, 0) when
+    no camera qualifies, the solve fails or a point moves more than :data:`PP_MAX_SHIFT`.
+
+    COLMAP holds the principal point at the image centre throughout mapping, since one photo cannot
+    pin it; many photos of one camera can. On the Strecha sets the calibrated one is 15-17 px from
+    the centre, which tilts every camera by about 0.4 deg: refined, fountain-P11's rotation error
+    fell from 0.49 to 0.06 deg (bench/README "Poses on real photos").
+    """
+    pycolmap = import_pycolmap()
+    by_camera: dict[int, int] = {}
+    for i in rec.reg_image_ids():
+        by_camera[rec.image(i).camera_id] = by_camera.get(rec.image(i).camera_id, 0) + 1
+    refine = sorted(c for c, n in by_camera.items() if n >= PP_MIN_PHOTOS)
+    if not refine:
+        return rec, 0
+    out = pycolmap.Reconstruction(rec)
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in sorted(out.reg_image_ids()):
+        config.add_image(i)
+    for c in sorted(set(by_camera) - set(refine)):
+        config.set_constant_cam_intrinsics(c)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_principal_point = True
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = max(conf.mapping_threads, 1)
+    if not pycolmap.create_default_bundle_adjuster(options, config, out).solve().is_solution_usable():
+        return rec, 0
+    for c in refine:
+        old, new = rec.cameras[c], out.cameras[c]
+        shift = ((new.principal_point_x - old.principal_point_x) ** 2 + (new.principal_point_y - old.principal_point_y) ** 2) ** 0.5
+        if shift > PP_MAX_SHIFT * max(old.width, old.height):  # not believed: a degenerate capture
+            return rec, 0
+    return out, len(refine)
 
 
 def no_model_error(report: DatabaseReport, num_images: int, where: Path) -> SfMError:
@@ -423,6 +508,7 @@ def colmap_steps(out: str | Path, images: ImageSet, conf: SfMConfig, *, emit: Ca
     return {**stats, "matcher": matcher, "planned_pairs": len(pairs), "verified_pairs": len(report.verified_pairs),
             "cameras_with_exif_focal": report.cameras_with_prior,
             "mapping_attempts": mapping.attempts, "models": mapping.num_models,
+            "refined_principal_points": mapping.refined_principal_points,
             "versions": {"pycolmap": pycolmap.__version__, "colmap": str(pycolmap.COLMAP_version),
                          "colmap_build": str(pycolmap.COLMAP_build)},
             "features": features, "num_cameras": report.num_cameras, **extracted, **matched, "workers": workers}

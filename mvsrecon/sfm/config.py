@@ -1,7 +1,7 @@
 """The options of the SfM stage."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config import to_dict
@@ -12,6 +12,10 @@ from ..utils.lazy import import_pycolmap
 from ..utils.limits import INT32_MAX, SEED_MAX, check_int, check_threads
 from ..utils.ray_cluster import EXECUTORS, check_executor  # noqa: F401 - EXECUTORS: the --executor choices (help)
 
+CAMERAS = ("auto", "single", "per-photo")
+PP_MIN_PHOTOS = 8
+"""A camera's principal point is refined in the final bundle adjustment when at least this many
+registered photos share it (fewer, or one per photo, cannot pin it down: it stays at the centre)."""
 MATCHERS = ("auto", "exhaustive", "vocabtree", "sequential", "spatial")
 AUTO_EXHAUSTIVE_MAX_IMAGES = 64
 """``--matcher auto`` matches every pair up to this many photos and by retrieval (vocabtree) above:
@@ -31,8 +35,15 @@ class SfMConfig:
 
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model fitted to each camera (SIMPLE_RADIAL, RADIAL, OPENCV, PINHOLE, ...)."""
-    single_camera: bool = False
-    """All photos come from one camera with fixed zoom: share one set of intrinsics."""
+    cameras: str = field(default="auto", metadata={"choices": CAMERAS})
+    """Which photos share one set of intrinsics. auto: photos of one size without an EXIF focal
+    length (renders, video frames, stripped metadata) share one camera, said in the summary; others
+    one per EXIF camera, focal length and size (COLMAP's rule). single: all photos (one camera, fixed
+    zoom). per-photo: every photo its own (different cameras or zoom settings, no EXIF)."""
+    refine_principal_point: bool = True
+    """Refine the principal point of each camera that at least 8 registered photos share, in a final
+    bundle adjustment (focal length and distortion are refined throughout); off, or with
+    --camera-params: it stays where it is (the image centre, or the given value)."""
     camera_params: str = ""
     """Known intrinsics as COLMAP's comma-separated parameter list of --camera-model
     (e.g. "f,cx,cy,k" for SIMPLE_RADIAL); empty = estimate them (EXIF focal length as prior)."""
@@ -82,6 +93,8 @@ class SfMConfig:
         if self.camera_model not in models:
             raise InputError(f"unknown --camera-model {self.camera_model!r}",
                              fix=f"choose one of: {', '.join(models)}")
+        if self.cameras not in CAMERAS:
+            raise InputError(f"unknown --cameras {self.cameras!r}", fix=f"choose one of: {', '.join(CAMERAS)}")
         if self.matcher not in MATCHERS:
             raise InputError(f"unknown --matcher {self.matcher!r}", fix=f"choose one of: {', '.join(MATCHERS)}")
         if self.mapper not in MAPPERS:

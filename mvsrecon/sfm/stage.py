@@ -50,6 +50,9 @@ class SfMSummary:
     """Pixels."""
     mean_track_length: float = 0.0
     cameras: int = 0
+    """Cameras (sets of intrinsics) of the kept model."""
+    refined_principal_points: int = 0
+    """Cameras whose principal point the final bundle adjustment refined (shared by >= 8 photos)."""
     files: int = 0
     """Files in the photo folder."""
     skipped: list[dict] = field(default_factory=list)
@@ -180,16 +183,14 @@ def run_sfm(conf: SfMConfig, images: str | Path, out: str | Path, *, overwrite: 
 
 
 def _camera_hints(conf: SfMConfig, image_set: ImageSet, num_cameras: int, with_prior: int) -> list[str]:
-    """Advice on the camera options, from what the photos and their EXIF say."""
+    """What was decided about the cameras, and advice on the camera options, from what the photos
+    and their EXIF say."""
     hints = []
-    one_size = len(set(image_set.sizes.values())) == 1
-    if not conf.single_camera and num_cameras > 1 and with_prior == 0 and one_size:
-        hints.append(f"the {len(image_set.names)} photos share one size and have no EXIF focal length: if one "
-                     "camera with a fixed zoom took them, --single-camera gives more accurate poses"
-                     + (" (on a rendered 100-photo walk it cut the largest relative rotation error from 0.63 deg "
-                        "to 0.10 deg: one focal length per photo lets a long walk bend)"
-                        if len(image_set.names) >= 50 else ""))
-        if conf.mapper == "global":
-            hints.append("global mapping with one unknown focal length per photo can fail silently: "
-                         "prefer --single-camera or --mapper incremental")
+    if conf.cameras == "auto" and num_cameras == 1 and with_prior == 0 and len(image_set.names) > 1:
+        hints.append(f"the {len(image_set.names)} photos share one size and carry no EXIF focal length, so they "
+                     "share one camera (--cameras auto): if different cameras or zoom settings took them, "
+                     "pass --cameras per-photo")
+    if num_cameras > 1 and with_prior == 0 and conf.mapper == "global":
+        hints.append("global mapping with one unknown focal length per photo can fail silently: "
+                     "prefer --cameras single or --mapper incremental")
     return hints
