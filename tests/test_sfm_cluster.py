@@ -111,6 +111,23 @@ def test_sfm_on_the_cluster_equals_a_local_run(photos, local_run, cluster, tmp_p
     assert len(workers) >= 2  # one task per CPU: a node's CPU each
 
 
+@needs_ray
+def test_sequential_matching_on_the_cluster_equals_a_local_run(photos, cluster, tmp_path):
+    """The sequential matcher's pairs (each frame with its next two) matched on the workers give
+    the database and model of a local sequential run."""
+    address, env, _ = cluster
+    local = run_sfm(SfMConfig(matcher="sequential", sequential_overlap=2, threads=1), photos, tmp_path / "local")
+    assert local.matcher == "sequential" and local.planned_pairs == (VIEWS - 1) + (VIEWS - 2)
+    proc = sfm_cli(photos, tmp_path / "ray", address, env,
+                   command=("sfm", "--no-prepare", "--matcher", "sequential", "--sequential-overlap", "2"))
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stdout[-3000:] + stderr[-3000:]
+    assert_same_sfm(tmp_path / "local", tmp_path / "ray")
+    summary = read_marker(tmp_path / "ray")["summary"]
+    assert summary["matched_pairs"] == local.planned_pairs
+    assert sum(w.get("pairs", 0) for w in summary["workers"].values()) == local.planned_pairs
+
+
 def features_in(database: Path) -> int:
     """Photos with keypoints in ``database`` (0 while it does not exist or is locked)."""
     try:

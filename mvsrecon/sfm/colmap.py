@@ -9,7 +9,7 @@ The steps, in the order :func:`colmap_steps` runs them:
    resumes where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
    whose EXIF names the same camera, focal length and size share one camera, others get one
    camera each (COLMAP's AUTO mode), except that with ``cameras="auto"`` photos of one size
-   without any EXIF focal length share one camera (:func:`shares_one_camera`); ``single``: all
+   without any EXIF focal length (or with ``camera_params``) share one camera (:func:`shares_one_camera`); ``single``: all
    photos one camera, ``per-photo``: one each.
 2. :func:`.pairs.plan_pairs` decides which pairs to match (exhaustive, vocabulary-tree
    retrieval, sequential, spatial; auto by the number of photos), then :func:`match_features`
@@ -105,14 +105,17 @@ def _num_cameras(database: str | Path) -> int:
         con.close()
 
 
-def shares_one_camera(database: str | Path, images: ImageSet) -> bool:
+def shares_one_camera(database: str | Path, images: ImageSet, conf: SfMConfig) -> bool:
     """``--cameras auto``'s evidence for one shared camera, read from a database that COLMAP's AUTO
-    mode imported: more than one photo, all of one size, no camera with an EXIF focal length
-    (renders, video frames, stripped metadata), so nothing tells the photos apart. A focal length
-    per such photo lets a long walk bend (the 400-view street: largest pairwise rotation error 2.0
-    deg, 0.33 deg with one camera; bench/README "SfM at scale")."""
+    mode imported: more than one photo, all of one size, and either ``--camera-params`` (one
+    calibration given for all) or no camera with an EXIF focal length (renders, video frames,
+    stripped metadata), so nothing tells the photos apart. A focal length per such photo lets a
+    long walk bend (the 400-view street: largest pairwise rotation error 2.0 deg, 0.33 deg with one
+    camera; bench/README "SfM at scale")."""
     if len(images.names) < 2 or len(set(images.sizes.values())) != 1:
         return False
+    if conf.camera_params:
+        return True
     db = import_pycolmap().Database.open(str(database))
     try:
         return not any(c.has_prior_focal_length for c in db.read_all_cameras())
@@ -165,7 +168,7 @@ def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> No
     pycolmap.Database.open(str(tmp)).close()
     pycolmap.import_images(tmp, images.folder, camera_mode=camera_mode(conf), image_names=list(images.names),
                            options=reader_options(conf))
-    if conf.cameras == "auto" and _num_cameras(tmp) > 1 and shares_one_camera(tmp, images):
+    if conf.cameras == "auto" and _num_cameras(tmp) > 1 and shares_one_camera(tmp, images, conf):
         tmp.unlink()
         pycolmap.Database.open(str(tmp)).close()
         pycolmap.import_images(tmp, images.folder, camera_mode=pycolmap.CameraMode.SINGLE,
