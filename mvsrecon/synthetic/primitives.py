@@ -46,10 +46,13 @@ def _safe_inv(d: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Primitive:
-    """Common fields: ``material`` (index into the scene's material table) and ``name``."""
+    """Common fields: ``material`` (index into the scene's material table), ``name`` and
+    ``surface``: primitives with the same non-empty ``surface`` are pieces of one surface and
+    share one texture domain (no seam in the pattern where they meet)."""
 
     material: int = 0
     name: str = ""
+    surface: str = ""
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """origin (3,), dirs (N,3) -> t (N,) (inf: miss), outward unit normals (N,3) (world)."""

@@ -399,6 +399,8 @@ def build_scene(seed: int = 0, views: int = 10, size: tuple[int, int] = (320, 24
     light = np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.85]) if kind not in ("facade", "street") \
         else np.array([0.35 * np.cos(az), -0.6, 0.7])
     light /= np.linalg.norm(light)
-    texture = SolidTexture(mats, len(prims), [p.material for p in prims], seed=int(seed))
+    first: dict[str, int] = {}  # pieces of one surface share the texture domain of its first piece
+    domain = [first.setdefault(p.surface, k) if p.surface else k for k, p in enumerate(prims)]
+    texture = SolidTexture(mats, len(prims), [p.material for p in prims], seed=int(seed), domain=domain)
     return SyntheticScene(kind=kind, seed=int(seed), primitives=prims, materials=mats, texture=texture,
                           views=cams, light=light, info={"hfov_deg": hfov})

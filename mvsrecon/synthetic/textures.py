@@ -58,13 +58,19 @@ class SolidTexture:
     """The textures of one scene: a random lattice, per-primitive domain offsets and
     rotations, and the material table. Deterministic in ``seed``."""
 
-    def __init__(self, materials: list[Material], n_primitives: int, prim_material: np.ndarray, seed: int):
+    def __init__(self, materials: list[Material], n_primitives: int, prim_material: np.ndarray, seed: int,
+                 domain: np.ndarray | None = None):
+        """``domain`` (P,) int: primitive k samples the noise domain of primitive ``domain[k]``, so
+        pieces of one surface (a wall built around openings) read as one surface; by default
+        each primitive has its own."""
         rng = np.random.default_rng([seed, 7])
         self.lattice = rng.random((LATTICE,) * 3, dtype=np.float32)
         self.materials = materials
         self.prim_material = np.asarray(prim_material, dtype=np.int64)
         # each primitive samples its own part of the noise domain, rotated
         self.offset = rng.uniform(0, LATTICE, (n_primitives, 3))
+        if domain is not None:
+            self.offset = self.offset[np.asarray(domain, dtype=np.int64)]
         q = rng.normal(size=(8, 4))
         self.octave_rot = np.stack([_quat_to_rot(v / np.linalg.norm(v)) for v in q])  # 8,3,3
 
