@@ -44,6 +44,7 @@ line gives the same three classes over every pixel with a GT depth (reference pi
 
     python bench/completeness.py                       # objects/room/facade x seeds 0,1,2
     python bench/completeness.py --kinds room --seeds 0 --methods dynamic@0.5 static@0.5+min_views=1
+    python bench/completeness.py --kinds facade relief --seeds 0  # relief: deep window recesses
 
 Methods are bench/fusion.py's ``METHOD[@CONF][+FIELD=VALUE...]`` (``default``: FusionConfig()).
 The depth maps are cached under ``--work`` per scene and estimator settings. Measured tables are

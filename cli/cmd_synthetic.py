@@ -9,7 +9,7 @@ import typer
 from .app import app, console, err_console
 from .options import OVERWRITE_HELP, metavar
 
-KINDS = ("objects", "room", "facade", "street")
+KINDS = ("objects", "room", "facade", "street", "relief")
 """mvsrecon.synthetic.scene.KINDS, without its import (tests/test_help.py holds them equal)."""
 MAX_VIEWS = 1000
 MAX_SIDE = 8192
@@ -34,7 +34,7 @@ def synthetic(
     views: int = typer.Option(10, help="Number of cameras."),
     size: str = typer.Option("320x240", help="Image size WIDTHxHEIGHT in pixels."),
     kind: str = typer.Option("objects", metavar=metavar(KINDS),
-                             help="Scene layout: objects (on a ground plane), room, facade, street (a long street that grows with --views, 1 m between cameras)."),
+                             help="Scene layout: objects (on a ground plane), room, facade, street (a long street that grows with --views, 1 m between cameras), relief (a facade with deep window recesses, balconies, overhangs)."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ) -> None:
     """Render a deterministic textured scene plus its ground truth (depth, normals, mesh, cameras).

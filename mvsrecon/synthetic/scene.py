@@ -1,6 +1,6 @@
 """Procedural scene descriptions: primitives, materials, light and cameras, from a seed.
 
-World frame: z up, metres-ish units. Four kinds:
+World frame: z up, metres-ish units. Five kinds:
 
 * ``"objects"`` — boxes, spheres and cylinders (upright and lying) on a ground square,
   inside a low walled courtyard; cameras on an arc around them, looking down at them.
@@ -13,6 +13,11 @@ World frame: z up, metres-ish units. Four kinds:
   texture, window grid), the cameras walking along it 1 m apart and looking sideways at the
   façades; the street grows with ``views``, so each photo overlaps only its neighbours (about
   ±8 photos): the scene for SfM at scale (retrieval matching, drift of a long walk).
+* ``"relief"`` — a façade of deep relief, the cameras walking along it as in ``"facade"``:
+  windows and a door recessed 0.25-0.5 m into a wall built around the openings (reveals, glass
+  and frames at the back), sills, pilasters, balconies with railings, canopies and a deep
+  cornice: depth discontinuities and occlusions all over every view, and no sky or wall end in
+  sight.
 
 Everything is a pure function of ``(seed, views, size, kind)``.
 """
@@ -28,7 +33,7 @@ from ..scene.model import View
 from .primitives import Box, Cylinder, Primitive, Quad, Sphere
 from .textures import Material, SolidTexture, random_material
 
-KINDS = ("objects", "room", "facade", "street")
+KINDS = ("objects", "room", "facade", "street", "relief")
 
 X, Y, Z = np.eye(3)
 
@@ -318,6 +323,163 @@ def _facade(rng, n_views: int, K, size):
     return prims, mats, _views(centers, targets, K, size)
 
 
+RELIEF_RECESS = (0.25, 0.5)
+"""Depth range (m) of the ``relief`` kind's openings: from the wall face back to the glass."""
+
+
+def _wall_reach(views: list[View]) -> tuple[float, float]:
+    """Largest |x| and largest z at which the rays through the image corners of ``views`` meet
+    the plane y = 0 (the corners bound what a view sees of a plane): a wall on that plane that
+    covers both shows no end and no sky. inf where a corner ray does not reach the plane."""
+    x_max = z_max = 0.0
+    for v in views:
+        Ki = np.linalg.inv(v.K)
+        for px in (-0.5, v.width - 0.5):
+            for py in (-0.5, v.height - 0.5):
+                d = v.R.T @ (Ki @ np.array([px, py, 1.0]))
+                if d[1] < 1e-3:
+                    return np.inf, np.inf
+                p = v.center - v.center[1] / d[1] * d
+                x_max, z_max = max(x_max, abs(p[0])), max(z_max, p[2])
+    return x_max, z_max
+
+
+def _wall_pieces(holes: list[tuple[float, float, float, float]], half_w: float, height: float):
+    """Rectangles (x0, x1, z0, z1) tiling [-half_w, half_w] x [0, height] around the rectangular
+    ``holes`` (x0, x1, z0, z1): vertical strips between the holes' x edges, each cut at the holes
+    crossing it; neighbouring strips cut alike are merged (the piers between window columns)."""
+    xs = sorted({-half_w, half_w} | {x for h in holes for x in h[:2]})
+    strips: list[list] = []
+    for a, b in zip(xs[:-1], xs[1:]):
+        z, cuts = 0.0, []
+        for z0, z1 in sorted((h[2], h[3]) for h in holes if h[0] <= a and h[1] >= b):
+            if z0 > z:
+                cuts.append((z, z0))
+            z = max(z, z1)
+        if z < height:
+            cuts.append((z, height))
+        if strips and strips[-1][2] == cuts:
+            strips[-1][1] = b
+        else:
+            strips.append([a, b, cuts])
+    return [(a, b, z0, z1) for a, b, cuts in strips for z0, z1 in cuts]
+
+
+def _relief(rng, n_views: int, K, size):
+    """A façade of deep relief: the wall is built from pieces around real openings, each opening
+    recessed RELIEF_RECESS into it (reveals on its four sides, glass or a door at the back,
+    window frames around the glass), sills projecting below the windows, pilasters between the
+    bays, balconies (slab and railing) on some bays, canopies over the ground floor and a deep
+    cornice. Cameras walk along
+    it as ``_facade``'s do; the wall is as wide and as tall as the views need, so no view sees
+    its ends or the sky (for images no taller than about twice their width)."""
+    fh = rng.uniform(2.9, 3.2)  # floor height
+    dist = rng.uniform(7.0, 8.5)
+    step = rng.uniform(0.55, 0.8)
+    span = step * (n_views - 1) / 2
+    centers, targets = [], []
+    for i in range(n_views):
+        x = -span + 2 * span * i / (n_views - 1) + rng.uniform(-0.05, 0.05)
+        centers.append(np.array([x, -dist * rng.uniform(0.97, 1.03), 1.6 + rng.uniform(-0.08, 0.08)]))
+        targets.append(np.array([0.5 * x, 0.0, 3.6]) + rng.uniform(-0.08, 0.08, 3))
+    views = _views(centers, targets, K, size)
+    x_need, z_need = (min(r, 40.0) for r in _wall_reach(views))  # capped: very tall images see the sky
+    bay = rng.uniform(2.2, 2.7)
+    n_bays = int(np.ceil(2 * (x_need + 1.0) / bay))
+    half_w = n_bays * bay / 2
+    plinth_h, plinth_d = 0.6, rng.uniform(0.12, 0.2)
+    attic = 0.35
+    cornice_h, cornice_d = rng.uniform(0.3, 0.4), rng.uniform(0.4, 0.8)
+    # as many floors as keep the cornice in sight, a parapet above it up to where the views reach
+    floors = int(np.clip((z_need - 0.3 - plinth_h - attic - cornice_h) // fh, 2, 10))
+    top = plinth_h + floors * fh  # the top floor's ceiling
+    H = max(top + attic + cornice_h + 0.6, z_need + 0.3)
+    mats = [random_material(rng, 0.5), random_material(rng, 0.45), random_material(rng, 0.3),
+            random_material(rng, 0.25), random_material(rng, 0.2)]  # street, wall, stone, glass, metal
+    glass = mats[3]  # dark and weakly textured
+    glass.dark, glass.light, glass.gain = (0.05, 0.07, 0.1), (0.35, 0.42, 0.5), 1.0
+    glass.patch_amount, glass.dot_amount = 0.25, 0.2
+    prims: list[Primitive] = [
+        Quad(center=[0, -dist - 4, 0], u=X, v=Y, half=[half_w, dist + 4], material=0, name="street")]
+
+    def box(lo, hi, m, name, surface="", hide_bottom=False):
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        prims.append(Box(center=(lo + hi) / 2, half=(hi - lo) / 2, material=m, name=name, surface=surface,
+                         hide_bottom=hide_bottom))
+
+    def quad(center, u, v, half, m, name, surface=""):
+        prims.append(Quad(center=center, u=u, v=v, half=half, material=m, name=name, surface=surface))
+
+    ww, wh = bay * rng.uniform(0.25, 0.3), fh * rng.uniform(0.25, 0.28)  # window half sizes
+    sill_z, sill_d = rng.uniform(0.7, 0.8), rng.uniform(0.1, 0.2)  # window bottom above the floor; sill projection
+    balcony_d = rng.uniform(0.8, 1.1)
+    fw, fd = 0.06, 0.08  # frame width and depth
+    door = n_bays // 2
+    openings = []  # (kind, x0, x1, z0, z1, recess, tag)
+    for f in range(floors):
+        z_f = plinth_h + f * fh
+        for i in range(n_bays):
+            xc = -half_w + (i + 0.5) * bay
+            if f == 0 and i == door:
+                hx = min(ww * 1.15, bay / 2 - 0.35)
+                openings.append(("door", xc - hx, xc + hx, 0.0, plinth_h + 2.0, rng.uniform(*RELIEF_RECESS), "door"))
+                continue
+            kind = "balcony" if f > 0 and rng.uniform() < 0.5 else "window"
+            z0 = z_f if kind == "balcony" else z_f + sill_z
+            openings.append((kind, xc - ww, xc + ww, z0, z_f + sill_z + 2 * wh, rng.uniform(*RELIEF_RECESS), f"{f}_{i}"))
+    for k, (x0, x1, z0, z1) in enumerate(_wall_pieces([o[1:5] for o in openings], half_w, H)):
+        quad([(x0 + x1) / 2, 0, (z0 + z1) / 2], X, Z, [(x1 - x0) / 2, (z1 - z0) / 2], 1, f"wall{k}", "wall")
+    dx0, dx1 = next(o[1:3] for o in openings if o[0] == "door")
+    box([-half_w, -plinth_d, 0], [dx0, 0, plinth_h], 2, "plinth_l", "plinth", hide_bottom=True)
+    box([dx1, -plinth_d, 0], [half_w, 0, plinth_h], 2, "plinth_r", "plinth", hide_bottom=True)
+    box([-half_w, -cornice_d, top + attic], [half_w, 0, top + attic + cornice_h], 2, "cornice")
+    pil_w, pil_d = rng.uniform(0.12, 0.16), rng.uniform(0.22, 0.3)  # pilasters between the bays
+    for i in range(n_bays + 1):
+        x = np.clip(-half_w + i * bay, -half_w + pil_w, half_w - pil_w)
+        box([x - pil_w, -pil_d, 0], [x + pil_w, 0, top + attic], 2, f"pilaster{i}", hide_bottom=True)
+    for kind, x0, x1, z0, z1, d, tag in openings:
+        xc, zc, hx, hz = (x0 + x1) / 2, (z0 + z1) / 2, (x1 - x0) / 2, (z1 - z0) / 2
+        # reveals (the hole's inner sides, wall material, facing into the hole), then the back
+        quad([x0, d / 2, zc], Y, Z, [d / 2, hz], 1, f"reveal_l{tag}", "wall")
+        quad([x1, d / 2, zc], -Y, Z, [d / 2, hz], 1, f"reveal_r{tag}", "wall")
+        quad([xc, d / 2, z1], Y, X, [d / 2, hx], 1, f"reveal_t{tag}", "wall")
+        quad([xc, d / 2, z0], X, Y, [hx, d / 2], 1, f"reveal_b{tag}", "wall")
+        quad([xc, d, zc], X, Z, [hx, hz], 4 if kind == "door" else 3, f"{'door' if kind == 'door' else 'glass'}{tag}")
+        # frame: a thin box on each side of the glass (none under a door), a transom, a mullion
+        y0, y1, fr = d - fd, d + 0.002, f"frame{tag}"
+        box([x0 - 0.002, y0, z0 - 0.002], [x0 + fw, y1, z1 + 0.002], 4, f"frame_l{tag}", fr)
+        box([x1 - fw, y0, z0 - 0.002], [x1 + 0.002, y1, z1 + 0.002], 4, f"frame_r{tag}", fr)
+        box([x0 + fw, y0, z1 - fw], [x1 - fw, y1, z1 + 0.002], 4, f"frame_t{tag}", fr)
+        if kind != "door":
+            box([x0 + fw, y0, z0 - 0.002], [x1 - fw, y1, z0 + fw], 4, f"frame_b{tag}", fr)
+            zt = z1 - min(0.5, 0.3 * (z1 - z0))
+            box([x0 + fw, y0, zt - fw / 2], [x1 - fw, y1, zt + fw / 2], 4, f"transom{tag}", fr)
+            if 2 * hx > 1.1:
+                box([xc - fw / 2, y0, z0 + fw], [xc + fw / 2, y1, zt - fw / 2], 4, f"mullion{tag}", fr)
+        if kind == "window":
+            box([x0 - 0.08, -sill_d, z0 - 0.07], [x1 + 0.08, 0, z0], 2, f"sill{tag}")
+        if kind == "balcony":  # slab level with the door's bottom, railing of posts under a handrail
+            bw, rl = min(hx + 0.45, bay / 2 - pil_w - 0.03), f"railing{tag}"
+            box([xc - bw, -balcony_d, z0 - 0.15], [xc + bw, 0, z0], 2, f"balcony{tag}")
+            box([xc - bw, -balcony_d, z0 + 0.92], [xc + bw, -balcony_d + 0.06, z0 + 0.98], 4, f"handrail{tag}", rl)
+            for s in (-1, 1):
+                xs = sorted((xc + s * bw, xc + s * (bw - 0.06)))
+                box([xs[0], -balcony_d, z0 + 0.92], [xs[1], 0, z0 + 0.98], 4, f"handrail{tag}", rl)
+            n_posts = int(2 * bw / 0.2) + 1
+            for k, x in enumerate(np.linspace(xc - bw + 0.03, xc + bw - 0.03, n_posts)):
+                box([x - 0.02, -balcony_d + 0.01, z0], [x + 0.02, -balcony_d + 0.05, z0 + 0.92], 4,
+                    f"post{tag}_{k}", rl, hide_bottom=True)
+            for s in (-1, 1):
+                for k, y in enumerate(np.linspace(-balcony_d, 0, 4)[1:-1]):
+                    x = xc + s * (bw - 0.03)
+                    box([x - 0.02, y - 0.02, z0], [x + 0.02, y + 0.02, z0 + 0.92], 4, f"post{tag}_s{s}{k}", rl,
+                        hide_bottom=True)
+        if kind == "door" or (z0 < plinth_h + fh and rng.uniform() < 0.6):  # canopies on the ground floor
+            depth = rng.uniform(0.4, 0.8)
+            box([x0 - 0.25, -depth, z1 + 0.1], [x1 + 0.25, 0, z1 + 0.18], 4, f"canopy{tag}")
+    return prims, mats, views
+
+
 STREET_STEP = 1.0
 """Distance between consecutive cameras of the ``street`` kind (world units, metres)."""
 STREET_DISTANCE = 8.0
@@ -391,12 +553,13 @@ def build_scene(seed: int = 0, views: int = 10, size: tuple[int, int] = (320, 24
     if w < 16 or h < 16:
         raise InputError(f"image size {w}x{h} is too small", fix="pass --size WxH with both sides >= 16")
     rng = np.random.default_rng([int(seed), KINDS.index(kind)])
-    hfov = {"objects": 60.0, "room": 70.0, "facade": 62.0, "street": 62.0}[kind] * rng.uniform(0.95, 1.05)
+    hfov = {"objects": 60.0, "room": 70.0, "facade": 62.0, "street": 62.0, "relief": 62.0}[kind] \
+        * rng.uniform(0.95, 1.05)
     K = intrinsics(w, h, hfov)
     prims, mats, cams = {"objects": _objects, "room": _room, "facade": _facade,
-                         "street": _street}[kind](rng, views, K, (w, h))
+                         "street": _street, "relief": _relief}[kind](rng, views, K, (w, h))
     az = rng.uniform(0, 2 * np.pi)
-    light = np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.85]) if kind not in ("facade", "street") \
+    light = np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.85]) if kind not in ("facade", "street", "relief") \
         else np.array([0.35 * np.cos(az), -0.6, 0.7])
     light /= np.linalg.norm(light)
     first: dict[str, int] = {}  # pieces of one surface share the texture domain of its first piece

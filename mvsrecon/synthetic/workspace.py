@@ -59,7 +59,8 @@ class SyntheticConfig:
     width: int = 320
     height: int = 240
     kind: str = "objects"
-    """Scene layout: objects | room | facade | street (grows with views: 1 m between cameras)."""
+    """Scene layout: objects | room | facade | street (grows with views: 1 m between cameras) | relief
+    (a facade with deep window recesses)."""
     supersample: int = 2
     """Colour supersamples per pixel side at silhouettes and creases."""
     points_per_view: int = 400
