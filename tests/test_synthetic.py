@@ -37,6 +37,11 @@ def ws(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def gt(ws):
+    return _load_gt(ws)
+
+
+def _load_gt(ws: Path):
+    """scene.json and, per camera, K, T, GT depth and normals and the image."""
     info = json.loads((ws / "gt" / "scene.json").read_text())
     cams = []
     for c in info["cameras"]:
@@ -388,13 +393,14 @@ def test_sift_locks_on_and_matches_are_geometrically_right(gt):
     assert np.sum(err < 2.0) > 30 and np.mean(err < 2.0) > 0.5, np.quantile(err, [0.25, 0.5, 0.75])
 
 
-@pytest.mark.parametrize("kind", ["room", "facade", "street"])
+@pytest.mark.parametrize("kind", ["room", "facade", "street", "relief"])
 def test_other_kinds_render(kind):
     scene = build_scene(1, 3, (80, 60), kind)
     for v in scene.views:
         rgb, depth, normal = render_view(scene, v)
         assert rgb.shape == (60, 80, 3) and rgb.std() > 10
-        assert (depth > 0).mean() > (0.999 if kind == "room" else 0.6)  # a closed room has no sky
+        # a closed room has no sky; the relief wall is as wide and tall as the views need
+        assert (depth > 0).mean() > (0.6 if kind in ("facade", "street") else 0.999)
         assert np.allclose(np.linalg.norm(normal[depth > 0], axis=1), 1, atol=1e-5)
         assert depth[depth > 0].min() > 0.3  # the camera is not inside or against an object
 
@@ -417,6 +423,136 @@ def test_street_grows_with_views_and_photos_overlap_only_neighbours(tmp_path):
     assert max(seen[20:]) == 0.0  # photos 20 m down the street see none of them
     s = run_synthetic(SyntheticConfig(views=4, width=64, height=48, kind="street"), tmp_path / "street")
     assert s.views == 4 and s.points > 100 and s.faces > 100
+
+
+RELIEF_SIZE = (240, 180)
+
+
+@pytest.fixture(scope="module")
+def relief(tmp_path_factory):
+    """The relief scene (seed 0, 4 views) as the stage writes it, and its description."""
+    ws = _render(tmp_path_factory.mktemp("relief") / "scene", seed=0, views=4, size=RELIEF_SIZE, kind="relief")
+    return build_scene(0, 4, RELIEF_SIZE, "relief"), *_load_gt(ws)
+
+
+def _depth_steps(cam, recess: float = 0.0) -> np.ndarray:
+    """(H,W) bool: pixels at a depth discontinuity, i.e. a 4-neighbour whose GT surface point
+    lies more than 0.2 m off this pixel's tangent plane or this one off the neighbour's (a
+    slanted plane such as the street has none); with ``recess`` > 0, only those where one of the
+    two points lies more than ``recess`` behind the wall plane y = 0 (a step into a hole)."""
+    d, n = cam["depth"].astype(np.float64), cam["normal"].astype(np.float64)
+    H, W = d.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    X = backproject(cam, xx.ravel(), yy.ravel(), d.ravel()).reshape(H, W, 3)
+    out = np.zeros((H, W), bool)
+    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):
+        D = X[b] - X[a]
+        step = np.maximum(np.abs(np.einsum("ijk,ijk->ij", n[a], D)), np.abs(np.einsum("ijk,ijk->ij", n[b], D))) > 0.2
+        if recess > 0:
+            step &= np.maximum(X[a][..., 1], X[b][..., 1]) > recess
+        out[a] |= step
+        out[b] |= step
+    return out
+
+
+def test_relief_has_many_more_depth_steps_than_facade(relief):
+    """Every relief view is seen whole (no sky, no wall end) and has depth discontinuities at
+    far more pixels than the facade's views (seed 0, 4 views, 240x180: measured 0.120-0.123 of
+    the pixels against 0.061-0.064), a good part of them steps into the window recesses (0.045-
+    0.050), which the facade, all of it in front of its wall plane, has none of."""
+    scene, _, cams = relief
+    facade = build_scene(0, 4, RELIEF_SIZE, "facade")
+    fac = []
+    for v in facade.views:
+        _, depth, normal = render_view(facade, v)
+        c = {"K": v.K, "T": v.T, "depth": depth, "normal": normal}
+        fac.append((_depth_steps(c).mean(), _depth_steps(c, recess=0.2).mean()))
+    fac = np.array(fac)
+    rel = np.array([(_depth_steps(c).mean(), _depth_steps(c, recess=0.2).mean()) for c in cams])
+    assert all((c["depth"] > 0).all() for c in cams)
+    assert rel[:, 0].min() > 1.6 * fac[:, 0].max() and rel[:, 0].min() > 0.09, (rel, fac)
+    assert rel[:, 1].min() > 0.03 and fac[:, 1].max() == 0.0, (rel, fac)
+
+
+def test_relief_glass_lies_at_the_back_of_real_openings(relief):
+    """The wall is pieces around the openings (their areas add up to the wall's less the
+    openings', none covers an opening), each opening recessed RELIEF_RECESS with its reveals,
+    and the GT depth at the windows' pane centres lies beyond the wall plane by the recess depth
+    (along the ray: wall-plane depth + recess / ray y component)."""
+    from mvsrecon.synthetic.scene import RELIEF_RECESS
+
+    scene, _, cams = relief
+    by_name = {p.name: p for p in scene.primitives}
+    glass = {p.name[len("glass"):]: p for p in scene.primitives if p.name.startswith("glass")}
+    backs = [p for p in scene.primitives if p.name.startswith(("glass", "door"))]
+    walls = [p for p in scene.primitives if p.name.startswith("wall")]
+    assert len(glass) >= 8 and all(isinstance(p, Quad) for p in walls + backs)
+    lo, hi = np.min([p.aabb()[0] for p in walls], 0), np.max([p.aabb()[1] for p in walls], 0)
+    area = lambda p: 4 * p.half[0] * p.half[1]  # noqa: E731
+    assert sum(map(area, walls)) + sum(map(area, backs)) == pytest.approx((hi[0] - lo[0]) * (hi[2] - lo[2]), rel=1e-9)
+    for g in backs:
+        d = g.center[1]
+        assert RELIEF_RECESS[0] <= d <= RELIEF_RECESS[1]
+        assert not any(np.all(np.abs((g.center - w.center)[[0, 2]]) < w.half) for w in walls)
+        tag = g.name[len("glass"):] if g.name.startswith("glass") else g.name[len("door"):]
+        for side in "lrtb":
+            r = by_name[f"reveal_{side}{tag}"]
+            assert r.center[1] == pytest.approx(d / 2) and max(r.half) >= d / 2 - 1e-12
+    checked = 0
+    for v, c in zip(scene.views, cams):
+        for tag, g in glass.items():
+            if f"balcony{tag}" in by_name:  # its railing may stand in front
+                continue
+            side = -np.sign(v.center[0] - g.center[0])  # the pane away from the camera: no reveal in front
+            P = g.center + [side * g.half[0] / 2, 0, 0]
+            q, _ = project(c, P[None])
+            x, y = np.rint(q[0]).astype(int)
+            if not (1 <= x < RELIEF_SIZE[0] - 1 and 1 <= y < RELIEF_SIZE[1] - 1):
+                continue
+            r = ray_dirs(v, np.array([float(x)]), np.array([float(y)]))[0]
+            wall_depth = -v.center[1] / r[1]  # where the ray meets the wall plane y = 0
+            gap = float(c["depth"][y, x]) - wall_depth
+            assert gap * r[1] == pytest.approx(g.center[1], abs=1e-3), (v.name, tag)
+            assert gap > g.center[1] - 0.05
+            checked += 1
+    assert checked >= 12
+
+
+def test_relief_wall_points_reproject_between_views(relief):
+    """Points of the wall face (GT back-projected, on the plane y = 0) seen by view 0 land,
+    through view 1's or 3's GT depth, back on their pixel; where the other view's depth
+    disagrees something nearer hides them there (a balcony, a pilaster, a sill), never
+    something behind."""
+    scene, _, cams = relief
+    W, H = RELIEF_SIZE
+    ci = cams[0]
+    yy, xx = np.mgrid[1:H - 1, 1:W - 1]
+    x, y = xx.ravel(), yy.ravel()
+    z = ci["depth"][y, x].astype(np.float64)
+    X = backproject(ci, x, y, z)
+    _, smooth_i = bilinear(ci["depth"], np.stack([x, y], 1) - 0.5)
+    wall = smooth_i & (np.abs(X[:, 1]) < 1e-4 * z) & (ci["normal"][y, x, 1] < -0.999)
+    assert wall.mean() > 0.3
+    for j in (1, 3):
+        cj = cams[j]
+        q, zj = project(cj, X[wall])
+        dj, smooth = bilinear(cj["depth"], q)
+        _, smooth_ring = bilinear(cj["depth"], q, ring=1)
+        visible = smooth & (np.abs(dj - zj) < 1e-3 * zj)
+        assert visible.mean() > 0.8, visible.mean()  # measured 0.86 (view 3) and 0.92 (view 1)
+        hidden = smooth_ring & ~visible  # away from depth edges (where bilinear depth mixes surfaces)
+        assert np.all(dj[hidden] < zj[hidden])
+        Xb = backproject(cj, q[visible, 0], q[visible, 1], dj[visible])
+        p, _ = project(ci, Xb)
+        err = np.linalg.norm(p - np.stack([x[wall][visible], y[wall][visible]], 1), axis=1)
+        assert np.median(err) < 0.02 and np.quantile(err, 0.99) < 0.5, np.quantile(err, [0.5, 0.99])
+        # along the analytic rays of view j: the first hit is never beyond the wall point, and
+        # railings, pilasters, canopies hide hundreds of them (measured 352 and 485)
+        inside = (q[:, 0] > 0) & (q[:, 1] > 0) & (q[:, 0] < W - 1) & (q[:, 1] < H - 1)
+        hits = cast_pixels(scene, scene.views[j], q[inside, 0], q[inside, 1])
+        assert np.all(hits.t <= zj[inside] * (1 + 1e-4))
+        assert np.sum(hits.t < zj[inside] * (1 - 1e-3)) > 150
 
 
 # --------------------------------------------------------------------------- stage behaviour
