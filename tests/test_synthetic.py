@@ -495,7 +495,7 @@ def test_relief_glass_lies_at_the_back_of_real_openings(relief):
         d = g.center[1]
         assert RELIEF_RECESS[0] <= d <= RELIEF_RECESS[1]
         assert not any(np.all(np.abs((g.center - w.center)[[0, 2]]) < w.half) for w in walls)
-        tag = g.name[len("glass"):] if g.name.startswith("glass") else g.name[len("door"):]
+        tag = g.name[len("glass"):] if g.name.startswith("glass") else "door"
         for side in "lrtb":
             r = by_name[f"reveal_{side}{tag}"]
             assert r.center[1] == pytest.approx(d / 2) and max(r.half) >= d / 2 - 1e-12

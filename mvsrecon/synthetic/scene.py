@@ -444,7 +444,7 @@ def _relief(rng, n_views: int, K, size):
         quad([x1, d / 2, zc], -Y, Z, [d / 2, hz], 1, f"reveal_r{tag}", "wall")
         quad([xc, d / 2, z1], Y, X, [d / 2, hx], 1, f"reveal_t{tag}", "wall")
         quad([xc, d / 2, z0], X, Y, [hx, d / 2], 1, f"reveal_b{tag}", "wall")
-        quad([xc, d, zc], X, Z, [hx, hz], 4 if kind == "door" else 3, f"{'door' if kind == 'door' else 'glass'}{tag}")
+        quad([xc, d, zc], X, Z, [hx, hz], 4 if kind == "door" else 3, "door" if kind == "door" else f"glass{tag}")
         # frame: a thin box on each side of the glass (none under a door), a transom, a mullion
         y0, y1, fr = d - fd, d + 0.002, f"frame{tag}"
         box([x0 - 0.002, y0, z0 - 0.002], [x0 + fw, y1, z1 + 0.002], 4, f"frame_l{tag}", fr)
