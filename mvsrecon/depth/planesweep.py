@@ -113,6 +113,22 @@ class PlaneSweepConfig:
     """Windows with a grey standard deviation below this (grey in [0,1]) carry no evidence (with
     0.01 the 5x5 windows left smooth real surfaces, wallpaper and fur, without a depth:
     bench/README.md, real photos)."""
+    refine_iterations: int = 0
+    """Propagation passes after the last stage, at full resolution (0: none), as PatchMatch stereo
+    propagates: each pass scores, with the finer stages' cost (NCC of the best source, shiftable
+    windows), the pixel's own surface and the planes of the neighbours ``refine_radii`` pixels to
+    the left, right, above and below, extrapolated to the pixel, and takes a neighbour's plane
+    where it scores ``refine_margin`` better: a surface that the coarser stages' wide windows hid
+    beside an occluding edge (the halo of the front surface) is recovered from the pixels beyond
+    the halo."""
+    refine_radii: tuple[int, ...] = (3, 9)
+    """Distances (full-resolution pixels) of the neighbours whose planes a propagation pass tries
+    (four per distance)."""
+    refine_margin: float = 0.05
+    """How much better (NCC) a neighbour's plane must score than the pixel's own surface to
+    replace it: the candidates are as noisy as the estimate, and without a margin the best of
+    several near-equal ones is mostly the luckiest (on the tests' plane scene a margin of 0 made
+    the median error 20 % larger)."""
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
     chunk_pixels: int = 1 << 18
@@ -136,6 +152,11 @@ class PlaneSweepConfig:
         if any(not -89.0 <= t <= 89.0 for t in self.tilts_deg) or self.chunk_pixels < 1:
             raise InputError("plane-sweep settings out of range",
                              fix="tilts_deg within [-89, 89], chunk_pixels >= 1")
+        if not 0 <= self.refine_iterations <= 16 or not self.refine_radii or any(
+                not 1 <= r <= 256 for r in self.refine_radii) or not 0 <= self.refine_margin <= 2:
+            raise InputError("plane-sweep propagation settings out of range",
+                             fix="refine_iterations in [0, 16], refine_radii a non-empty list of pixel distances "
+                                 "in [1, 256], refine_margin in [0, 2]")
         if self.backend not in ("kernels", "torch"):
             raise InputError(f"unknown plane-sweep backend {self.backend!r}", fix="use kernels or torch")
 
@@ -346,6 +367,39 @@ def tilted_plane_hypotheses(K: torch.Tensor, tilt_deg: float, D: int, size: tupl
     return torch.where(cos_in.unsqueeze(0) > 0, q, torch.full_like(q, -1.0)).float()
 
 
+def _minmod_gradient(q: np.ndarray, axis: int) -> np.ndarray:
+    """(H,W) float64 derivative of q along ``axis``: of the backward and forward differences the
+    smaller, 0 where they differ in sign (beside a depth edge the difference across it is left out)."""
+    d = np.diff(q, axis=axis)
+    pad = [(0, 0), (0, 0)]
+    pad[axis] = (1, 0)
+    back = np.pad(d, pad, mode="edge")
+    pad[axis] = (0, 1)
+    fwd = np.pad(d, pad, mode="edge")
+    return np.where(back * fwd > 0, np.where(np.abs(back) < np.abs(fwd), back, fwd), 0.0)
+
+
+def propagation_hypotheses(q: torch.Tensor, radii: Sequence[int], q_lo: float, q_hi: float) -> torch.Tensor:
+    """The hypotheses of a propagation pass: q (H,W) inverse depths -> (1 + 4 len(radii), H, W)
+    float32: q itself, then for each radius r and each of the offsets o = (-r, 0), (r, 0),
+    (0, -r), (0, r), the plane of the neighbour n = p + o (cut to the image) extrapolated to the
+    pixel p: ``q(n) - o . grad q(n)`` (the inverse depth of a plane is affine in the pixel
+    coordinates, so on a plane this is exact; the gradient is :func:`_minmod_gradient`'s),
+    within [q_lo, q_hi]. As every hypothesis map of the sweep, a map is a surface: a window
+    around p is warped through the map's values at its pixels, which in a halo narrower than r
+    are all the plane beyond it."""
+    qn = q.double().numpy()
+    H, W = qn.shape
+    out = [qn]
+    gx, gy = _minmod_gradient(qn, 1), _minmod_gradient(qn, 0)
+    ys, xs = np.arange(H)[:, None], np.arange(W)[None, :]
+    for r in radii:
+        for ox, oy in ((-r, 0), (r, 0), (0, -r), (0, r)):
+            ny, nx = np.clip(ys + oy, 0, H - 1), np.clip(xs + ox, 0, W - 1)  # H,1 and 1,W
+            out.append(qn[ny, nx] - (nx - xs) * gx[ny, nx] - (ny - ys) * gy[ny, nx])
+    return torch.from_numpy(np.clip(np.stack(out), q_lo, q_hi).astype(np.float32))
+
+
 # --------------------------------------------------------------------------- the estimator
 
 
@@ -391,6 +445,7 @@ class PlaneSweepEstimator:
         conf.tilts_deg = tuple(float(t) for t in conf.tilts_deg)
         conf.top_k = tuple(int(k) for k in conf.top_k)
         conf.coarse_hypotheses = tuple(int(d) for d in conf.coarse_hypotheses)
+        conf.refine_radii = tuple(int(r) for r in conf.refine_radii)
         conf.validate()
         self.conf = conf
 
@@ -435,6 +490,11 @@ class PlaneSweepEstimator:
             ts = time.perf_counter()
             stage = self._run_stage(scale, grey_ref, K_ref, sources, used, q_lo, q_hi,
                                     stages[-1] if stages else None, threads)
+            stage.info["time_s"] = round(time.perf_counter() - ts, 3)
+            stages.append(stage)
+        for _ in range(self.conf.refine_iterations):
+            ts = time.perf_counter()
+            stage = self._refine(stages[-1], grey_ref, K_ref, sources, used, q_lo, q_hi, threads)
             stage.info["time_s"] = round(time.perf_counter() - ts, 3)
             stages.append(stage)
         with _torch_threads(threads):  # no kernel runs now: torch may take every thread
@@ -511,6 +571,28 @@ class PlaneSweepEstimator:
             lo, hi = q_lo * (1 - 1e-4), q_hi * (1 + 1e-4)
             in_range = (lo, hi) if c.backend == "kernels" else (hyp >= lo) & (hyp <= hi)  # D,H,W
 
+        best, seen, chunk = self._sweep_sources(scale, K_l, hyp, in_range, refw, sources, used, k, threads)
+        radius = c.aggregate_radius if prev is None else c.shift_radius
+        mode = 0 if radius == 0 else 1 if prev is None else 2
+        if c.backend == "kernels":
+            stage = _winners_kernels(best, seen, hyp, D // Df, mode, radius, c.temperature, threads)
+        else:
+            score = best.mean(0)  # D,H,W
+            del best
+            stage = _winners_torch(score, seen, hyp, D // Df, mode, radius, c.temperature)
+        stage.texture = refw.inv_std > 0
+        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": D // Df,
+                      "sources": len(used), "top_k": k, "chunk": chunk}
+        return stage
+
+    def _sweep_sources(self, scale: int, K_l: torch.Tensor, hyp: torch.Tensor, in_range, refw: RefWindows,
+                       sources: Sequence[ViewData], used: list[_Source], k: int, threads: int
+                       ) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """Every used source's NCC for the hypotheses hyp (D,H,W) at ``scale`` -> (best (k,D,H,W)
+        the best-k, seen (D,H,W) uint8 sources that see each hypothesis, chunk)."""
+        c = self.conf
+        D, H, W = hyp.shape
+        kthreads = threads if c.backend == "kernels" else 0
         # np.zeros (calloc): the pages are zeroed where the sweep first touches them, on its threads
         best = torch.from_numpy(np.zeros((k, D, H, W), np.float32)) if NO_EVIDENCE == 0.0 else \
             torch.full((k, D, H, W), NO_EVIDENCE)  # k,D,H,W
@@ -526,18 +608,44 @@ class PlaneSweepEstimator:
                 _sweep_kernels(grey_s, K_l, K_s, T_rel, hyp, in_range, refw, c.min_std, threads, best, seen)
             else:
                 _sweep_torch(grey_s, K_l, K_s, T_rel, hyp, in_range, refw, c.min_std, chunk, best, seen)
-        radius = c.aggregate_radius if prev is None else c.shift_radius
-        mode = 0 if radius == 0 else 1 if prev is None else 2
+        return best, seen, chunk
+
+    def _refine(self, prev: _Stage, grey_ref: torch.Tensor, K_ref: np.ndarray, sources: Sequence[ViewData],
+                used: list[_Source], q_lo: float, q_hi: float, threads: int) -> _Stage:
+        """One propagation pass (``refine_iterations``) over the full-resolution stage ``prev``:
+        the pixel's own surface and its neighbours' planes extrapolated to it
+        (:func:`propagation_hypotheses`), scored as a finer stage scores (best-k of the sources'
+        NCC, shiftable windows); where the best neighbour's plane scores ``refine_margin`` more
+        than the own surface, it replaces the pixel's depth, score and sources. The soft-max mass
+        and the step stay those of ``prev`` (cues of the confidence model)."""
+        c = self.conf
+        H, W = grey_ref.shape
+        refw = reference_windows(grey_ref, c.window_radius, c.min_std)
+        hyp = propagation_hypotheses(prev.q, c.refine_radii, q_lo, q_hi)  # D,H,W; 0 = own
+        k = min(c.top_k[1], len(used))
+        best, seen, _ = self._sweep_sources(1, torch.from_numpy(K_ref), hyp, None, refw, sources, used, k, threads)
+        radius = c.shift_radius
+        D = hyp.shape[0]
         if c.backend == "kernels":
-            stage = _winners_kernels(best, seen, hyp, D // Df, mode, radius, c.temperature, threads)
+            from . import planesweep_kernels as kern
+
+            b = best.numpy()
+            score = b[1] if k > 1 else np.empty((D, H, W), np.float32)
+            kern.run_blocks(kern.filter_scores, D, threads, (b,), (2 if radius else 0, radius, score))
+            score = torch.from_numpy(score)
         else:
-            score = best.mean(0)  # D,H,W
-            del best
-            stage = _winners_torch(score, seen, hyp, D // Df, mode, radius, c.temperature)
-        stage.texture = refw.inv_std > 0
-        stage.info = {"scale": scale, "size": [W, H], "hypotheses": D, "families": D // Df,
-                      "sources": len(used), "top_k": k, "chunk": chunk}
-        return stage
+            score = best.mean(0)
+            if radius:
+                score = F.max_pool2d(score.unsqueeze(0), 2 * radius + 1, stride=1, padding=radius)[0]
+        top, idx = score[1:].max(0, keepdim=True)  # the best neighbour (the first of equals)
+        take = top[0] > score[0] + c.refine_margin  # H,W
+        q = torch.where(take, hyp[1:].gather(0, idx)[0], prev.q)
+        s0 = torch.where(take, top[0], prev.score)
+        nv = torch.where(take, seen[1:].gather(0, idx)[0].float(), prev.n_valid)
+        out = _Stage(q=q, score=s0, mass=prev.mass, n_valid=nv, step=prev.step, texture=prev.texture)
+        out.info = {"scale": 1, "size": [W, H], "hypotheses": D, "propagation": True, "sources": len(used),
+                    "top_k": k, "taken": round(float(take.float().mean()), 4)}
+        return out
 
     @staticmethod
     def _bands(prev: _Stage, band: float, D: int, radius: int, size: tuple[int, int], q_lo: float,
