@@ -136,7 +136,7 @@ def child(args) -> None:
                                   upsample_for((w, h), args.upsample))
     ref = len(views) // 2
     srcs = [data[i] for i, _ in views[ref].sources]
-    est = PlaneSweepEstimator(backend=args.backend)
+    est = PlaneSweepEstimator(backend=args.backend, **planesweep_settings(args.planesweep))
     load = loadavg()
     t0, c0 = time.perf_counter(), time.process_time()
     res = est.estimate(data[ref], srcs, views[ref].depth_range)
@@ -145,6 +145,15 @@ def child(args) -> None:
            "startup_s": startup, "peak_rss_mb": status_mb("VmHWM"), "load_at_start": load,
            "stages": res.info["stages"], **accuracy(res.depth, res.confidence, gts[ref])}
     emit(out)
+
+
+def planesweep_settings(items: list[str]) -> dict:
+    """``--planesweep FIELD=VALUE ...`` (values as JSON) -> PlaneSweepEstimator keyword arguments."""
+    out = {}
+    for item in items:
+        field, _, value = item.partition("=")
+        out[field] = json.loads(value)
+    return out
 
 
 def busy_process(cpu: int | None) -> subprocess.Popen:
@@ -176,7 +185,7 @@ def table(args) -> None:
                     cmd = [__file__, "--child", size, "--backend", backend, "--work", args.work,
                            "--threads", str(args.threads), "--sources", str(args.sources), "--views", str(args.views),
                            "--seed", str(args.seed), "--upsample", args.upsample,
-                           "--cpus", ",".join(map(str, cores or []))]
+                           "--cpus", ",".join(map(str, cores or [])), "--planesweep", *args.planesweep]
                     busy = busy_process(cores[0] if cores else None) if loaded else None
                     try:
                         r = run_child(cmd, threads=args.threads, env=env)
@@ -378,6 +387,8 @@ def main() -> None:
     ap.add_argument("--backend", default="kernels", choices=["torch", "kernels"],
                     help="the backend of --profile (the table's children get theirs from --backends)")
     ap.add_argument("--cpus", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--planesweep", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="plane-sweep settings other than the defaults (values as JSON), e.g. refine_iterations=1")
     ap.add_argument("--work", default="/tmp/mvsrecon_bench")
     ap.add_argument("--calibrate", action="store_true")
     ap.add_argument("--profile", action="store_true", help="time each step of one estimate, in process")

@@ -100,6 +100,10 @@ def test_is_a_depth_estimator():
     assert PlaneSweepEstimator(band=3.0).settings() != s
     assert PlaneSweepEstimator(chunk_pixels=1000).settings() == s
     assert PlaneSweepEstimator(backend="torch").settings() == s and "backend" not in s
+    # propagation's settings are in the hash only when it runs (the default's hash stays as it was)
+    assert PlaneSweepEstimator(refine_iterations=0, refine_radii=(5,)).settings() == s
+    on = PlaneSweepEstimator(refine_iterations=1).settings()
+    assert on != s and on["refine_radii"] == [3, 9] or on["refine_radii"] == (3, 9)
 
 
 def test_bad_settings_are_input_errors():
@@ -111,6 +115,9 @@ def test_bad_settings_are_input_errors():
         PlaneSweepEstimator(no_such_option=1)
     with pytest.raises(InputError, match="backend"):
         PlaneSweepEstimator(backend="cuda")
+    for bad in ({"refine_iterations": -1}, {"refine_radii": ()}, {"refine_radii": (0,)}, {"refine_margin": -0.1}):
+        with pytest.raises(InputError, match="propagation"):
+            PlaneSweepEstimator(**bad)
 
 
 def test_scales_adapt_to_the_image_size():
@@ -151,6 +158,54 @@ def test_neighbour_bands_recover_the_surfaces_beside_depth_edges(planes):
         res = PlaneSweepEstimator(neighbour_radius=radius).estimate(views[0], views[1:], S.loose_range(gt))
         wrong[radius] = ((rel_error(res.depth, gt) >= 0.01) & (gt > 0)).sum()
     assert wrong[1] < 0.75 * wrong[0]  # measured 769 against 1362 pixels off by 1 % or more (of 76,800)
+
+
+def test_propagation_hypotheses_extrapolate_the_neighbours_planes():
+    """On a plane (inverse depth affine in the pixel coordinates) every neighbour's plane,
+    extrapolated, is the pixel's own; beside a depth edge the neighbour across it brings the
+    other side's plane (one-sided gradients: the difference across the edge is left out)."""
+    from mvsrecon.depth.planesweep import propagation_hypotheses
+
+    y, x = torch.meshgrid(torch.arange(12.0), torch.arange(16.0), indexing="ij")
+    plane = 0.3 + 0.004 * x - 0.002 * y
+    hyp = propagation_hypotheses(plane, (2, 5), 0.1, 1.0)
+    assert hyp.shape == (9, 12, 16) and torch.equal(hyp[0], plane)
+    assert torch.allclose(hyp, plane.expand(9, 12, 16), atol=1e-6)
+    back = 0.2 + 0.001 * x  # a slanted background on the right of column 8
+    edge = torch.where(x < 8, plane, back)
+    hyp = propagation_hypotheses(edge, (3,), 0.1, 1.0)  # own, left, right, up, down
+    assert torch.allclose(hyp[2][:, 5:8], back[:, 5:8], atol=1e-6)  # the right neighbour's plane, beyond the edge
+    assert torch.allclose(hyp[1][:, 8:11], plane[:, 8:11], atol=1e-6)  # the left neighbour's
+    assert torch.allclose(hyp[3][3:], edge[3:], atol=1e-6)  # along the edge nothing changes
+    assert float(propagation_hypotheses(edge * 10, (3,), 0.1, 1.0).max()) <= 1.0  # kept in the range
+
+
+def test_propagation_recovers_the_wall_beside_occluding_boxes():
+    """Two boxes well in front of a finely textured wall: the coarse stage's wide windows fatten
+    the boxes onto the wall beside them, and the finer stages' bands do not reach far enough to
+    undo all of it. A propagation pass (``refine_iterations``) takes the wall's plane from the
+    pixels beyond the halo. Measured (320x240, 6 views), right and confident on the wall within
+    12 px of the boxes: 0.910 without, 0.927 with; wrong and confident 0.058 / 0.052; over the
+    whole view 0.9905 / 0.9921."""
+    ex, ey = np.eye(3)[0], np.eye(3)[1]
+    patches = [S.Patch(np.array([0.0, 0.0, 6.0]), ex, ey, (6.0, 6.0), 1, cell=0.015),
+               S.Patch(np.array([0.2, -0.1, 3.5]), ex, ey, (0.45, 0.35), 3, cell=0.02),
+               S.Patch(np.array([-0.9, 0.5, 4.5]), ex, ey, (0.3, 0.5), 5, cell=0.02)]
+    views, depths = S.make_views(320, 240, 6, seed=0, patches=patches)
+    gt = depths[0]
+    box = gt < 5.0
+    near = torch.nn.functional.max_pool2d(torch.from_numpy(box.astype(np.float32))[None, None], 25, 1, 12)[0, 0]
+    near = (near.numpy() > 0) & ~box  # the wall within 12 px of a box
+    right, wrong, info = {}, {}, {}
+    for n in (0, 1):
+        res = PlaneSweepEstimator(refine_iterations=n).estimate(views[0], views[1:], S.loose_range(gt))
+        err, conf = rel_error(res.depth, gt), res.confidence >= 0.5
+        right[n] = (conf & (err < 0.01))[near].mean(), (conf & (err < 0.01)).mean()
+        wrong[n] = (conf & (err >= 0.01))[near].mean()
+        info[n] = res.info["stages"]
+    assert len(info[1]) == len(info[0]) + 1 and info[1][-1]["propagation"] and 0 < info[1][-1]["taken"] < 0.1
+    assert right[1][0] >= right[0][0] + 0.01  # beside the boxes
+    assert wrong[1] < wrong[0] and right[1][1] >= right[0][1]  # and nowhere worse
 
 
 def test_plane_scene_accuracy_and_outputs(planes):

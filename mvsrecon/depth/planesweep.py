@@ -124,11 +124,11 @@ class PlaneSweepConfig:
     refine_radii: tuple[int, ...] = (3, 9)
     """Distances (full-resolution pixels) of the neighbours whose planes a propagation pass tries
     (four per distance)."""
-    refine_margin: float = 0.05
+    refine_margin: float = 0.01
     """How much better (NCC) a neighbour's plane must score than the pixel's own surface to
     replace it: the candidates are as noisy as the estimate, and without a margin the best of
     several near-equal ones is mostly the luckiest (on the tests' plane scene a margin of 0 made
-    the median error 20 % larger)."""
+    the median error of the confident pixels 15 % larger, 0.01 left it as it was)."""
     temperature: float = 0.05
     """Soft-max temperature over NCC scores for the probability-mass confidence cue."""
     chunk_pixels: int = 1 << 18
@@ -367,16 +367,17 @@ def tilted_plane_hypotheses(K: torch.Tensor, tilt_deg: float, D: int, size: tupl
     return torch.where(cos_in.unsqueeze(0) > 0, q, torch.full_like(q, -1.0)).float()
 
 
-def _minmod_gradient(q: np.ndarray, axis: int) -> np.ndarray:
+def _one_sided_gradient(q: np.ndarray, axis: int) -> np.ndarray:
     """(H,W) float64 derivative of q along ``axis``: of the backward and forward differences the
-    smaller, 0 where they differ in sign (beside a depth edge the difference across it is left out)."""
+    smaller in magnitude (beside a depth edge the difference across it is left out, so a pixel at
+    the edge keeps its own surface's slope)."""
     d = np.diff(q, axis=axis)
     pad = [(0, 0), (0, 0)]
     pad[axis] = (1, 0)
     back = np.pad(d, pad, mode="edge")
     pad[axis] = (0, 1)
     fwd = np.pad(d, pad, mode="edge")
-    return np.where(back * fwd > 0, np.where(np.abs(back) < np.abs(fwd), back, fwd), 0.0)
+    return np.where(np.abs(back) < np.abs(fwd), back, fwd)
 
 
 def propagation_hypotheses(q: torch.Tensor, radii: Sequence[int], q_lo: float, q_hi: float) -> torch.Tensor:
@@ -384,14 +385,14 @@ def propagation_hypotheses(q: torch.Tensor, radii: Sequence[int], q_lo: float, q
     float32: q itself, then for each radius r and each of the offsets o = (-r, 0), (r, 0),
     (0, -r), (0, r), the plane of the neighbour n = p + o (cut to the image) extrapolated to the
     pixel p: ``q(n) - o . grad q(n)`` (the inverse depth of a plane is affine in the pixel
-    coordinates, so on a plane this is exact; the gradient is :func:`_minmod_gradient`'s),
+    coordinates, so on a plane this is exact; the gradient is :func:`_one_sided_gradient`'s),
     within [q_lo, q_hi]. As every hypothesis map of the sweep, a map is a surface: a window
     around p is warped through the map's values at its pixels, which in a halo narrower than r
     are all the plane beyond it."""
     qn = q.double().numpy()
     H, W = qn.shape
     out = [qn]
-    gx, gy = _minmod_gradient(qn, 1), _minmod_gradient(qn, 0)
+    gx, gy = _one_sided_gradient(qn, 1), _one_sided_gradient(qn, 0)
     ys, xs = np.arange(H)[:, None], np.arange(W)[None, :]
     for r in radii:
         for ox, oy in ((-r, 0), (r, 0), (0, -r), (0, r)):
@@ -453,6 +454,9 @@ class PlaneSweepEstimator:
         conf = to_dict(self.conf)
         conf.pop("chunk_pixels")  # speed and memory only
         conf.pop("backend")
+        if not conf["refine_iterations"]:  # without propagation its settings change nothing (nor the hash)
+            for name in ("refine_iterations", "refine_radii", "refine_margin"):
+                conf.pop(name)
         return {"estimator": self.name, "version": ALGORITHM_VERSION, **conf,
                 "confidence_model": {k: v for k, v in CONFIDENCE_MODEL.items() if k != "fitted_on"}}
 
