@@ -103,7 +103,7 @@ def test_is_a_depth_estimator():
     # propagation's settings are in the hash only when it runs (the default's hash stays as it was)
     assert PlaneSweepEstimator(refine_iterations=0, refine_radii=(5,)).settings() == s
     on = PlaneSweepEstimator(refine_iterations=1).settings()
-    assert on != s and on["refine_radii"] == [3, 9] or on["refine_radii"] == (3, 9)
+    assert on != s and tuple(on["refine_radii"]) == (3, 9)
 
 
 def test_bad_settings_are_input_errors():
@@ -185,8 +185,8 @@ def test_propagation_recovers_the_wall_beside_occluding_boxes():
     the boxes onto the wall beside them, and the finer stages' bands do not reach far enough to
     undo all of it. A propagation pass (``refine_iterations``) takes the wall's plane from the
     pixels beyond the halo. Measured (320x240, 6 views), right and confident on the wall within
-    12 px of the boxes: 0.910 without, 0.927 with; wrong and confident 0.058 / 0.052; over the
-    whole view 0.9905 / 0.9921."""
+    12 px of the boxes: 0.910 without, 0.925 with; wrong and confident 0.058 / 0.053; over the
+    whole view 0.9905 / 0.9917."""
     ex, ey = np.eye(3)[0], np.eye(3)[1]
     patches = [S.Patch(np.array([0.0, 0.0, 6.0]), ex, ey, (6.0, 6.0), 1, cell=0.015),
                S.Patch(np.array([0.2, -0.1, 3.5]), ex, ey, (0.45, 0.35), 3, cell=0.02),
