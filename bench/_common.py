@@ -71,3 +71,18 @@ def run_child(cmd: list[str], *, threads: int | None = None, env: dict[str, str]
             return json.loads(line[7:])
     lines = p.stderr.strip().splitlines() or [f"exit code {p.returncode}"]
     return {"error": lines[-1], "stderr": p.stderr[-3000:]}
+
+
+def print_result(r: dict[str, Any], row: Any) -> None:
+    """A child's result as JSON, then as its table row with the load average now."""
+    print(json.dumps(r), flush=True)
+    print(row(r), f"(load {os.getloadavg()[0]:.2f})", flush=True)
+
+
+def print_table(header: str, results: list[dict[str, Any]], row: Any) -> None:
+    """The markdown table of ``results`` under ``header``, then the machine and the load after."""
+    print()
+    print(header)
+    for r in results:
+        print(row(r))
+    print(f"\n{machine_line()}; load after: {os.getloadavg()}")

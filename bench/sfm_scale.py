@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, machine_line, run_child, status_mb  # noqa: E402
+from _common import emit, print_result, print_table, run_child, status_mb  # noqa: E402
 from sfm import model_poses  # noqa: E402 - the registered poses of a model, as bench/sfm.py reads them
 
 
@@ -165,13 +165,8 @@ def main() -> None:
                 per_pair = _step(r, "matching") / max(r["pairs"], 1)
             r["matcher"] += tag.replace("_", " ")
             results.append(r)
-            print(json.dumps(r), flush=True)
-            print(row(r), f"(load {os.getloadavg()[0]:.2f})", flush=True)
-    print()
-    print(HEADER)
-    for r in results:
-        print(row(r))
-    print(f"\n{machine_line()}; load after: {os.getloadavg()}")
+            print_result(r, row)
+    print_table(HEADER, results, row)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ the load average; the photos are read where ``--root`` points, never copied.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -36,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, machine_line, run_child  # noqa: E402
+from _common import emit, print_result, print_table, run_child  # noqa: E402
 
 SETS = ("fountain-P11", "Herz-Jesus-P8", "entry-P10", "castle-P19", "Herz-Jesus-P25", "castle-P30")
 MODES = ("defaults", "per-photo", "single", "calibrated", "vocabtree")
@@ -164,13 +163,8 @@ def main() -> None:
                 print(f"# {name} {mode}: {r['error']}\n{r.get('stderr', '')}", flush=True)
                 continue
             results.append(r)
-            print(json.dumps(r), flush=True)
-            print(row(r), f"(load {os.getloadavg()[0]:.2f})", flush=True)
-    print()
-    print(HEADER)
-    for r in results:
-        print(row(r))
-    print(f"\n{machine_line()}; load after: {os.getloadavg()}")
+            print_result(r, row)
+    print_table(HEADER, results, row)
 
 
 if __name__ == "__main__":
