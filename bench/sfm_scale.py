@@ -89,7 +89,8 @@ def child(args) -> None:
 
     shutil.rmtree(out, ignore_errors=True)
     conf = SfMConfig(matcher=args.matcher, num_neighbors=args.num_neighbors, cameras=args.cameras,
-                     refine_principal_point=not args.no_refine_principal_point, mapper=args.mapper)
+                     refine_principal_point=not args.no_refine_principal_point, mapper=args.mapper,
+                     deterministic=not args.no_deterministic)
     start = time.perf_counter()
     s = run_sfm(conf, scene / "images", out)
     total = time.perf_counter() - start
@@ -131,6 +132,7 @@ def main() -> None:
     p.add_argument("--cameras", default="auto", help="SfM --cameras: auto (the default), single or per-photo")
     p.add_argument("--no-refine-principal-point", action="store_true", help="SfM --no-refine-principal-point")
     p.add_argument("--mapper", default="incremental")
+    p.add_argument("--no-deterministic", action="store_true", help="SfM --no-deterministic (mapping on every thread)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--scene", help=argparse.SUPPRESS)
     p.add_argument("--sfm-out", help=argparse.SUPPRESS)
@@ -152,10 +154,11 @@ def main() -> None:
                 print(f"# skip exhaustive at {n} views: ~{per_pair * n * (n - 1) / 2:.0f} s of matching predicted",
                       flush=True)
                 continue
-            held = args.no_refine_principal_point
-            extra = ["--cameras", args.cameras, "--mapper", args.mapper] + (["--no-refine-principal-point"] if held else [])
+            held, fast = args.no_refine_principal_point, args.no_deterministic
+            extra = ["--cameras", args.cameras, "--mapper", args.mapper] + \
+                (["--no-refine-principal-point"] if held else []) + (["--no-deterministic"] if fast else [])
             tag = ("" if args.cameras == "auto" else f"_{args.cameras}") + ("_pp-held" if held else "") + \
-                ("" if args.mapper == "incremental" else f"_{args.mapper}")
+                ("" if args.mapper == "incremental" else f"_{args.mapper}") + ("_threaded" if fast else "")
             r = run_child([__file__, "--child", "--scene", str(scene), "--sfm-out", str(out / f"sfm_{m}_{n}{tag}"),
                            "--matcher", m, "--num-neighbors", str(args.num_neighbors), *extra])
             if "error" in r:
