@@ -9,8 +9,8 @@ The steps, in the order :func:`colmap_steps` runs them:
    resumes where it stopped. An EXIF focal length becomes the camera's focal-length prior; photos
    whose EXIF names the same camera, focal length and size share one camera, others get one
    camera each (COLMAP's AUTO mode), except that with ``cameras="auto"`` photos of one size
-   without any EXIF focal length (or with ``camera_params``) share one camera (:func:`shares_one_camera`); ``single``: all
-   photos one camera, ``per-photo``: one each.
+   without any EXIF focal length (or with ``camera_params``) share one camera
+   (:func:`shares_one_camera`); ``single``: all photos one camera, ``per-photo``: one each.
 2. :func:`.pairs.plan_pairs` decides which pairs to match (exhaustive, vocabulary-tree
    retrieval, sequential, spatial; auto by the number of photos), then :func:`match_features`
    matches exactly those and verifies them geometrically (pairs already matched in the
@@ -388,7 +388,8 @@ def refine_principal_points(rec: Any, conf: SfMConfig) -> tuple[Any, int]:
         return rec, 0
     for c in refine:
         old, new = rec.cameras[c], out.cameras[c]
-        shift = ((new.principal_point_x - old.principal_point_x) ** 2 + (new.principal_point_y - old.principal_point_y) ** 2) ** 0.5
+        shift = ((new.principal_point_x - old.principal_point_x) ** 2
+                 + (new.principal_point_y - old.principal_point_y) ** 2) ** 0.5
         if shift > PP_MAX_SHIFT * max(old.width, old.height):  # not believed: a degenerate capture
             return rec, 0
     return out, len(refine)

@@ -38,8 +38,9 @@ class SfMConfig:
     cameras: str = field(default="auto", metadata={"choices": CAMERAS})
     """Which photos share one set of intrinsics. auto: photos of one size without an EXIF focal
     length (renders, video frames, stripped metadata) or with --camera-params share one camera, said
-    in the summary; others one per EXIF camera, focal length and size (COLMAP's rule). single: all photos (one camera, fixed
-    zoom). per-photo: every photo its own (different cameras or zoom settings, no EXIF)."""
+    in the summary; others one per EXIF camera, focal length and size (COLMAP's rule). single: all
+    photos (one camera, fixed zoom). per-photo: every photo its own (different cameras or zoom
+    settings, no EXIF)."""
     refine_principal_point: bool = True
     """Refine the principal point of each camera that at least 8 registered photos share, in a final
     bundle adjustment (focal length and distortion are refined throughout); off, or with
