@@ -95,22 +95,41 @@ def _center(T: np.ndarray) -> np.ndarray:
     return -T[:3, :3].T @ T[:3, 3]
 
 
-def pose_agreement(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> dict:
-    """Rotation errors (deg) and centre errors (% of the reference camera spread) after alignment."""
+def rotations_and_centres(poses: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{name: world-to-camera (4,4)} -> {name: (world-to-camera rotation (3,3), centre (3,))}."""
+    return {n: (T[:3, :3], _center(T)) for n, T in poses.items()}
+
+
+def aligned_errors(estimated: dict[str, tuple[np.ndarray, np.ndarray]],
+                   reference: dict[str, tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Cameras as {name: (world-to-camera rotation, centre)}, aligned by a similarity of their
+    centres (Umeyama): (rotation errors in degrees (N,), centre errors in the reference's units (N,),
+    the reference camera spread: the largest distance of a centre from their centroid) over the
+    common names, or None when fewer than 3 are common."""
     names = sorted(set(estimated) & set(reference))
     if len(names) < 3:
-        return {}
-    src = np.array([_center(estimated[n]) for n in names])
-    dst = np.array([_center(reference[n]) for n in names])
+        return None
+    src = np.array([estimated[n][1] for n in names])
+    dst = np.array([reference[n][1] for n in names])
     s, R, t = umeyama(src, dst)
-    spread = np.linalg.norm(dst - dst.mean(0), axis=1).max()
-    centre = np.linalg.norm(src @ (s * R).T + t - dst, axis=1) / spread * 100
+    spread = float(np.linalg.norm(dst - dst.mean(0), axis=1).max())
+    centre = np.linalg.norm(src @ (s * R).T + t - dst, axis=1)
     rot = []
     for n in names:
-        d = estimated[n][:3, :3] @ R.T @ reference[n][:3, :3].T
+        d = estimated[n][0] @ R.T @ reference[n][0].T
         rot.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
-    rot = np.array(rot)
-    return {"compared": len(names), "rot_median_deg": float(np.median(rot)), "rot_max_deg": float(rot.max()),
+    return np.array(rot), centre, spread
+
+
+def pose_agreement(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> dict:
+    """Rotation errors (deg) and centre errors (% of the reference camera spread) after alignment
+    of world-to-camera poses (4,4)."""
+    found = aligned_errors(rotations_and_centres(estimated), rotations_and_centres(reference))
+    if found is None:
+        return {}
+    rot, centre, spread = found
+    centre = centre / spread * 100
+    return {"compared": len(rot), "rot_median_deg": float(np.median(rot)), "rot_max_deg": float(rot.max()),
             "centre_median_pct": float(np.median(centre)), "centre_max_pct": float(centre.max())}
 
 

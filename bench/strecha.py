@@ -36,13 +36,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, print_result, print_table, run_child  # noqa: E402
+from sfm import aligned_errors, model_poses, rotations_and_centres  # noqa: E402 - bench/sfm.py's pose reading and alignment
 
 SETS = ("fountain-P11", "Herz-Jesus-P8", "entry-P10", "castle-P19", "Herz-Jesus-P25", "castle-P30")
 MODES = ("defaults", "per-photo", "single", "calibrated", "vocabtree")
 
 
 def true_cameras(folder: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{photo name: (world-to-camera rotation, centre in metres)} from ``gt_dense_cameras/*.camera``."""
+    """{photo name: (world-to-camera rotation, centre in metres)} from ``gt_dense_cameras/*.camera``
+    (the centre as the file gives it, not through a pose: its R has six digits)."""
     out = {}
     for f in sorted((folder / "gt_dense_cameras").glob("*.camera")):
         v = np.array(f.read_text().split(), float)
@@ -56,29 +58,13 @@ def calibrated_params(folder: Path) -> str:
     return ",".join(f"{x:g}" for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
 
 
-def model_cameras(sparse: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[list[float]]]:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(sparse))
-    poses = {}
-    for i in rec.reg_image_ids():
-        image = rec.image(i)
-        T = (image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world).matrix()
-        poses[image.name] = (T[:, :3], -T[:, :3].T @ T[:, 3])
-    return poses, [[round(float(p), 2) for p in c.params] for c in rec.cameras.values()]
-
-
-def pose_errors(est: dict, gt: dict) -> dict:
-    from mvsrecon.geometry.align import umeyama
-
-    names = sorted(set(est) & set(gt))
-    if len(names) < 3:
+def pose_errors(est: dict[str, tuple[np.ndarray, np.ndarray]], gt: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Centre errors (mm) and rotation errors (deg) after bench/sfm.py's similarity fit."""
+    found = aligned_errors(est, gt)
+    if found is None:
         return {}
-    A, B = np.array([est[n][1] for n in names]), np.array([gt[n][1] for n in names])
-    s, Q, t = umeyama(A, B)
-    centre = np.linalg.norm(A @ (s * Q).T + t - B, axis=1) * 1000
-    rot = np.array([np.degrees(np.arccos(np.clip((np.trace(est[n][0] @ Q.T @ gt[n][0].T) - 1) / 2, -1, 1)))
-                    for n in names])
+    rot, centre, _ = found
+    centre = centre * 1000
     return {"centre_median_mm": float(np.median(centre)), "centre_mean_mm": float(centre.mean()),
             "centre_max_mm": float(centre.max()), "rot_median_deg": float(np.median(rot)),
             "rot_max_deg": float(rot.max())}
@@ -107,7 +93,10 @@ def child(args) -> None:
     start = time.perf_counter()
     s = run_sfm(config(args.mode, folder, args.threads), folder / "images", out)
     total = time.perf_counter() - start
-    poses, cameras = model_cameras(out / "sparse")
+    import pycolmap
+
+    cameras = [[round(float(p), 2) for p in c.params] for c in pycolmap.Reconstruction(str(out / "sparse")).cameras.values()]
+    poses = rotations_and_centres(model_poses(out / "sparse"))
     emit({"set": args.set, "mode": args.mode, "images": s.images, "registered": s.registered, "total_s": total,
           "times": s.times, "pairs": s.planned_pairs, "cameras": cameras, "refined": s.refined_principal_points,
           "errors": pose_errors(poses, true_cameras(folder))})

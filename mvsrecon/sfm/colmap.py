@@ -28,6 +28,7 @@ pycolmap's calls are long and their native threads ignore Ctrl-C, so the stage r
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import shutil
 from dataclasses import dataclass, field
@@ -107,20 +108,19 @@ def _num_cameras(database: str | Path) -> int:
 
 def shares_one_camera(database: str | Path, images: ImageSet, conf: SfMConfig) -> bool:
     """``--cameras auto``'s evidence for one shared camera, read from a database that COLMAP's AUTO
-    mode imported: more than one photo, all of one size, and either ``--camera-params`` (one
-    calibration given for all) or no camera with an EXIF focal length (renders, video frames,
-    stripped metadata), so nothing tells the photos apart. A focal length per such photo lets a
+    mode imported: more than one photo, all of one size, more than one camera (else nothing to
+    share), and either ``--camera-params`` (one calibration given for all) or no camera with an
+    EXIF focal length (renders, video frames, stripped metadata), so nothing tells the photos apart. A focal length per such photo lets a
     long walk bend (the 400-view street: largest pairwise rotation error 2.0 deg, 0.33 deg with one
     camera; bench/README "SfM at scale")."""
     if len(images.names) < 2 or len(set(images.sizes.values())) != 1:
         return False
-    if conf.camera_params:
-        return True
     db = import_pycolmap().Database.open(str(database))
     try:
-        return not any(c.has_prior_focal_length for c in db.read_all_cameras())
+        cameras = db.read_all_cameras()
     finally:
         db.close()
+    return len(cameras) > 1 and (bool(conf.camera_params) or not any(c.has_prior_focal_length for c in cameras))
 
 
 def imported_names(database: str | Path) -> list[str]:
@@ -168,7 +168,7 @@ def import_images(database: str | Path, images: ImageSet, conf: SfMConfig) -> No
     pycolmap.Database.open(str(tmp)).close()
     pycolmap.import_images(tmp, images.folder, camera_mode=camera_mode(conf), image_names=list(images.names),
                            options=reader_options(conf))
-    if conf.cameras == "auto" and _num_cameras(tmp) > 1 and shares_one_camera(tmp, images, conf):
+    if conf.cameras == "auto" and shares_one_camera(tmp, images, conf):
         tmp.unlink()
         pycolmap.Database.open(str(tmp)).close()
         pycolmap.import_images(tmp, images.folder, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -367,9 +367,7 @@ def refine_principal_points(rec: Any, conf: SfMConfig) -> tuple[Any, int]:
     fell from 0.49 to 0.06 deg (bench/README "Poses on real photos").
     """
     pycolmap = import_pycolmap()
-    by_camera: dict[int, int] = {}
-    for i in rec.reg_image_ids():
-        by_camera[rec.image(i).camera_id] = by_camera.get(rec.image(i).camera_id, 0) + 1
+    by_camera = collections.Counter(rec.image(i).camera_id for i in rec.reg_image_ids())
     refine = sorted(c for c, n in by_camera.items() if n >= PP_MIN_PHOTOS)
     if not refine:
         return rec, 0
